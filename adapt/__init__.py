@@ -1,0 +1,1 @@
+"""adapt (see README, architecture)."""

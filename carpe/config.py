@@ -1,0 +1,226 @@
+"""Pipeline configuration: one frozen dataclass per stage, loaded from TOML, overridable with key=value.
+
+Every gap the papers leave open is a field here, with the paper's own behaviour named beside it,
+so that a variant can restore the paper's literal reading (see README, "Gaps in the papers").
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import tomllib
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, get_type_hints
+
+
+@dataclass(frozen=True)
+class DetectorConfig:
+    model: str = "yolox_nano_416x416"
+    input_size: int = 416
+    score_threshold: float = 0.3  # obj * cls score a person box must reach
+    nms_iou: float = 0.45
+    min_box_height: float = 0.0  # pixels; smaller boxes are dropped
+    threads: int = 2
+
+
+@dataclass(frozen=True)
+class TrackerConfig:
+    """ByteTrack (Zhang et al., ECCV 2022) with its published defaults."""
+
+    high_threshold: float = 0.5  # first association uses detections above this
+    low_threshold: float = 0.1  # second association uses the rest above this
+    new_track_threshold: float = 0.6  # an unmatched detection starts a track above this
+    match_iou: float = 0.8  # first association: maximum 1 - IoU cost
+    second_match_iou: float = 0.5  # second association: maximum 1 - IoU cost
+    unconfirmed_match_iou: float = 0.7
+    track_buffer_frames: int = 30  # frames a lost track is kept for re-association
+    fuse_score: bool = True  # weight IoU by detection score in the first association (ByteTrack MOT17)
+
+
+@dataclass(frozen=True)
+class ExtractorConfig:
+    model: str = "osnet_x0_25_msmt17"
+    backend: str = "torch"  # "torch" (trainable module, batched) or "onnx"
+    batch_size: int = 16
+    threads: int = 2
+    normalize: bool = True  # L2-normalise vectors (torchreid does this before matching)
+
+
+@dataclass(frozen=True)
+class ReidConfig:
+    """CARPE-ID, Algorithm 1 and eqs. (1)-(6) of Rollo et al.; each gap is a field."""
+
+    enabled: bool = True  # False = "MOT only": follow the first ID, never re-identify
+    n_max: int = 100  # upper bound N_max of the DEMA update counter (paper: "a fixed upper bound")
+    threshold_k: float = 2.0  # lambda_d = mu_d + k * sigma_d, eq. (2): k = 2
+    # Gap: sigma starts at zero and eq. (1) divides by it. Each sigma_i is floored at this value.
+    sigma_floor: float = 0.01
+    # Gap: Algorithm 1 stores a *variance* (compute_var) in sigma and divides by it in eq. (1).
+    # "std" divides by sqrt(var) (a true statistical distance); "variance" is the pseudo-code literally.
+    distance_scale: str = "std"
+    # Gap: lambda_d = mu_d + 2 sigma_d with sigma_d updated from var_d; "std" adds 2 sqrt(var_d),
+    # "variance" adds 2 var_d as the pseudo-code does.
+    threshold_scale: str = "std"
+    # Gap: alpha_damp = 2 / (N * Delta + 1) exceeds 1 when N * Delta < 1. Clamped to at most this.
+    alpha_max: float = 1.0
+    # Gap: line 26 updates mu_d with min_dist, which is still MAX_FLOAT when the target kept its MOT
+    # ID. "own" uses the target's own distance to the model; "paper" skips the threshold update then
+    # (feeding MAX_FLOAT would make lambda_d infinite).
+    target_distance: str = "own"
+    # Gap: before any update lambda_d is undefined. Re-identification is allowed only after this many
+    # model updates; until then the target is followed by its MOT ID alone.
+    warmup_updates: int = 10
+    # Gap: initial value of the distance statistics mu_d / var_d before their first DEMA step.
+    initial_mu_d: float = 1.0
+    initial_var_d: float = 0.0
+    blacklist: bool = True  # the blacklist manager of section III-B
+    # --- documented additions (not in the paper); each can be switched off to get the paper ---
+    # A candidate must be the best one below lambda_d in this many consecutive frames before it is
+    # adopted (1 = the paper: adopt at once).
+    confirm_frames: int = 1
+    # Update the target model only while the kept target's distance is below this multiple of
+    # lambda_d (0 = the paper: always update).
+    update_gate: float = 0.0
+    # Drop the kept MOT ID (treat the target as lost) after this many consecutive frames in which its
+    # distance exceeds drop_gate * lambda_d (0 = the paper: trust the MOT ID unconditionally).
+    drop_gate: float = 0.0
+    drop_frames: int = 3
+    # Adopt only if the best candidate's distance is at most this fraction of the second best's
+    # (1.0 = the paper: no ratio test).
+    ratio_test: float = 1.0
+    # Blacklist only IDs whose box overlaps the target's box by at most this IoU; an ID that sits on
+    # the target (a duplicate track of the same person) is not blacklisted (1.0 = the paper).
+    blacklist_max_iou: float = 1.0
+
+
+@dataclass(frozen=True)
+class FaceConfig:
+    enabled: bool = False
+    detector_model: str = "face_detection_yunet_2026may"
+    score_threshold: float = 0.7
+    nms_iou: float = 0.3
+    tolerance: float = 0.6  # face_recognition's default: same person if L2 distance <= 0.6
+    every_n_frames: int = 1  # run face detection + embedding every n-th frame (dlib is ~84 ms/face)
+    min_face_size: int = 20  # pixels; smaller faces are ignored (dlib embeddings get unreliable)
+    gallery: str = ""  # path of a gallery file written by `carpe faces enroll`
+    # When a recognised target face lies in a person box the face decides (see README, precedence).
+    # Faces of other enrolled people exclude their person box from re-identification.
+    exclude_other_faces: bool = True
+
+
+@dataclass(frozen=True)
+class CameraConfig:
+    """Pinhole intrinsics and mounting, for the target's bearing and ground-plane distance."""
+
+    fx: float = 0.0  # 0 = not configured: no pose in decisions
+    fy: float = 0.0
+    cx: float = 0.0
+    cy: float = 0.0
+    height_m: float = 1.0  # camera height above the ground plane
+    pitch_rad: float = 0.0  # downward tilt of the optical axis
+
+
+@dataclass(frozen=True)
+class PipelineConfig:
+    detector: DetectorConfig = field(default_factory=DetectorConfig)
+    tracker: TrackerConfig = field(default_factory=TrackerConfig)
+    extractor: ExtractorConfig = field(default_factory=ExtractorConfig)
+    reid: ReidConfig = field(default_factory=ReidConfig)
+    faces: FaceConfig = field(default_factory=FaceConfig)
+    camera: CameraConfig = field(default_factory=CameraConfig)
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+    def to_json(self) -> str:
+        return json.dumps(self.to_dict(), sort_keys=True)
+
+
+class ConfigError(ValueError):
+    """A config file or override names an unknown key or a value of the wrong type."""
+
+
+def _build(cls, values: dict[str, Any], where: str):
+    hints = get_type_hints(cls)
+    known = {f.name for f in dataclasses.fields(cls)}
+    unknown = sorted(set(values) - known)
+    if unknown:
+        raise ConfigError(f"{where}: unknown key(s) {unknown}; known: {sorted(known)}")
+    kwargs = {}
+    for name, value in values.items():
+        hint = hints[name]
+        if dataclasses.is_dataclass(hint):
+            if not isinstance(value, dict):
+                raise ConfigError(f"{where}.{name}: expected a table, got {value!r}")
+            kwargs[name] = _build(hint, value, f"{where}.{name}")
+        else:
+            kwargs[name] = _coerce(value, hint, f"{where}.{name}")
+    return cls(**kwargs)
+
+
+def _coerce(value: Any, hint: Any, where: str) -> Any:
+    if hint is bool:
+        if isinstance(value, bool):
+            return value
+        if isinstance(value, str) and value.lower() in ("true", "false", "1", "0"):
+            return value.lower() in ("true", "1")
+    elif hint is int:
+        if isinstance(value, int) and not isinstance(value, bool):
+            return value
+        if isinstance(value, str):
+            try:
+                return int(value)
+            except ValueError:
+                pass
+    elif hint is float:
+        if isinstance(value, (int, float)) and not isinstance(value, bool):
+            return float(value)
+        if isinstance(value, str):
+            try:
+                return float(value)
+            except ValueError:
+                pass
+    elif hint is str:
+        if isinstance(value, str):
+            return value
+    raise ConfigError(f"{where}: expected {getattr(hint, '__name__', hint)}, got {value!r}")
+
+
+def config_from_dict(values: dict[str, Any]) -> PipelineConfig:
+    return _build(PipelineConfig, values, "config")
+
+
+def apply_overrides(config: PipelineConfig, overrides: list[str] | tuple[str, ...]) -> PipelineConfig:
+    """Apply `section.key=value` strings, e.g. `reid.threshold_k=2.5`."""
+    values = config.to_dict()
+    for item in overrides:
+        if "=" not in item:
+            raise ConfigError(f"override {item!r}: expected section.key=value")
+        key, raw = item.split("=", 1)
+        parts = key.strip().split(".")
+        node = values
+        for part in parts[:-1]:
+            if part not in node or not isinstance(node[part], dict):
+                raise ConfigError(f"override {item!r}: unknown section {part!r}")
+            node = node[part]
+        if parts[-1] not in node:
+            raise ConfigError(f"override {item!r}: unknown key {parts[-1]!r} in {'.'.join(parts[:-1]) or 'config'}")
+        node[parts[-1]] = raw.strip()
+    return config_from_dict(values)
+
+
+def load_config(path: str | Path | None = None, overrides: list[str] | tuple[str, ...] = ()) -> PipelineConfig:
+    """Defaults, then the TOML file (if any), then the overrides."""
+    config = PipelineConfig()
+    if path is not None:
+        path = Path(path)
+        try:
+            with path.open("rb") as handle:
+                values = tomllib.load(handle)
+        except FileNotFoundError:
+            raise ConfigError(f"config file not found: {path}") from None
+        except tomllib.TOMLDecodeError as error:
+            raise ConfigError(f"config file {path} is not valid TOML: {error}") from None
+        config = config_from_dict(values)
+    return apply_overrides(config, overrides) if overrides else config

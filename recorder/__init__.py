@@ -1,0 +1,1 @@
+"""recorder (see README, architecture)."""
