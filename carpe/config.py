@@ -71,9 +71,11 @@ class ReidConfig:
     # Gap: before any update lambda_d is undefined. Re-identification is allowed only after this many
     # model updates; until then the target is followed by its MOT ID alone.
     warmup_updates: int = 10
-    # Gap: initial value of the distance statistics mu_d / var_d before their first DEMA step.
-    initial_mu_d: float = 1.0
+    # Gap: mu_d has no value before the first distance; the first distance seeds it and var_d starts
+    # here. lambda_d starts undefined (re-identification waits for it) unless initial_lambda_d > 0
+    # (needed by target_distance = "paper", which updates the threshold only when re-identifying).
     initial_var_d: float = 0.0
+    initial_lambda_d: float = 0.0
     blacklist: bool = True  # the blacklist manager of section III-B
     # --- documented additions (not in the paper); each can be switched off to get the paper ---
     # A candidate must be the best one below lambda_d in this many consecutive frames before it is

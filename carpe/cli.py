@@ -1,0 +1,275 @@
+"""The one entry point, `carpe`. Thin: parse, build, call; the work is in the packages."""
+
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+
+import click
+
+from carpe import __version__
+
+
+class CarpeError(click.ClickException):
+    """A user-facing error: printed as `Error: ...`, exit status 1, no traceback."""
+
+
+def _fail_cleanly(function):
+    """Turn the project's own error types into clear CLI errors."""
+    import functools
+
+    @functools.wraps(function)
+    def wrapper(*args, **kwargs):
+        from carpe.config import ConfigError
+        from carpe.models import ModelError
+        from carpe.sources import SourceError
+        from carpe.targets import TargetError
+
+        try:
+            return function(*args, **kwargs)
+        except (ConfigError, ModelError, SourceError, TargetError, ValueError, OSError) as error:
+            raise CarpeError(str(error)) from error
+
+    return wrapper
+
+
+@click.group(context_settings={"help_option_names": ["-h", "--help"]})
+@click.version_option(__version__, prog_name="carpe")
+def main() -> None:
+    """carpe: follow one person through a crowd (CARPE-ID re-identification with face fusion)."""
+
+
+# -- run ------------------------------------------------------------------------------------------
+
+
+@main.command()
+@click.argument("source")
+@click.option("--target", "target_text", default="auto", show_default=True,
+              help="Whom to follow: a MOT ID, auto, face:NAME or box:X,Y,W,H@FRAME.")
+@click.option("--config", "config_path", type=click.Path(dir_okay=False), help="Pipeline config (TOML).")
+@click.option("--set", "overrides", multiple=True, metavar="KEY=VALUE", help="Override a config value, e.g. reid.threshold_k=2.5.")
+@click.option("--gallery", type=click.Path(dir_okay=False), help="Face gallery from `carpe faces enroll` (enables faces).")
+@click.option("--decisions", "decisions_path", type=click.Path(dir_okay=False), help="Write one JSON decision per frame.")
+@click.option("--baseline-decisions", "baseline_path", type=click.Path(dir_okay=False),
+              help="Also write the 'MOT only' decisions (no re-ID layer) of the same run.")
+@click.option("--video", "video_path", type=click.Path(dir_okay=False), help="Write an annotated MP4.")
+@click.option("--max-frames", type=int, default=None, help="Stop after this many frames.")
+@click.option("--fps", type=float, default=None, help="Frame rate, when the source does not declare one.")
+@click.option("--gt", "gt_path", type=click.Path(exists=True, dir_okay=False), help="MOT gt.txt to score the run against.")
+@click.option("--target-ids", default=None, help="With --gt: the gt ids that are the target person, e.g. 1,19.")
+@click.option("--gt-boxes", type=click.Path(exists=True, dir_okay=False), help="Per-frame target boxes to score against.")
+@click.option("--quiet", is_flag=True, help="No progress bar.")
+@_fail_cleanly
+def run(source, target_text, config_path, overrides, gallery, decisions_path, baseline_path, video_path,
+        max_frames, fps, gt_path, target_ids, gt_boxes, quiet):
+    """Run the live pipeline on SOURCE (video file, image-sequence folder or camera index)."""
+    from carpe.runner import run_pipeline
+
+    ground_truth = _load_ground_truth(gt_path, target_ids, gt_boxes)
+    summary = run_pipeline(
+        source_spec=source,
+        target_text=target_text,
+        config_path=config_path,
+        overrides=list(overrides) + ([f"faces.gallery={gallery}"] if gallery else []),
+        decisions_path=decisions_path,
+        baseline_path=baseline_path,
+        video_path=video_path,
+        max_frames=max_frames,
+        fps=fps,
+        progress=not quiet,
+        with_baseline=bool(baseline_path or ground_truth is not None),
+    )
+    click.echo(summary.describe())
+    if ground_truth is not None:
+        from replay.metrics import evaluate, format_table
+
+        results = {"CARPE-ID": evaluate(summary.decisions, ground_truth, summary.fps, summary.frames)}
+        if summary.baseline is not None:
+            results["MOT only"] = evaluate(summary.baseline, ground_truth, summary.fps, summary.frames)
+        click.echo(format_table(results))
+
+
+def _load_ground_truth(gt_path, target_ids, gt_boxes):
+    from replay.metrics import load_gt_boxes, load_mot_gt
+
+    if gt_path and gt_boxes:
+        raise CarpeError("give --gt or --gt-boxes, not both")
+    if gt_path:
+        if not target_ids:
+            raise CarpeError("--gt needs --target-ids (the gt ids of the target person, e.g. 1,19)")
+        try:
+            ids = [int(v) for v in target_ids.split(",") if v.strip()]
+        except ValueError:
+            raise CarpeError(f"--target-ids {target_ids!r}: expected comma-separated integers") from None
+        return load_mot_gt(gt_path, ids)
+    if gt_boxes:
+        return load_gt_boxes(gt_boxes)
+    return None
+
+
+# -- eval -----------------------------------------------------------------------------------------
+
+
+@main.command("eval")
+@click.argument("decisions", nargs=-1, required=True, type=click.Path(exists=True, dir_okay=False))
+@click.option("--gt", "gt_path", type=click.Path(exists=True, dir_okay=False), help="MOT gt.txt.")
+@click.option("--target-ids", default=None, help="With --gt: gt ids of the target person (several = one person).")
+@click.option("--gt-boxes", type=click.Path(exists=True, dir_okay=False), help="One line per frame: frame x y w h.")
+@click.option("--fps", type=float, default=None, help="Frame rate for delays (default: from the stamps).")
+@click.option("--json", "as_json", is_flag=True, help="Print machine-readable JSON.")
+@_fail_cleanly
+def eval_(decisions, gt_path, target_ids, gt_boxes, fps, as_json):
+    """Score decision files against ground truth (several files are compared side by side)."""
+    from carpe.decisions_io import read_decisions
+    from replay.metrics import evaluate, format_table
+
+    ground_truth = _load_ground_truth(gt_path, target_ids, gt_boxes)
+    if ground_truth is None:
+        raise CarpeError("give --gt with --target-ids, or --gt-boxes")
+    results = {}
+    for path in decisions:
+        records = read_decisions(path)
+        rate = fps or _fps_from_stamps(records)
+        results[Path(path).name] = evaluate(records, ground_truth, rate, len(records))
+    if as_json:
+        click.echo(json.dumps({name: result.to_dict() for name, result in results.items()}, indent=2))
+    else:
+        click.echo(format_table(results))
+
+
+def _fps_from_stamps(records: list[dict]) -> float:
+    if len(records) < 2 or records[-1]["stamp_ns"] <= records[0]["stamp_ns"]:
+        raise CarpeError("cannot tell the frame rate from the stamps: pass --fps")
+    frames = records[-1]["frame"] - records[0]["frame"]
+    return frames * 1e9 / (records[-1]["stamp_ns"] - records[0]["stamp_ns"])
+
+
+# -- targets --------------------------------------------------------------------------------------
+
+
+@main.command()
+@click.argument("source")
+@click.option("--seconds", type=float, default=3.0, show_default=True, help="How much of the start to look at.")
+@click.option("--out", "out_path", type=click.Path(dir_okay=False), default="targets.jpg", show_default=True,
+              help="Contact sheet image to write.")
+@click.option("--config", "config_path", type=click.Path(dir_okay=False), help="Pipeline config (TOML).")
+@click.option("--set", "overrides", multiple=True, metavar="KEY=VALUE")
+@_fail_cleanly
+def targets(source, seconds, out_path, config_path, overrides):
+    """Save a contact sheet of the tracks seen in the first seconds, to pick a --target ID."""
+    from carpe.contact_sheet import make_contact_sheet
+
+    listing = make_contact_sheet(source, seconds, out_path, config_path, list(overrides))
+    click.echo(f"wrote {out_path}")
+    for track_id, frames, first in listing:
+        click.echo(f"  id {track_id:4d}: seen in {frames} frames from frame {first}")
+
+
+# -- faces ----------------------------------------------------------------------------------------
+
+
+@main.group()
+def faces() -> None:
+    """Face galleries for --target face:NAME."""
+
+
+@faces.command("enroll")
+@click.argument("name")
+@click.argument("images", nargs=-1, required=True, type=click.Path(dir_okay=False))
+@click.option("--gallery", type=click.Path(dir_okay=False), required=True, help="Gallery file to create or extend.")
+@_fail_cleanly
+def faces_enroll(name, images, gallery):
+    """Enrol NAME from portrait IMAGES (one face each) into a gallery file."""
+    from carpe.config import FaceConfig
+    from carpe.perception.faces import FaceGallery, FaceRecognizer
+
+    path = Path(gallery)
+    book = FaceGallery.load(path) if path.exists() else FaceGallery()
+    recognizer = FaceRecognizer(FaceConfig(enabled=True), book)
+    vectors = recognizer.enroll(name, [Path(p) for p in images])
+    book.add(name, vectors)
+    book.save(path)
+    click.echo(f"enrolled {name!r} from {len(vectors)} image(s) into {path} ({len(book.names)} people)")
+
+
+@faces.command("list")
+@click.option("--gallery", type=click.Path(exists=True, dir_okay=False), required=True)
+@_fail_cleanly
+def faces_list(gallery):
+    """List the people in a gallery file."""
+    from carpe.perception.faces import FaceGallery
+
+    book = FaceGallery.load(Path(gallery))
+    for name in book.names:
+        click.echo(f"{name}: {book.count(name)} embedding(s)")
+
+
+# -- models ---------------------------------------------------------------------------------------
+
+
+@main.group()
+def models() -> None:
+    """The model store: list, verify and pull the pretrained files."""
+
+
+@models.command("list")
+def models_list():
+    """Registered models and where each resolves (not yet verified)."""
+    from carpe import models as store
+
+    for name, entry in sorted(store.REGISTRY.items()):
+        path = store.find(name)
+        click.echo(f"{name:38s} {entry.kind:14s} {entry.licence.split(';')[0]:10s} {path or 'MISSING'}")
+    click.echo("search order: " + ", ".join(str(d) for d in store.search_dirs()))
+
+
+@models.command("verify")
+@click.argument("names", nargs=-1)
+def models_verify(names):
+    """Check the sha256 of every (or each named) model file; exit 1 if any is missing or corrupt."""
+    from carpe import models as store
+
+    failed = 0
+    for name in names or sorted(store.REGISTRY):
+        try:
+            path = store.resolve(name)
+            click.echo(f"OK       {name} {path}")
+        except store.ModelError as error:
+            failed += 1
+            click.echo(f"FAILED   {error}")
+    if failed:
+        sys.exit(1)
+
+
+@models.command("pull")
+@click.argument("names", nargs=-1, required=True)
+@_fail_cleanly
+def models_pull(names):
+    """Download models into the cache folder (needs network), checking their sha256."""
+    from carpe import models as store
+
+    for name in names:
+        if store.find(name) is not None:
+            store.resolve(name)
+            click.echo(f"present  {name}")
+            continue
+        click.echo(f"pulled   {name} -> {store.pull(name)}")
+
+
+# -- config ---------------------------------------------------------------------------------------
+
+
+@main.command("config")
+@click.option("--config", "config_path", type=click.Path(dir_okay=False), help="Pipeline config (TOML).")
+@click.option("--set", "overrides", multiple=True, metavar="KEY=VALUE")
+@_fail_cleanly
+def config_show(config_path, overrides):
+    """Print the resolved pipeline config (defaults + file + overrides) as JSON."""
+    from carpe.config import load_config
+
+    click.echo(json.dumps(load_config(config_path, list(overrides)).to_dict(), indent=2))
+
+
+if __name__ == "__main__":
+    main()

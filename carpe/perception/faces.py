@@ -1,0 +1,337 @@
+"""Face detection (YuNet), 128-d face embeddings (dlib, as the face_recognition library) and a gallery.
+
+Frame -> YuNetFaceDetector -> boxes -> DlibFaceEncoder -> vectors -> FaceGallery.match -> Faces.
+
+The embeddings are those of the face_recognition library (dlib's ResNet, `face_recognition_models`),
+so its tolerance of 0.6 applies; only the face detector differs (YuNet instead of dlib's HOG, which
+is ~10x slower and misses small and turned faces). See `DlibFaceEncoder.dlib_rectangle` for how a
+YuNet box is turned into the box the dlib landmark model expects.
+"""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+import math
+from collections.abc import Iterable, Sequence
+from pathlib import Path
+
+import cv2
+import dlib
+import numpy as np
+
+from carpe import models
+from carpe.config import FaceConfig
+from carpe.types import Faces, Frame
+
+FACE_VECTOR_DIM = 128
+GALLERY_FORMAT = "carpe.face_gallery"
+GALLERY_VERSION = 1
+
+# OpenCV threads used while YuNet runs. cv2.setNumThreads is process-wide, so the detector sets this
+# count around each detect() call and restores the previous one afterwards (not safe if other threads
+# use OpenCV at the same moment). 2 = the CPU budget of the other stages (DetectorConfig.threads).
+# With OpenCV 4.14 one and two threads give bit-identical YuNet outputs on the Hamilton clip; the
+# count is pinned anyway so that timings are comparable and another build cannot change results.
+YUNET_THREADS = 2
+YUNET_TOP_K = 5000  # candidates kept before NMS (OpenCV's default)
+
+# dlib model files shipped by the face_recognition_models package.
+_PREDICTOR_FILE = "shape_predictor_5_face_landmarks.dat"
+_ENCODER_FILE = "dlib_face_recognition_resnet_model_v1.dat"
+
+
+class FaceError(ValueError):
+    """A face image, model file or enrolment cannot be used."""
+
+
+class GalleryError(FaceError):
+    """A gallery file is missing or malformed, a vector has the wrong length, or the gallery is empty."""
+
+
+def _dlib_model_path(filename: str) -> Path:
+    # find_spec locates the package without importing it: its __init__ imports pkg_resources, which
+    # warns on import and is gone from setuptools >= 81.
+    spec = importlib.util.find_spec("face_recognition_models")
+    if spec is None or not spec.submodule_search_locations:
+        raise FaceError("package face_recognition_models is not installed (it holds the dlib face models)")
+    path = Path(next(iter(spec.submodule_search_locations))) / "models" / filename
+    if not path.is_file():
+        raise FaceError(f"dlib model file {path} is missing from face_recognition_models")
+    return path
+
+
+class YuNetFaceDetector:
+    """YuNet via cv2.FaceDetectorYN: face boxes, scores and 5 landmarks per face."""
+
+    def __init__(self, config: FaceConfig, model_path: str | Path | None = None, threads: int = YUNET_THREADS) -> None:
+        path = Path(model_path) if model_path is not None else models.resolve(config.detector_model)
+        if not path.is_file():
+            raise FaceError(f"YuNet model file not found: {path}")
+        self.config = config
+        self.threads = threads
+        self._size = (320, 320)  # replaced by the first image's size
+        self._detector = cv2.FaceDetectorYN.create(
+            str(path), "", self._size, config.score_threshold, config.nms_iou, YUNET_TOP_K
+        )
+
+    def detect(self, image_bgr: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Faces of a BGR uint8 image, best score first.
+
+        Returns boxes (M x 4 float32, x1 y1 x2 y2, clipped to the image), scores (M float32) and
+        landmarks (M x 10 float32: right eye, left eye, nose tip, right and left mouth corner, x y each,
+        not clipped). Faces whose clipped box is narrower or shorter than config.min_face_size are dropped.
+        """
+        if image_bgr.ndim != 3 or image_bgr.shape[2] != 3:
+            raise FaceError(f"expected an H x W x 3 BGR image, got shape {image_bgr.shape}")
+        height, width = image_bgr.shape[:2]
+        if (width, height) != self._size:
+            self._size = (width, height)
+            self._detector.setInputSize(self._size)
+        previous = cv2.getNumThreads()
+        cv2.setNumThreads(self.threads)
+        try:
+            _, raw = self._detector.detect(np.ascontiguousarray(image_bgr, dtype=np.uint8))
+        finally:
+            cv2.setNumThreads(previous)
+        if raw is None or len(raw) == 0:
+            return np.zeros((0, 4), np.float32), np.zeros(0, np.float32), np.zeros((0, 10), np.float32)
+        raw = raw.astype(np.float32)
+        raw = raw[np.argsort(-raw[:, 14], kind="stable")]
+        boxes = np.stack([raw[:, 0], raw[:, 1], raw[:, 0] + raw[:, 2], raw[:, 1] + raw[:, 3]], axis=1)
+        boxes[:, [0, 2]] = np.clip(boxes[:, [0, 2]], 0, width)
+        boxes[:, [1, 3]] = np.clip(boxes[:, [1, 3]], 0, height)
+        sides = np.minimum(boxes[:, 2] - boxes[:, 0], boxes[:, 3] - boxes[:, 1])
+        keep = sides >= self.config.min_face_size
+        return boxes[keep], raw[keep, 14].copy(), raw[keep, 4:14].copy()
+
+
+class DlibFaceEncoder:
+    """128-d face embeddings computed as face_recognition.face_encodings does (5-point landmarks, 1 jitter)."""
+
+    # A YuNet box runs from the hairline to the chin and is taller than wide; dlib's HOG boxes, with
+    # which the 5-point landmark model was trained, are squares about 1.1 x the YuNet width, centred
+    # 0.06 x the YuNet height lower (medians over the 21 faces of the enrolment and test portraits).
+    # With that square the descriptors are within 0.04 (median, 0.09 max) of face_recognition's own
+    # on the same images, against 0.06 (0.14 max) with the raw YuNet box; the same person across the
+    # portraits stays at <= 0.52 and different people at >= 0.69.
+    SQUARE_SCALE = 1.1
+    SQUARE_SHIFT = 0.06
+
+    def __init__(
+        self, predictor_path: str | Path | None = None, encoder_path: str | Path | None = None, num_jitters: int = 1
+    ) -> None:
+        predictor = Path(predictor_path) if predictor_path is not None else _dlib_model_path(_PREDICTOR_FILE)
+        encoder = Path(encoder_path) if encoder_path is not None else _dlib_model_path(_ENCODER_FILE)
+        for path in (predictor, encoder):
+            if not path.is_file():
+                raise FaceError(f"dlib model file not found: {path}")
+        self._predictor = dlib.shape_predictor(str(predictor))
+        self._encoder = dlib.face_recognition_model_v1(str(encoder))
+        # num_jitters > 1 averages randomly distorted chips (dlib seeds its own generator, so it stays
+        # deterministic) and costs num_jitters x the time; 1 = face_recognition's default.
+        self.num_jitters = num_jitters
+
+    @classmethod
+    def dlib_rectangle(cls, box: Sequence[float] | np.ndarray) -> dlib.rectangle:
+        """The HOG-like square for a YuNet x1 y1 x2 y2 box (see the class comment).
+
+        It is not clipped to the image: the landmark model reads the box only as a reference frame,
+        and clipping would shift it off the face for faces at the image border.
+        """
+        x1, y1, x2, y2 = (float(v) for v in box)
+        side = cls.SQUARE_SCALE * (x2 - x1)
+        cx = (x1 + x2) / 2
+        cy = (y1 + y2) / 2 + cls.SQUARE_SHIFT * (y2 - y1)
+        left, top = round(cx - side / 2), round(cy - side / 2)
+        size = max(1, round(side))
+        return dlib.rectangle(left, top, left + size - 1, top + size - 1)
+
+    def encode(self, image_bgr: np.ndarray, boxes: np.ndarray) -> np.ndarray:
+        """N x 128 float32 embeddings of the faces at `boxes` (N x 4, x1 y1 x2 y2) in a BGR image."""
+        boxes = np.asarray(boxes, dtype=np.float32).reshape(-1, 4)
+        if len(boxes) == 0:
+            return np.zeros((0, FACE_VECTOR_DIM), np.float32)
+        # face_recognition feeds dlib RGB images (PIL); the network was trained on RGB.
+        rgb = np.ascontiguousarray(image_bgr[:, :, ::-1], dtype=np.uint8)
+        vectors = np.empty((len(boxes), FACE_VECTOR_DIM), np.float32)
+        for i, box in enumerate(boxes):
+            shape = self._predictor(rgb, self.dlib_rectangle(box))
+            vectors[i] = np.asarray(self._encoder.compute_face_descriptor(rgb, shape, self.num_jitters))
+        return vectors
+
+
+def _as_vectors(vectors: np.ndarray | Iterable[Sequence[float]], where: str) -> np.ndarray:
+    array = np.asarray(vectors if isinstance(vectors, np.ndarray) else list(vectors), dtype=np.float32)
+    if array.ndim == 1 and array.size == FACE_VECTOR_DIM:
+        array = array.reshape(1, FACE_VECTOR_DIM)
+    if array.size == 0:
+        array = array.reshape(0, FACE_VECTOR_DIM)
+    if array.ndim != 2 or array.shape[1] != FACE_VECTOR_DIM:
+        raise GalleryError(f"{where}: expected vectors of length {FACE_VECTOR_DIM}, got shape {array.shape}")
+    if not np.all(np.isfinite(array)):
+        raise GalleryError(f"{where}: vectors contain NaN or infinity")
+    return array
+
+
+class FaceGallery:
+    """Enrolled people: several 128-d face embeddings per name, matched by L2 distance."""
+
+    def __init__(self, tolerance: float = 0.6) -> None:
+        self.tolerance = tolerance  # same person if distance <= tolerance (face_recognition.compare_faces)
+        self._people: dict[str, np.ndarray] = {}
+
+    def __len__(self) -> int:
+        return len(self._people)
+
+    @property
+    def names(self) -> tuple[str, ...]:
+        """Enrolled names, sorted: the order in which ties are broken."""
+        return tuple(sorted(self._people))
+
+    def vectors_of(self, name: str) -> np.ndarray:
+        return self._people[name].copy()
+
+    def add(self, name: str, vectors: np.ndarray | Iterable[Sequence[float]]) -> None:
+        """Append embeddings (N x 128, or one 128-vector) to `name`, creating it if new."""
+        if not isinstance(name, str) or not name:
+            raise GalleryError(f"a person's name must be a non-empty string, got {name!r}")
+        array = _as_vectors(vectors, f"gallery.add({name!r})")
+        if len(array) == 0:
+            raise GalleryError(f"gallery.add({name!r}): no vectors given")
+        old = self._people.get(name, np.zeros((0, FACE_VECTOR_DIM), np.float32))
+        self._people[name] = np.concatenate([old, array])
+
+    def distances(self, vectors: np.ndarray | Iterable[Sequence[float]]) -> tuple[tuple[str, ...], np.ndarray]:
+        """(names, N x P float32): the distance of each query to the nearest embedding of each name."""
+        if not self._people:
+            raise GalleryError("the face gallery is empty: enrol at least one person before matching")
+        queries = _as_vectors(vectors, "gallery.match").astype(np.float64)
+        names = self.names
+        table = np.empty((len(queries), len(names)), np.float32)
+        for j, name in enumerate(names):
+            diff = queries[:, None, :] - self._people[name].astype(np.float64)[None, :, :]
+            table[:, j] = np.sqrt(np.einsum("nkd,nkd->nk", diff, diff)).min(axis=1)
+        return names, table
+
+    def match(
+        self, vectors: np.ndarray | Iterable[Sequence[float]], tolerance: float | None = None
+    ) -> tuple[list[str | None], np.ndarray]:
+        """Nearest enrolled name per query (None when farther than the tolerance) and that distance.
+
+        Ties go to the alphabetically first name (argmin over the sorted names takes the first).
+        """
+        limit = self.tolerance if tolerance is None else tolerance
+        names, table = self.distances(vectors)
+        if table.shape[0] == 0:
+            return [], np.zeros(0, np.float32)
+        best = np.argmin(table, axis=1)
+        nearest = table[np.arange(len(best)), best]
+        matched = [names[j] if d <= limit else None for j, d in zip(best, nearest, strict=True)]
+        return matched, nearest.astype(np.float32)
+
+    def to_json_dict(self) -> dict:
+        # float32 -> float is exact and JSON writes the shortest repr that reads back to the same double,
+        # so save/load round-trips bit for bit.
+        return {
+            "format": GALLERY_FORMAT,
+            "version": GALLERY_VERSION,
+            "people": {name: [[float(v) for v in row] for row in self._people[name]] for name in self.names},
+        }
+
+    def save(self, path: str | Path) -> None:
+        Path(path).write_text(json.dumps(self.to_json_dict(), indent=1) + "\n", encoding="utf-8")
+
+    @classmethod
+    def from_json_dict(cls, data: object, tolerance: float = 0.6, where: str = "gallery") -> FaceGallery:
+        if not isinstance(data, dict) or data.get("format") != GALLERY_FORMAT:
+            raise GalleryError(f"{where}: not a face gallery (expected format {GALLERY_FORMAT!r})")
+        if data.get("version") != GALLERY_VERSION:
+            raise GalleryError(
+                f"{where}: unsupported gallery version {data.get('version')!r} (this carpe reads {GALLERY_VERSION})"
+            )
+        people = data.get("people")
+        if not isinstance(people, dict):
+            raise GalleryError(f"{where}: 'people' must be an object mapping names to lists of vectors")
+        gallery = cls(tolerance)
+        for name, vectors in people.items():
+            if not isinstance(vectors, list) or not all(isinstance(v, list) for v in vectors):
+                raise GalleryError(f"{where}: person {name!r} must map to a list of vectors")
+            gallery.add(name, _as_vectors(vectors, f"{where}: person {name!r}"))
+        return gallery
+
+    @classmethod
+    def load(cls, path: str | Path, tolerance: float = 0.6) -> FaceGallery:
+        path = Path(path)
+        try:
+            text = path.read_text(encoding="utf-8")
+        except FileNotFoundError:
+            raise GalleryError(f"face gallery file not found: {path}") from None
+        except (OSError, UnicodeDecodeError) as error:
+            raise GalleryError(f"cannot read face gallery file {path}: {error}") from None
+        try:
+            data = json.loads(text)
+        except json.JSONDecodeError as error:
+            raise GalleryError(f"face gallery file {path} is not valid JSON: {error}") from None
+        return cls.from_json_dict(data, tolerance, where=f"face gallery file {path}")
+
+
+def read_image(path: str | Path) -> np.ndarray:
+    """A BGR uint8 image from disk (alpha dropped), or a FaceError naming the file."""
+    image = cv2.imread(str(path), cv2.IMREAD_COLOR)
+    if image is None:
+        raise FaceError(f"cannot read image {path} (missing, or not an image format OpenCV knows)")
+    return image
+
+
+class FaceRecognizer:
+    """Detect, embed and name the faces of a frame: FaceConfig + YuNet + dlib + a gallery."""
+
+    def __init__(
+        self,
+        config: FaceConfig,
+        gallery: FaceGallery | None = None,
+        detector: YuNetFaceDetector | None = None,
+        encoder: DlibFaceEncoder | None = None,
+    ) -> None:
+        self.config = config
+        self.gallery = gallery if gallery is not None else FaceGallery(config.tolerance)
+        self.detector = detector if detector is not None else YuNetFaceDetector(config)
+        self.encoder = encoder if encoder is not None else DlibFaceEncoder()
+
+    def recognize(self, frame: Frame) -> Faces:
+        """Faces of `frame` with their names; with an empty gallery every name is None and distance inf."""
+        boxes, scores, _ = self.detector.detect(frame.image)
+        vectors = self.encoder.encode(frame.image, boxes)
+        if len(self.gallery) == 0:
+            names: list[str | None] = [None] * len(boxes)
+            distances = np.full(len(boxes), np.inf, np.float32)
+        else:
+            names, distances = self.gallery.match(vectors, self.config.tolerance)
+        return Faces(frame.index, boxes, scores, tuple(names), distances, vectors)
+
+    def enroll(self, name: str, image_paths: Iterable[str | Path]) -> list[np.ndarray]:
+        """Embed one face per image, add the embeddings to the gallery under `name` and return them.
+
+        An image without a face is an error (naming the file). With several faces the largest box is
+        taken: enrolment portraits often show bystanders, and the enrolled person is the one in front.
+        """
+        paths = [Path(p) for p in image_paths]
+        if not paths:
+            raise FaceError(f"enroll({name!r}): no images given")
+        vectors: list[np.ndarray] = []
+        for path in paths:
+            image = read_image(path)
+            boxes, _, _ = self.detector.detect(image)
+            if len(boxes) == 0:
+                raise FaceError(f"enroll({name!r}): no face found in {path}")
+            areas = (boxes[:, 2] - boxes[:, 0]) * (boxes[:, 3] - boxes[:, 1])
+            largest = boxes[int(np.argmax(areas))]  # argmax takes the first (highest score) on equal areas
+            vectors.append(self.encoder.encode(image, largest[None])[0])
+        self.gallery.add(name, np.stack(vectors))
+        return vectors
+
+
+def face_distance(a: np.ndarray, b: np.ndarray) -> float:
+    """L2 distance of two 128-d embeddings (face_recognition.face_distance for one pair)."""
+    return float(math.sqrt(float(np.sum((np.asarray(a, np.float64) - np.asarray(b, np.float64)) ** 2))))

@@ -1,0 +1,170 @@
+"""The live pipeline: Frame -> Detections -> Tracks -> Embeddings (+ Faces) -> Decision.
+
+Each stage is an object with one method; this module only wires them and keeps the re-identifier's
+state. Stage timings are measured for reporting only; nothing in a decision reads a clock.
+"""
+
+from __future__ import annotations
+
+import time
+from collections import defaultdict
+from dataclasses import dataclass, replace
+from pathlib import Path
+
+import numpy as np
+
+from carpe import geometry
+from carpe.config import PipelineConfig
+from carpe.fusion import face_evidence
+from carpe.reid.carpe_id import NO_FACES, CarpeId, FaceEvidence, ReidOutcome, ReidState
+from carpe.targets import TargetResolver, TargetSpec
+from carpe.types import Decision, Detections, Embeddings, Faces, Frame, Tracks
+
+
+@dataclass(frozen=True)
+class FrameResult:
+    """Every stage's output for one frame (what the recorder writes)."""
+
+    frame: Frame
+    detections: Detections
+    tracks: Tracks
+    embeddings: Embeddings
+    faces: Faces
+    decision: Decision
+    state: ReidState
+    event: str
+    baseline: Decision | None = None  # the "MOT only" decision of the same frame, when asked for
+
+
+class Follower:
+    """Target selection + CARPE-ID + the re-identifier state: turns one frame's stage outputs into a Decision."""
+
+    def __init__(self, config: PipelineConfig, target: TargetSpec, reid_enabled: bool | None = None) -> None:
+        reid_config = config.reid if reid_enabled is None else replace(config.reid, enabled=reid_enabled)
+        self.config = config
+        self.reid = CarpeId(reid_config)
+        self.resolver = TargetResolver(target)
+        self.target = target
+        self.state = ReidState()
+        self.selected = False
+
+    def step(self, frame: Frame, tracks: Tracks, embeddings: Embeddings, faces: FaceEvidence) -> tuple[Decision, str]:
+        if not self.selected:
+            if self.target.kind == "face":
+                self.selected = faces.target_track is not None
+            else:
+                chosen = self.resolver.resolve(tracks)
+                if chosen is not None:
+                    self.state = CarpeId.select(self.state, chosen)
+                    self.selected = True
+        if not self.reid.config.enabled and self.state.tracked_id is not None:
+            faces = NO_FACES  # "MOT only": the first ID, whatever faces say later
+        self.state, outcome = self.reid.step(self.state, tracks.ids, tracks.boxes, embeddings.vectors, faces)
+        return self._decision(frame, tracks, outcome), outcome.event
+
+    def _decision(self, frame: Frame, tracks: Tracks, outcome: ReidOutcome) -> Decision:
+        box = None
+        pose = None
+        if outcome.target_id is not None:
+            found = tracks.box_of(outcome.target_id)
+            assert found is not None
+            box = tuple(float(v) for v in found)
+            pose = geometry.target_pose(box, self.config.camera, (frame.width, frame.height), frame.depth)
+        return Decision(
+            frame=frame.index,
+            stamp_ns=frame.stamp_ns,
+            target_id=outcome.target_id,
+            box=box,
+            source=outcome.source,
+            distance=outcome.distance,
+            threshold=outcome.threshold,
+            candidates=outcome.candidates,
+            pose=pose,
+        )
+
+
+class Pipeline:
+    """Builds the stages from a config and runs them on frames."""
+
+    def __init__(
+        self,
+        config: PipelineConfig,
+        target: TargetSpec,
+        frame_rate: float,
+        with_baseline: bool = False,
+    ) -> None:
+        # Imported here so that `carpe --help` and the maths do not pay for onnxruntime / torch / dlib.
+        from carpe.perception.detector import YoloxDetector
+        from carpe.perception.extractor import build_extractor
+        from carpe.perception.tracker import ByteTracker
+
+        self.config = config
+        self.detector = YoloxDetector(config.detector)
+        self.tracker = ByteTracker(config.tracker, frame_rate=frame_rate)
+        self.extractor = build_extractor(config.extractor)
+        self.face_recognizer = None
+        self.target_name = target.name if target.kind == "face" else None
+        if target.kind == "face" or config.faces.enabled:
+            self.face_recognizer = _build_face_recognizer(config, target)
+        self.follower = Follower(config, target)
+        self.baseline = Follower(config, target, reid_enabled=False) if with_baseline else None
+        self.timings: dict[str, list[float]] = defaultdict(list)
+
+    def process(self, frame: Frame) -> FrameResult:
+        clock = time.perf_counter  # timing for the benchmark only; never read by a decision
+        t0 = clock()
+        detections = self.detector.detect(frame)
+        t1 = clock()
+        tracks = self.tracker.update(detections)
+        t2 = clock()
+        embeddings = self.extractor.extract(frame, tracks)
+        t3 = clock()
+        faces = Faces.empty(frame.index)
+        evidence = NO_FACES
+        if self.face_recognizer is not None and frame.index % self.config.faces.every_n_frames == 0:
+            faces = self.face_recognizer.recognize(frame)
+            evidence = face_evidence(faces, tracks, self.target_name)
+        t4 = clock()
+        decision, event = self.follower.step(frame, tracks, embeddings, evidence)
+        baseline = None
+        if self.baseline is not None:
+            baseline, _ = self.baseline.step(frame, tracks, embeddings, evidence)
+        t5 = clock()
+        for stage, seconds in (
+            ("detector", t1 - t0),
+            ("tracker", t2 - t1),
+            ("extractor", t3 - t2),
+            ("faces", t4 - t3),
+            ("reid", t5 - t4),
+            ("total", t5 - t0),
+        ):
+            self.timings[stage].append(seconds)
+        return FrameResult(
+            frame=frame,
+            detections=detections,
+            tracks=tracks,
+            embeddings=embeddings,
+            faces=faces,
+            decision=decision,
+            state=self.follower.state,
+            event=event,
+            baseline=baseline,
+        )
+
+    def latency_summary(self) -> dict[str, float]:
+        """Median milliseconds per frame of each stage."""
+        return {stage: float(np.median(values) * 1000.0) for stage, values in self.timings.items() if values}
+
+
+def _build_face_recognizer(config: PipelineConfig, target: TargetSpec):
+    from carpe.perception.faces import FaceGallery, FaceRecognizer
+
+    if not config.faces.gallery:
+        raise ValueError("face recognition needs a gallery: pass --gallery FILE (made by `carpe faces enroll`)")
+    gallery = FaceGallery.load(Path(config.faces.gallery))
+    if target.kind == "face" and target.name not in gallery.names:
+        raise ValueError(
+            f"--target face:{target.name}: {target.name!r} is not enrolled in {config.faces.gallery} "
+            f"(enrolled: {', '.join(gallery.names) or 'nobody'})"
+        )
+    return FaceRecognizer(config.faces, gallery)

@@ -1,0 +1,394 @@
+"""CARPE-ID re-identifier (Rollo et al., Algorithm 1, eqs. 1-6) with face evidence (Kuroiwa et al.).
+
+A step is a pure function of (state, this frame's tracks + embeddings + face evidence, config):
+no wall clock, no RNG, no hidden cache. The whole memory is one `ReidState` value, so it can be
+snapshotted, logged, restored and compared; replaying the same inputs gives the same states.
+
+Precedence of identity evidence, highest first (see README, "Face and appearance disagree"):
+  1. a recognised target face inside a person box (eqs. 5-8 of Kuroiwa et al.),
+  2. the stored MOT ID of the target (Algorithm 1, lines 9-11),
+  3. CARPE-ID re-identification: the non-blacklisted track nearest to the target model, below lambda_d.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field, replace
+from typing import Any
+
+import numpy as np
+
+from carpe.config import ReidConfig
+from carpe.reid import maths
+from carpe.types import Candidate, DecisionSource
+
+
+@dataclass(frozen=True, eq=False)
+class ReidState:
+    """Everything CARPE-ID remembers between frames.
+
+    `var` is what Algorithm 1 calls sigma: line 22 computes a variance and line 24 smooths it, so we
+    name it for what it holds; eq. (1) then divides by sqrt(var) (config `distance_scale`).
+    Blacklist entries carry the "tenure" (the count of identity changes) in which they were added, so
+    that the entries gathered while following a wrong person can be forgotten when that is found out.
+    """
+
+    tracked_id: int | None = None
+    mu: np.ndarray | None = None  # D float64, target model mean
+    var: np.ndarray | None = None  # D float64, target model variance (the paper's sigma)
+    mu_d: float = 0.0  # mean of the target's statistical distances
+    var_d: float = 0.0  # variance of the target's statistical distances (the paper's sigma_d)
+    lambda_d: float | None = None  # adaptive threshold, None before the first threshold update
+    n_f: int = 0  # DEMA update counter for mu / var, capped at n_max
+    n_d: int = 0  # DEMA update counter for mu_d / var_d, capped at n_max
+    updates: int = 0  # target-model updates so far (for the warm-up gap)
+    tenure: int = 0  # incremented whenever the followed identity is replaced or dropped
+    blacklist: tuple[tuple[int, int], ...] = ()  # (track id, tenure it was added in), sorted by id
+    pending_id: int | None = None  # candidate waiting for confirmation (confirm_frames > 1)
+    pending_count: int = 0
+    strikes: int = 0  # consecutive frames the kept target was above the drop gate
+
+    @property
+    def blacklisted_ids(self) -> frozenset[int]:
+        return frozenset(track_id for track_id, _ in self.blacklist)
+
+    @property
+    def warm(self) -> bool:
+        return self.lambda_d is not None
+
+    def to_dict(self) -> dict[str, Any]:
+        """A JSON-serialisable snapshot; floats survive a JSON round trip exactly."""
+        return {
+            "tracked_id": self.tracked_id,
+            "mu": None if self.mu is None else self.mu.tolist(),
+            "var": None if self.var is None else self.var.tolist(),
+            "mu_d": self.mu_d,
+            "var_d": self.var_d,
+            "lambda_d": self.lambda_d,
+            "n_f": self.n_f,
+            "n_d": self.n_d,
+            "updates": self.updates,
+            "tenure": self.tenure,
+            "blacklist": [list(item) for item in self.blacklist],
+            "pending_id": self.pending_id,
+            "pending_count": self.pending_count,
+            "strikes": self.strikes,
+        }
+
+    @staticmethod
+    def from_dict(values: dict[str, Any]) -> ReidState:
+        def array(value):
+            return None if value is None else _readonly(np.asarray(value, dtype=np.float64))
+
+        return ReidState(
+            tracked_id=values["tracked_id"],
+            mu=array(values["mu"]),
+            var=array(values["var"]),
+            mu_d=float(values["mu_d"]),
+            var_d=float(values["var_d"]),
+            lambda_d=None if values["lambda_d"] is None else float(values["lambda_d"]),
+            n_f=int(values["n_f"]),
+            n_d=int(values["n_d"]),
+            updates=int(values["updates"]),
+            tenure=int(values["tenure"]),
+            blacklist=tuple((int(a), int(b)) for a, b in values["blacklist"]),
+            pending_id=values["pending_id"],
+            pending_count=int(values["pending_count"]),
+            strikes=int(values["strikes"]),
+        )
+
+    def __eq__(self, other: object) -> bool:
+        if not isinstance(other, ReidState):
+            return NotImplemented
+        return self.to_dict() == other.to_dict()
+
+    __hash__ = None  # type: ignore[assignment]
+
+
+def _readonly(array: np.ndarray) -> np.ndarray:
+    array.setflags(write=False)
+    return array
+
+
+@dataclass(frozen=True)
+class FaceEvidence:
+    """What face recognition says about this frame's tracks (computed by `carpe.fusion`)."""
+
+    target_track: int | None = None  # the track whose box holds the recognised target face
+    other_tracks: tuple[int, ...] = ()  # tracks whose box holds another enrolled person's face
+    face_names: dict[int, str] = field(default_factory=dict)  # track id -> recognised name
+
+
+@dataclass(frozen=True)
+class ReidOutcome:
+    """The re-identifier's answer for one frame (the pipeline turns it into a `Decision`)."""
+
+    target_id: int | None
+    source: DecisionSource
+    distance: float | None  # the target's eq. (1) distance to the model before this frame's update
+    threshold: float | None  # lambda_d in force when the decision was taken
+    candidates: tuple[Candidate, ...]
+    event: str = ""  # "", "init", "kept", "reid", "face", "face-switch", "drop", "pending"
+
+
+NO_FACES = FaceEvidence()
+
+
+class CarpeId:
+    """Algorithm 1 as `step(state, ids, boxes, vectors, faces) -> (state, outcome)`."""
+
+    def __init__(self, config: ReidConfig) -> None:
+        if config.distance_scale not in ("std", "variance"):
+            raise ValueError(f"reid.distance_scale must be 'std' or 'variance', got {config.distance_scale!r}")
+        if config.threshold_scale not in ("std", "variance"):
+            raise ValueError(f"reid.threshold_scale must be 'std' or 'variance', got {config.threshold_scale!r}")
+        if config.target_distance not in ("own", "paper"):
+            raise ValueError(f"reid.target_distance must be 'own' or 'paper', got {config.target_distance!r}")
+        if config.sigma_floor <= 0:
+            raise ValueError("reid.sigma_floor must be > 0 (eq. 1 divides by sigma)")
+        self.config = config
+
+    # -- public API ---------------------------------------------------------------------------------
+
+    @staticmethod
+    def select(state: ReidState, track_id: int) -> ReidState:
+        """The user picks a MOT ID to follow (Algorithm 1's input `tracking_id`)."""
+        return replace(state, tracked_id=int(track_id), pending_id=None, pending_count=0, strikes=0)
+
+    def distances(self, state: ReidState, vectors: np.ndarray) -> np.ndarray:
+        """Eq. (1) distance of each row of `vectors` to the target model (inf before the model exists)."""
+        if state.mu is None or len(vectors) == 0:
+            return np.full(len(vectors), np.inf)
+        return maths.statistical_distances(vectors, state.mu, self._scale(state.var), self.config.sigma_floor)
+
+    def step(
+        self,
+        state: ReidState,
+        ids: np.ndarray,
+        boxes: np.ndarray,
+        vectors: np.ndarray,
+        faces: FaceEvidence = NO_FACES,
+    ) -> tuple[ReidState, ReidOutcome]:
+        """One frame of Algorithm 1. `ids` ascending (Tracks order); `vectors[i]` belongs to `ids[i]`."""
+        cfg = self.config
+        ids = [int(i) for i in ids]
+        if len(vectors) and not np.all(np.isfinite(vectors)):
+            bad = [ids[i] for i in range(len(ids)) if not np.all(np.isfinite(vectors[i]))]
+            raise ValueError(f"re-identifier: non-finite embedding for track(s) {bad}")
+        row = {track_id: index for index, track_id in enumerate(ids)}
+        dists = self.distances(state, vectors)
+        threshold_used = state.lambda_d
+        blacklisted = state.blacklisted_ids
+        excluded = set(faces.other_tracks)
+
+        target: int | None = None
+        source: DecisionSource = "none"
+        event = ""
+
+        # 1. A recognised target face decides (Kuroiwa et al., eqs. 5-8).
+        if faces.target_track is not None and faces.target_track in row:
+            target = faces.target_track
+            source = "face"
+            if state.tracked_id is not None and state.tracked_id != target:
+                # The face contradicts the followed ID: what was learnt under it (its blacklist) is
+                # suspect, and the old ID is someone else if it is still in view.
+                state = self._new_tenure(state)
+                event = "face-switch"
+            else:
+                event = "face"
+            state = replace(state, tracked_id=target, pending_id=None, pending_count=0, strikes=0)
+            state = self._unblacklist(state, target)
+        # 2. The stored MOT ID (lines 9-11), unless it now holds another enrolled person's face or it has
+        #    drifted far from the model for drop_frames frames (a documented addition).
+        elif state.tracked_id is not None and state.tracked_id in row:
+            tracked = state.tracked_id
+            if tracked in excluded:
+                state = self._drop(state)
+                event = "drop"
+            elif state.mu is None:
+                target, source, event = tracked, "mot", "init"
+            else:
+                strikes = state.strikes
+                gate = cfg.drop_gate * state.lambda_d if (cfg.drop_gate > 0 and state.warm) else math.inf
+                strikes = strikes + 1 if dists[row[tracked]] > gate else 0
+                if strikes >= cfg.drop_frames:
+                    state = self._drop(state)
+                    event = "drop"
+                else:
+                    state = replace(state, strikes=strikes)
+                    target, source, event = tracked, "mot", "kept"
+
+        # 3. Re-identification (lines 12-19) when the target is not in view under its ID.
+        min_dist: float | None = None
+        if target is None and cfg.enabled and state.warm and state.updates >= cfg.warmup_updates:
+            blacklisted = state.blacklisted_ids
+            chosen, min_dist, state = self._reidentify(state, ids, dists, blacklisted | excluded)
+            if chosen is not None:
+                target, source, event = chosen, "reid", "reid"
+                state = replace(state, tracked_id=chosen, tenure=state.tenure + 1, strikes=0)
+            elif state.pending_id is not None:
+                event = "pending"
+
+        distance = None
+        if target is not None and state.mu is not None:
+            distance = float(dists[row[target]])
+
+        candidates = tuple(
+            Candidate(
+                track_id=track_id,
+                distance=None if not math.isfinite(dists[i]) else float(dists[i]),
+                blacklisted=track_id in blacklisted,
+                face_name=faces.face_names.get(track_id),
+            )
+            for i, track_id in enumerate(ids)
+            if track_id != target
+        )
+
+        # Target model update (lines 21-29) and the blacklist manager (section III-B).
+        if target is not None:
+            x = np.asarray(vectors[row[target]], dtype=np.float64)
+            if state.mu is None:
+                state = self._initialise(state, x)
+            elif self._may_update(state, source, distance):
+                own = distance if distance is not None else 0.0
+                # Gap: line 26 feeds min_dist, still MAX_FLOAT when the target kept its ID. "own" uses the
+                # target's own distance; "paper" updates the threshold only on re-identification frames.
+                threshold_input = own if cfg.target_distance == "own" else min_dist
+                state = self._update(state, x, own, threshold_input)
+            if source in ("mot", "face") and cfg.blacklist:
+                state = self._blacklist_others(state, target, ids, boxes, row)
+
+        outcome = ReidOutcome(
+            target_id=target,
+            source=source,
+            distance=distance,
+            threshold=threshold_used,
+            candidates=candidates,
+            event=event,
+        )
+        return state, outcome
+
+    # -- the pieces of Algorithm 1 ------------------------------------------------------------------
+
+    def _scale(self, var: np.ndarray | None) -> np.ndarray:
+        assert var is not None
+        return np.sqrt(var) if self.config.distance_scale == "std" else var
+
+    def _reidentify(
+        self, state: ReidState, ids: list[int], dists: np.ndarray, blocked: frozenset[int] | set[int]
+    ) -> tuple[int | None, float | None, ReidState]:
+        """Lines 12-19: the nearest non-blacklisted track below lambda_d (ties: lowest id)."""
+        cfg = self.config
+        assert state.lambda_d is not None
+        best_id, best, second = None, math.inf, math.inf
+        for index, track_id in enumerate(ids):
+            if track_id in blocked:
+                continue
+            d = float(dists[index])
+            if d < best:
+                best_id, best, second = track_id, d, best
+            elif d < second:
+                second = d
+        if best_id is None or not best < state.lambda_d:
+            return None, None, replace(state, pending_id=None, pending_count=0)
+        # Documented addition: the best must be clearly better than the runner-up (1.0 = the paper).
+        if cfg.ratio_test < 1.0 and math.isfinite(second) and best > cfg.ratio_test * second:
+            return None, None, replace(state, pending_id=None, pending_count=0)
+        # Documented addition: the same candidate must win confirm_frames frames in a row (1 = the paper).
+        count = state.pending_count + 1 if state.pending_id == best_id else 1
+        if count < cfg.confirm_frames:
+            return None, None, replace(state, pending_id=best_id, pending_count=count)
+        return best_id, best, replace(state, pending_id=None, pending_count=0)
+
+    def _initialise(self, state: ReidState, x: np.ndarray) -> ReidState:
+        """initialize_variables(): mu is the first feature, sigma (our var) a zero vector."""
+        return replace(
+            state,
+            mu=_readonly(x.copy()),
+            var=_readonly(np.zeros_like(x)),
+            n_f=1,  # the first feature is one DEMA step with alpha = 1
+            updates=1,
+            lambda_d=self.config.initial_lambda_d if self.config.initial_lambda_d > 0 else None,
+        )
+
+    def _may_update(self, state: ReidState, source: DecisionSource, distance: float | None) -> bool:
+        """Documented addition: skip the update when a kept target is far from the model (0 = the paper)."""
+        gate = self.config.update_gate
+        if gate <= 0 or source != "mot" or not state.warm or distance is None:
+            return True
+        assert state.lambda_d is not None
+        return distance <= gate * state.lambda_d
+
+    def _update(self, state: ReidState, x: np.ndarray, distance: float, threshold_input: float | None) -> ReidState:
+        cfg = self.config
+        assert state.mu is not None and state.var is not None
+        # Lines 22-24 with eq. (5): var from the deviation to the model mean before it moves.
+        alpha_f = maths.alpha_damp(state.n_f, maths.delta_features(distance), cfg.alpha_max)
+        sample_var = (x - state.mu) ** 2
+        mu = maths.dema(state.mu, x, alpha_f)
+        var = maths.dema(state.var, sample_var, alpha_f)
+        state = replace(
+            state,
+            mu=_readonly(mu),
+            var=_readonly(var),
+            n_f=min(state.n_f + 1, cfg.n_max),
+            updates=state.updates + 1,
+        )
+        if threshold_input is None or not math.isfinite(threshold_input):
+            return state
+        # Lines 25-28 with eq. (6).
+        if state.n_d == 0:
+            # Gap: mu_d has no previous value; the first distance seeds it (var_d keeps its initial value).
+            mu_d, var_d = threshold_input, cfg.initial_var_d
+        else:
+            lam = state.lambda_d if state.lambda_d is not None else 0.0
+            alpha_d = maths.alpha_damp(state.n_d, maths.delta_threshold(threshold_input, lam), cfg.alpha_max)
+            sample_var_d = (threshold_input - state.mu_d) ** 2
+            mu_d = maths.dema(state.mu_d, threshold_input, alpha_d)
+            var_d = maths.dema(state.var_d, sample_var_d, alpha_d)
+        spread = math.sqrt(var_d) if cfg.threshold_scale == "std" else var_d
+        return replace(
+            state,
+            mu_d=float(mu_d),
+            var_d=float(var_d),
+            lambda_d=maths.threshold(float(mu_d), spread, cfg.threshold_k),
+            n_d=min(state.n_d + 1, cfg.n_max),
+        )
+
+    def _blacklist_others(
+        self, state: ReidState, target: int, ids: list[int], boxes: np.ndarray, row: dict[int, int]
+    ) -> ReidState:
+        """Section III-B: while the target keeps its ID, everyone else in view is a distractor."""
+        target_box = boxes[row[target]]
+        entries = dict(state.blacklist)
+        for track_id in ids:
+            if track_id == target or track_id in entries:
+                continue
+            if self.config.blacklist_max_iou < 1.0 and _iou(boxes[row[track_id]], target_box) > self.config.blacklist_max_iou:
+                continue  # a second track on the target itself, not a distractor
+            entries[track_id] = state.tenure
+        return replace(state, blacklist=tuple(sorted(entries.items())))
+
+    def _new_tenure(self, state: ReidState) -> ReidState:
+        """Forget the blacklist entries gathered under the identity now known to be wrong."""
+        kept = tuple(item for item in state.blacklist if item[1] != state.tenure)
+        if state.tracked_id is not None:
+            kept = tuple(sorted(dict(kept) | {state.tracked_id: state.tenure + 1}.items()))
+        return replace(state, blacklist=kept, tenure=state.tenure + 1)
+
+    def _drop(self, state: ReidState) -> ReidState:
+        """The kept ID is no longer the target: blacklist it, forget its tenure's blacklist, re-identify."""
+        state = self._new_tenure(state)
+        return replace(state, tracked_id=None, strikes=0, pending_id=None, pending_count=0)
+
+    @staticmethod
+    def _unblacklist(state: ReidState, track_id: int) -> ReidState:
+        return replace(state, blacklist=tuple(item for item in state.blacklist if item[0] != track_id))
+
+
+def _iou(a: np.ndarray, b: np.ndarray) -> float:
+    ix = max(0.0, min(a[2], b[2]) - max(a[0], b[0]))
+    iy = max(0.0, min(a[3], b[3]) - max(a[1], b[1]))
+    inter = ix * iy
+    union = (a[2] - a[0]) * (a[3] - a[1]) + (b[2] - b[0]) * (b[3] - b[1]) - inter
+    return float(inter / union) if union > 0 else 0.0

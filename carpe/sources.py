@@ -1,0 +1,150 @@
+"""Frame sources: video file, MOT-style image sequence (img1/ + seqinfo.ini), camera index.
+
+Time stamps come from the source: frame index / fps (the container's or seqinfo's frame rate), never
+from the wall clock, so that a run is a function of its input.
+"""
+
+from __future__ import annotations
+
+import configparser
+from collections.abc import Iterator
+from dataclasses import dataclass
+from pathlib import Path
+
+import cv2
+
+from carpe.types import Frame
+
+
+class SourceError(RuntimeError):
+    """The source cannot be opened or read."""
+
+
+@dataclass(frozen=True)
+class SourceInfo:
+    description: str
+    fps: float
+    width: int
+    height: int
+    num_frames: int | None  # None for a live camera
+
+
+class VideoSource:
+    """A video file read with OpenCV (FFmpeg backend)."""
+
+    def __init__(self, path: str | Path, fps: float | None = None) -> None:
+        self.path = Path(path)
+        if not self.path.is_file():
+            raise SourceError(f"video file not found: {self.path}")
+        capture = cv2.VideoCapture(str(self.path))
+        ok, first = capture.read() if capture.isOpened() else (False, None)
+        if not ok or first is None:
+            capture.release()
+            raise SourceError(f"cannot read video {self.path}: not a video OpenCV can decode, or it has no frames")
+        container_fps = capture.get(cv2.CAP_PROP_FPS)
+        count = int(capture.get(cv2.CAP_PROP_FRAME_COUNT))
+        capture.release()
+        self.fps = float(fps or (container_fps if container_fps and container_fps > 0 else 0))
+        if self.fps <= 0:
+            raise SourceError(f"video {self.path} declares no frame rate; pass one explicitly")
+        self.info = SourceInfo(f"video:{self.path.name}", self.fps, first.shape[1], first.shape[0], count or None)
+
+    def __iter__(self) -> Iterator[Frame]:
+        capture = cv2.VideoCapture(str(self.path))
+        try:
+            index = 0
+            while True:
+                ok, image = capture.read()
+                if not ok:
+                    break
+                yield Frame(index=index, stamp_ns=stamp_ns(index, self.fps), image=image)
+                index += 1
+        finally:
+            capture.release()
+
+
+class ImageSequenceSource:
+    """A MOTChallenge sequence folder: seqinfo.ini and an image folder (imDir, default img1/)."""
+
+    def __init__(self, folder: str | Path) -> None:
+        self.folder = Path(folder)
+        ini = self.folder / "seqinfo.ini"
+        parser = configparser.ConfigParser()
+        if not parser.read(ini):
+            raise SourceError(f"{self.folder} is not an image sequence: no readable seqinfo.ini")
+        try:
+            section = parser["Sequence"]
+            self.fps = float(section.get("frameRate", "0"))
+            image_dir = self.folder / section.get("imDir", "img1")
+            extension = section.get("imExt", ".jpg")
+        except (KeyError, ValueError) as error:
+            raise SourceError(f"{ini}: malformed [Sequence] section: {error}") from None
+        self.images = sorted(image_dir.glob(f"*{extension}"))
+        if not self.images:
+            raise SourceError(f"{image_dir}: no {extension} images")
+        if self.fps <= 0:
+            raise SourceError(f"{ini}: frameRate must be > 0")
+        first = _read_image(self.images[0])
+        self.info = SourceInfo(f"images:{self.folder.name}", self.fps, first.shape[1], first.shape[0], len(self.images))
+
+    def __iter__(self) -> Iterator[Frame]:
+        for index, path in enumerate(self.images):
+            yield Frame(index=index, stamp_ns=stamp_ns(index, self.fps), image=_read_image(path))
+
+
+class CameraSource:
+    """A live camera by index. Stamps are index / fps (the nominal rate), not capture wall time."""
+
+    def __init__(self, index: int, fps: float | None = None) -> None:
+        self.index = index
+        capture = cv2.VideoCapture(index)
+        if not capture.isOpened():
+            raise SourceError(f"cannot open camera {index}")
+        ok, first = capture.read()
+        nominal = capture.get(cv2.CAP_PROP_FPS)
+        capture.release()
+        if not ok:
+            raise SourceError(f"camera {index} gives no frames")
+        self.fps = float(fps or (nominal if nominal and nominal > 0 else 30.0))
+        self.info = SourceInfo(f"camera:{index}", self.fps, first.shape[1], first.shape[0], None)
+
+    def __iter__(self) -> Iterator[Frame]:
+        capture = cv2.VideoCapture(self.index)
+        try:
+            index = 0
+            while True:
+                ok, image = capture.read()
+                if not ok:
+                    break
+                yield Frame(index=index, stamp_ns=stamp_ns(index, self.fps), image=image)
+                index += 1
+        finally:
+            capture.release()
+
+
+Source = VideoSource | ImageSequenceSource | CameraSource
+
+
+def stamp_ns(index: int, fps: float) -> int:
+    """Source time of frame `index` in nanoseconds; computed from the index (not by adding a rounded
+    period each frame) so that long sessions do not drift."""
+    return int(round(index * 1e9 / fps))
+
+
+def _read_image(path: Path):
+    image = cv2.imread(str(path), cv2.IMREAD_COLOR)
+    if image is None:
+        raise SourceError(f"cannot read image {path}")
+    return image
+
+
+def open_source(spec: str, fps: float | None = None) -> Source:
+    """A source from a command-line spec: a camera index (`0`), a sequence folder, or a video file."""
+    if spec.isdigit():
+        return CameraSource(int(spec), fps)
+    path = Path(spec)
+    if path.is_dir():
+        return ImageSequenceSource(path)
+    if not path.exists():
+        raise SourceError(f"source not found: {spec}")
+    return VideoSource(path, fps)

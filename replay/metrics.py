@@ -1,0 +1,385 @@
+"""Score a decisions file against the ground truth of the one person being followed.
+
+Per frame (t in 0 .. num_frames - 1, 0-based like the decisions file):
+
+* TP     : the target is visible in the gt and the reported box has IoU >= iou_threshold with it;
+* TN     : the target is not in the gt and nothing is reported;
+* wrong  : a box is reported that is not the target (visible but IoU < threshold, or gt absent);
+* missed : the target is visible and nothing is reported.
+
+correct = TP + TN. A frame with no decision record counts as "nothing reported".
+See `evaluate` for the sequence-level figures (switches, re-ID delay, tracking lengths).
+"""
+
+from __future__ import annotations
+
+import re
+import warnings
+from collections.abc import Mapping, Sequence
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any, Literal
+
+from carpe.types import Decision
+
+Box = tuple[float, float, float, float]  # x1 y1 x2 y2, pixels
+
+
+def iou(a: Sequence[float], b: Sequence[float]) -> float:
+    """Intersection over union of two x1y1x2y2 boxes; 0 when either has no area (or is inverted)."""
+    area_a = (a[2] - a[0]) * (a[3] - a[1])
+    area_b = (b[2] - b[0]) * (b[3] - b[1])
+    if a[2] <= a[0] or a[3] <= a[1] or b[2] <= b[0] or b[3] <= b[1]:
+        return 0.0
+    inter_w = min(a[2], b[2]) - max(a[0], b[0])
+    inter_h = min(a[3], b[3]) - max(a[1], b[1])
+    if inter_w <= 0 or inter_h <= 0:
+        return 0.0
+    inter = inter_w * inter_h
+    return float(inter / (area_a + area_b - inter))
+
+
+# --- ground truth -------------------------------------------------------------------------------------
+
+
+def load_mot_gt(path: str | Path, target_ids: Sequence[int]) -> dict[int, Box]:
+    """The target's boxes from a MOT gt file (`frame,id,x,y,w,h,...`, frames 1-based).
+
+    Returns {0-based frame: (x1, y1, x2, y2)}: MOT frame f is decision frame f - 1. Several ids are
+    one person (MOT gt gives a person who leaves and comes back a new id). If two of them are in
+    the same frame, the first in `target_ids` order wins and a warning lists those frames. Rows are
+    not filtered by the conf column: the ids are chosen by hand. Coordinates are used as written
+    (no 1-pixel shift; it changes IoU by well under 0.5 %).
+    """
+    order = {int(track_id): rank for rank, track_id in enumerate(target_ids)}
+    if not order:
+        raise ValueError("load_mot_gt: target_ids is empty")
+    best: dict[int, tuple[int, Box]] = {}  # frame -> (rank of the id, box)
+    seen: set[tuple[int, int]] = set()
+    clashes: set[int] = set()
+    with Path(path).open(encoding="utf-8") as handle:
+        for line_number, line in enumerate(handle, start=1):
+            fields = line.strip().split(",")
+            if len(fields) < 6:
+                if line.strip():
+                    raise ValueError(f"{path}:{line_number}: expected frame,id,x,y,w,h,..., got {line.strip()!r}")
+                continue
+            track_id = int(float(fields[1]))
+            if track_id not in order:
+                continue
+            mot_frame = int(float(fields[0]))
+            if mot_frame < 1:
+                raise ValueError(f"{path}:{line_number}: MOT frames are 1-based, got {mot_frame}")
+            if (mot_frame, track_id) in seen:
+                raise ValueError(f"{path}:{line_number}: id {track_id} appears twice in frame {mot_frame}")
+            seen.add((mot_frame, track_id))
+            x, y, w, h = (float(v) for v in fields[2:6])
+            frame, rank = mot_frame - 1, order[track_id]
+            if frame in best:
+                clashes.add(frame)
+                if best[frame][0] < rank:
+                    continue
+            best[frame] = (rank, (x, y, x + w, y + h))
+    found = {track_id for _, track_id in seen}
+    missing = [track_id for track_id in order if track_id not in found]
+    if missing:
+        raise ValueError(f"{path}: target id(s) {missing} do not occur in the file")
+    if clashes:
+        shown = sorted(clashes)[:10]
+        warnings.warn(
+            f"{path}: {len(clashes)} frame(s) hold more than one of the ids {list(order)}; the first listed id "
+            f"was used (0-based frames {shown}{' ...' if len(clashes) > 10 else ''})",
+            stacklevel=2,
+        )
+    return {frame: best[frame][1] for frame in sorted(best)}
+
+
+def load_gt_boxes(path: str | Path) -> dict[int, Box]:
+    """Per-frame target boxes, one line per frame: `frame x y w h` (spaces or commas).
+
+    `frame` is 0-based, like the decisions file. A line with w <= 0 or h <= 0 (the file writes zeros)
+    means the target is not visible; such frames are absent from the result. Blank lines and lines
+    starting with '#' are skipped.
+    """
+    boxes: dict[int, Box] = {}
+    seen: set[int] = set()
+    with Path(path).open(encoding="utf-8") as handle:
+        for line_number, line in enumerate(handle, start=1):
+            text = line.strip()
+            if not text or text.startswith("#"):
+                continue
+            fields = [f for f in re.split(r"[,\s]+", text) if f]
+            if len(fields) != 5:
+                raise ValueError(f"{path}:{line_number}: expected 'frame x y w h', got {text!r}")
+            frame = int(fields[0])
+            if frame < 0 or frame in seen:
+                raise ValueError(f"{path}:{line_number}: frame {frame} is negative or repeated")
+            seen.add(frame)
+            x, y, w, h = (float(v) for v in fields[1:])
+            if w > 0 and h > 0:
+                boxes[frame] = (x, y, x + w, y + h)
+    return boxes
+
+
+# --- evaluation -----------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class Wait:
+    """One wait for the target to be followed again, in 0-based frames.
+
+    kind "reappear": the gt target became visible after being absent; "lost": it was followed (TP) in
+    the previous frame and is visible but not followed in `start`. `end` is the first TP frame, or None
+    when it was never recovered: `reason` then says whether the target left the view ("left_view") or
+    the sequence ended ("end"), and `frames` is how long it stayed open.
+    """
+
+    kind: Literal["reappear", "lost"]
+    start: int
+    end: int | None
+    frames: int
+    reason: Literal["recovered", "left_view", "end"]
+
+
+@dataclass(frozen=True)
+class EvalResult:
+    """Figures of one decisions file. Ratios are None when their denominator is zero."""
+
+    fps: float
+    iou_threshold: float
+    frames: int  # frames evaluated
+    undecided_frames: int  # frames without a decision record (counted as nothing reported)
+    visible_frames: int  # gt target visible
+    reported_frames: int  # a box was reported
+    correct: int  # true_positives + true_negatives
+    true_positives: int
+    true_negatives: int
+    wrong: int  # wrong-person frames: wrong_visible + wrong_absent
+    wrong_visible: int  # target visible, reported box IoU < threshold
+    wrong_absent: int  # target not visible, a box reported
+    missed: int  # target visible, nothing reported
+    visible_correct_pct: float | None  # 100 * TP / visible
+    precision: float | None  # TP / reported
+    recall: float | None  # TP / visible
+    f1: float | None
+    wrong_pct_of_reported: float | None  # 100 * wrong / reported
+    wrong_pct_of_frames: float | None  # 100 * wrong / frames
+    id_switches: int  # reported target_id changed to a different id (null gaps ignored)
+    reidentifications: int  # frames with source "reid"
+    reid_delay_count: int  # recovered waits
+    reid_delay_mean_s: float | None
+    reid_delay_max_s: float | None
+    unrecovered_waits: int
+    unrecovered_durations_s: tuple[float, ...]
+    waits: tuple[Wait, ...]
+    tracking_lengths_s: tuple[float, ...]  # runs of one reported non-null target_id, in order
+    tracking_length_mean_s: float | None
+    tracking_length_max_s: float | None
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON-ready: tuples become lists, waits become dicts."""
+        data = asdict(self)
+        for key, value in data.items():
+            if isinstance(value, tuple):
+                data[key] = list(value)
+        return data
+
+
+def _ratio(numerator: float, denominator: float, scale: float = 1.0) -> float | None:
+    return None if denominator == 0 else scale * numerator / denominator
+
+
+def _record(decision: Mapping[str, Any] | Decision) -> Mapping[str, Any]:
+    return decision.to_json_dict() if isinstance(decision, Decision) else decision
+
+
+def _waits(visible: list[bool], tp: list[bool]) -> list[Wait]:
+    """The re-ID waits of a sequence (see Wait). At most one is open at a time.
+
+    A wait that is open when the target leaves the view is closed as unrecovered ("left_view"):
+    counting the time the target is out of sight as re-identification delay would charge the
+    re-identifier for frames in which nobody could find the target. Its reappearance opens a new
+    wait. Frame 0 never opens a wait: acquiring the target at the start is not a re-identification.
+    """
+    waits: list[Wait] = []
+    open_wait: tuple[Literal["reappear", "lost"], int] | None = None
+    for t in range(len(visible)):
+        if open_wait is not None and not visible[t]:
+            waits.append(Wait(open_wait[0], open_wait[1], None, t - open_wait[1], "left_view"))
+            open_wait = None
+        if open_wait is None and t > 0 and visible[t]:
+            if not visible[t - 1]:
+                open_wait = ("reappear", t)
+            elif tp[t - 1] and not tp[t]:
+                open_wait = ("lost", t)
+        if open_wait is not None and tp[t]:
+            waits.append(Wait(open_wait[0], open_wait[1], t, t - open_wait[1], "recovered"))
+            open_wait = None
+    if open_wait is not None:
+        waits.append(Wait(open_wait[0], open_wait[1], None, len(visible) - open_wait[1], "end"))
+    return waits
+
+
+def evaluate(
+    decisions: Sequence[Mapping[str, Any] | Decision],
+    gt: Mapping[int, Sequence[float]],
+    fps: float,
+    num_frames: int | None = None,
+    iou_threshold: float = 0.5,
+) -> EvalResult:
+    """Score `decisions` (records of `read_decisions`, or Decisions) against `gt` {0-based frame: x1y1x2y2}.
+
+    Frames evaluated: 0 .. num_frames - 1; by default up to the last frame that has a decision or a
+    gt box, so that a run that stopped early is charged with the target frames it never saw.
+
+    Sequence figures:
+
+    * id_switches: over the reported target_ids in frame order with nulls dropped, the number of
+      neighbours that differ (5, null, 5 -> 0; 5, null, 7 -> 1);
+    * reidentifications: frames whose source is "reid";
+    * re-ID delay: see `_waits`; a recovered wait's delay is (end - start) / fps seconds (0 when the
+      target is followed in the frame it reappears); unrecovered waits are counted apart, with how
+      long they were open;
+    * tracking lengths: runs of consecutive frames reporting the same non-null target_id, broken by a
+      null, another id or a frame without a record; length = frames / fps seconds.
+    """
+    if not fps > 0:
+        raise ValueError(f"evaluate: fps must be positive, got {fps}")
+    by_frame: dict[int, Mapping[str, Any]] = {}
+    for decision in decisions:
+        record = _record(decision)
+        frame = int(record["frame"])
+        if frame < 0 or frame in by_frame:
+            raise ValueError(f"evaluate: frame {frame} is negative or has two decisions")
+        by_frame[frame] = record
+    if num_frames is None:
+        num_frames = 1 + max([*by_frame, *gt], default=-1)
+    beyond = [frame for frame in by_frame if frame >= num_frames]
+    if beyond:
+        raise ValueError(f"evaluate: decisions for frames {sorted(beyond)[:5]} lie beyond num_frames={num_frames}")
+
+    visible: list[bool] = []
+    tp: list[bool] = []
+    ids: list[int | None] = []
+    counts = dict(tp=0, tn=0, wrong_visible=0, wrong_absent=0, missed=0)
+    for t in range(num_frames):
+        record = by_frame.get(t)
+        box = None if record is None else record["box"]
+        target = gt.get(t)
+        hit = target is not None and box is not None and iou(box, target) >= iou_threshold
+        if target is None:
+            counts["tn" if box is None else "wrong_absent"] += 1
+        elif box is None:
+            counts["missed"] += 1
+        else:
+            counts["tp" if hit else "wrong_visible"] += 1
+        visible.append(target is not None)
+        tp.append(hit)
+        ids.append(None if record is None else record["target_id"])
+
+    reported_ids = [i for i in ids if i is not None]
+    id_switches = sum(1 for a, b in zip(reported_ids, reported_ids[1:], strict=False) if a != b)
+    reidentifications = sum(1 for record in by_frame.values() if record["source"] == "reid")
+
+    waits = _waits(visible, tp)
+    delays = [w.frames / fps for w in waits if w.end is not None]
+    unrecovered = tuple(w.frames / fps for w in waits if w.end is None)
+
+    runs: list[int] = []
+    for t, track_id in enumerate(ids):
+        if track_id is None:
+            continue
+        if t > 0 and ids[t - 1] == track_id:
+            runs[-1] += 1
+        else:
+            runs.append(1)
+    lengths = tuple(n / fps for n in runs)
+
+    tp_n, visible_n = counts["tp"], sum(visible)
+    wrong = counts["wrong_visible"] + counts["wrong_absent"]
+    reported = tp_n + wrong
+    precision = _ratio(tp_n, reported)
+    recall = _ratio(tp_n, visible_n)
+    return EvalResult(
+        fps=float(fps),
+        iou_threshold=float(iou_threshold),
+        frames=num_frames,
+        undecided_frames=num_frames - len(by_frame),
+        visible_frames=visible_n,
+        reported_frames=reported,
+        correct=tp_n + counts["tn"],
+        true_positives=tp_n,
+        true_negatives=counts["tn"],
+        wrong=wrong,
+        wrong_visible=counts["wrong_visible"],
+        wrong_absent=counts["wrong_absent"],
+        missed=counts["missed"],
+        visible_correct_pct=_ratio(tp_n, visible_n, 100.0),
+        precision=precision,
+        recall=recall,
+        # 2PR / (P + R) = 2 TP / (reported + visible); defined whenever either is non-zero.
+        f1=_ratio(2 * tp_n, reported + visible_n),
+        wrong_pct_of_reported=_ratio(wrong, reported, 100.0),
+        wrong_pct_of_frames=_ratio(wrong, num_frames, 100.0),
+        id_switches=id_switches,
+        reidentifications=reidentifications,
+        reid_delay_count=len(delays),
+        reid_delay_mean_s=sum(delays) / len(delays) if delays else None,
+        reid_delay_max_s=max(delays) if delays else None,
+        unrecovered_waits=len(unrecovered),
+        unrecovered_durations_s=unrecovered,
+        waits=tuple(waits),
+        tracking_lengths_s=lengths,
+        tracking_length_mean_s=sum(lengths) / len(lengths) if lengths else None,
+        tracking_length_max_s=max(lengths) if lengths else None,
+    )
+
+
+# --- report -----------------------------------------------------------------------------------------------
+
+_ROWS: tuple[tuple[str, str, str], ...] = (
+    # (label, EvalResult field, format)
+    ("frames", "frames", "d"),
+    ("visible frames", "visible_frames", "d"),
+    ("reported frames", "reported_frames", "d"),
+    ("correct", "correct", "d"),
+    ("wrong (wrong person)", "wrong", "d"),
+    ("missed", "missed", "d"),
+    ("visible frames correct %", "visible_correct_pct", ".1f"),
+    ("precision", "precision", ".3f"),
+    ("recall", "recall", ".3f"),
+    ("F1", "f1", ".3f"),
+    ("wrong % of reported", "wrong_pct_of_reported", ".1f"),
+    ("wrong % of frames", "wrong_pct_of_frames", ".1f"),
+    ("target id switches", "id_switches", "d"),
+    ("re-identifications", "reidentifications", "d"),
+    ("re-ID delay count", "reid_delay_count", "d"),
+    ("re-ID delay mean s", "reid_delay_mean_s", ".2f"),
+    ("re-ID delay max s", "reid_delay_max_s", ".2f"),
+    ("waits never recovered", "unrecovered_waits", "d"),
+    ("tracking runs", "tracking_lengths_s", "len"),
+    ("tracking length mean s", "tracking_length_mean_s", ".2f"),
+    ("tracking length max s", "tracking_length_max_s", ".2f"),
+)
+
+
+def _cell(value: Any, fmt: str) -> str:
+    if fmt == "len":
+        return str(len(value))
+    return "-" if value is None else format(value, fmt)
+
+
+def format_table(results: Mapping[str, EvalResult]) -> str:
+    """A plain-text table, one column per named result (e.g. {"CARPE-ID": a, "MOT only": b})."""
+    names = list(results)
+    header = ["metric", *names]
+    rows = [[label, *(_cell(getattr(results[n], field), fmt) for n in names)] for label, field, fmt in _ROWS]
+    widths = [max(len(row[i]) for row in [header, *rows]) for i in range(len(header))]
+
+    def line(cells: list[str]) -> str:
+        first = cells[0].ljust(widths[0])
+        rest = (cell.rjust(width) for cell, width in zip(cells[1:], widths[1:], strict=True))
+        return "  ".join([first, *rest]).rstrip()
+
+    rule = "  ".join("-" * w for w in widths)
+    return "\n".join([line(header), rule, *(line(row) for row in rows)]) + "\n"

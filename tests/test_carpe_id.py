@@ -1,0 +1,159 @@
+"""Behaviour of the CARPE-ID re-identifier on synthetic appearance vectors."""
+
+import numpy as np
+import pytest
+
+from carpe.config import ReidConfig
+from carpe.reid.carpe_id import CarpeId, FaceEvidence, ReidState
+
+DIM = 32
+
+
+def person(seed: int) -> np.ndarray:
+    vector = np.random.default_rng(seed).normal(size=DIM)
+    return vector / np.linalg.norm(vector)
+
+
+def noisy(base: np.ndarray, rng: np.random.Generator, scale: float = 0.02) -> np.ndarray:
+    return base + rng.normal(scale=scale, size=base.shape)
+
+
+def box(x: float) -> list[float]:
+    return [x, 0.0, x + 10.0, 30.0]
+
+
+def run(reid, state, frames):
+    """frames: list of [(track_id, vector, x)]; returns final state and outcomes."""
+    outcomes = []
+    for people in frames:
+        ids = np.array([p[0] for p in people], dtype=np.int64)
+        vectors = np.array([p[1] for p in people]).reshape(len(people), DIM)
+        boxes = np.array([box(p[2]) for p in people]).reshape(len(people), 4)
+        state, outcome = reid.step(state, ids, boxes, vectors)
+        outcomes.append(outcome)
+    return state, outcomes
+
+
+@pytest.fixture
+def warm():
+    """30 frames of target 1 beside distractor 2 (so 2 is blacklisted)."""
+    reid = CarpeId(ReidConfig(sigma_floor=0.01, warmup_updates=10))
+    rng = np.random.default_rng(1)
+    target, distractor = person(10), person(20)
+    state = CarpeId.select(ReidState(), 1)
+    state, outcomes = run(reid, state, [[(1, noisy(target, rng), 0), (2, noisy(distractor, rng), 100)] for _ in range(30)])
+    assert all(o.target_id == 1 and o.source == "mot" for o in outcomes)
+    return reid, state, rng, target, distractor
+
+
+def test_id_jump_of_the_target_is_recovered(warm):
+    reid, state, rng, target, distractor = warm
+    # The tracker loses the target and gives it a new ID 3; distractor 2 stays.
+    state, outcomes = run(reid, state, [[(2, noisy(distractor, rng), 100), (3, noisy(target, rng), 5)] for _ in range(5)])
+    assert outcomes[0].source == "reid" and outcomes[0].target_id == 3
+    assert outcomes[0].distance < outcomes[0].threshold
+    assert all(o.target_id == 3 and o.source == "mot" for o in outcomes[1:])
+    assert state.tracked_id == 3
+
+
+def test_a_blacklisted_id_is_never_adopted(warm):
+    reid, state, rng, target, _ = warm
+    assert 2 in state.blacklisted_ids
+    # Only the blacklisted ID is in view, and it now looks exactly like the target model.
+    state, outcomes = run(reid, state, [[(2, state.mu.copy(), 100)] for _ in range(10)])
+    assert all(o.target_id is None and o.source == "none" for o in outcomes)
+    assert outcomes[0].candidates[0].blacklisted and outcomes[0].candidates[0].distance == pytest.approx(0.0)
+
+
+def test_nothing_is_adopted_above_lambda(warm):
+    reid, state, rng, _, _ = warm
+    stranger = person(30)
+    state, outcomes = run(reid, state, [[(4, noisy(stranger, rng), 50)] for _ in range(10)])
+    assert all(o.target_id is None for o in outcomes)
+    assert all(o.candidates[0].distance > o.threshold for o in outcomes)
+
+
+def test_no_reidentification_before_warmup():
+    reid = CarpeId(ReidConfig(warmup_updates=10))
+    rng = np.random.default_rng(2)
+    target = person(10)
+    state = CarpeId.select(ReidState(), 1)
+    state, _ = run(reid, state, [[(1, noisy(target, rng), 0)] for _ in range(5)])
+    state, outcomes = run(reid, state, [[(3, noisy(target, rng), 0)]])
+    assert outcomes[0].target_id is None  # only 5 updates < warmup_updates
+
+
+def test_mot_only_never_reidentifies(warm):
+    _, state, rng, target, distractor = warm
+    mot_only = CarpeId(ReidConfig(enabled=False))
+    state, outcomes = run(mot_only, state, [[(2, noisy(distractor, rng), 100), (3, noisy(target, rng), 5)] for _ in range(5)])
+    assert all(o.target_id is None for o in outcomes)
+
+
+def test_confirm_frames_delays_adoption(warm):
+    _, state, rng, target, distractor = warm
+    reid = CarpeId(ReidConfig(sigma_floor=0.01, warmup_updates=10, confirm_frames=3))
+    state, outcomes = run(reid, state, [[(2, noisy(distractor, rng), 100), (3, noisy(target, rng), 5)] for _ in range(4)])
+    assert [o.event for o in outcomes] == ["pending", "pending", "reid", "kept"]
+    assert outcomes[2].target_id == 3
+
+
+def test_drop_gate_releases_a_wrong_identity(warm):
+    """The tracker hands the target's ID to a stranger: with drop_gate the ID is dropped and blacklisted."""
+    _, state, rng, target, _ = warm
+    reid = CarpeId(ReidConfig(sigma_floor=0.01, warmup_updates=10, drop_gate=2.0, drop_frames=3, update_gate=2.0))
+    stranger = person(40)
+    state, outcomes = run(reid, state, [[(1, noisy(stranger, rng), 0)] for _ in range(4)])
+    assert [o.event for o in outcomes] == ["kept", "kept", "drop", ""]
+    assert outcomes[2].target_id is None and state.tracked_id is None
+    assert 1 in state.blacklisted_ids
+    # the entries gathered under the dropped identity (distractor 2) are forgotten
+    assert 2 not in state.blacklisted_ids
+
+
+def test_without_the_update_gate_the_paper_absorbs_a_stranger(warm):
+    """Why update_gate exists: the paper updates the model with whatever the kept ID shows, and one
+    stranger frame inflates sigma so much that the stranger's distance falls under lambda_d in 3 frames."""
+    _, state, rng, _, _ = warm
+    reid = CarpeId(ReidConfig(sigma_floor=0.01, warmup_updates=10))
+    stranger = person(40)
+    state, outcomes = run(reid, state, [[(1, noisy(stranger, rng), 0)] for _ in range(4)])
+    assert outcomes[0].distance > 5 * outcomes[0].threshold
+    assert outcomes[-1].distance < outcomes[-1].threshold
+
+
+def test_face_overrides_the_mot_id(warm):
+    reid, state, rng, target, distractor = warm
+    ids, boxes = np.array([1, 2]), np.array([box(0), box(100)])
+    vectors = np.array([noisy(target, rng), noisy(distractor, rng)])
+    state, outcome = reid.step(state, ids, boxes, vectors, FaceEvidence(target_track=2))
+    assert outcome.target_id == 2 and outcome.source == "face" and outcome.event == "face-switch"
+    assert 2 not in state.blacklisted_ids and 1 in state.blacklisted_ids
+
+
+def test_another_enrolled_face_excludes_a_track(warm):
+    reid, state, rng, target, _ = warm
+    # target 1 gone; 3 looks like the target but shows someone else's enrolled face
+    ids, boxes = np.array([3]), np.array([box(0)])
+    state, outcome = reid.step(state, ids, boxes, np.array([noisy(target, rng)]), FaceEvidence(other_tracks=(3,)))
+    assert outcome.target_id is None
+
+
+def test_nan_embedding_is_a_clear_error(warm):
+    reid, state, _, _, _ = warm
+    with pytest.raises(ValueError, match="non-finite embedding for track"):
+        reid.step(state, np.array([1]), np.array([box(0)]), np.full((1, DIM), np.nan))
+
+
+def test_steps_are_deterministic():
+    def once():
+        reid = CarpeId(ReidConfig())
+        rng = np.random.default_rng(5)
+        state = CarpeId.select(ReidState(), 1)
+        a, b = person(1), person(2)
+        frames = [[(1, noisy(a, rng), 0), (2, noisy(b, rng), 50)] for _ in range(20)]
+        frames += [[(2, noisy(b, rng), 50), (7, noisy(a, rng), 0)] for _ in range(5)]
+        return run(reid, state, frames)
+
+    (s1, o1), (s2, o2) = once(), once()
+    assert s1 == s2 and o1 == o2
