@@ -53,7 +53,7 @@ class ReidConfig:
 
     enabled: bool = True  # False = "MOT only": follow the first ID, never re-identify
     n_max: int = 100  # upper bound N_max of the DEMA update counter (paper: "a fixed upper bound")
-    threshold_k: float = 2.0  # lambda_d = mu_d + k * sigma_d, eq. (2): k = 2
+    threshold_k: float = 2.5  # lambda_d = mu_d + k * sigma_d; the paper's eq. (2) has k = 2 (a lever we tune)
     # Gap: sigma starts at zero and eq. (1) divides by it. Each sigma_i is floored at this value.
     sigma_floor: float = 0.01
     # Gap: Algorithm 1 stores a *variance* (compute_var) in sigma and divides by it in eq. (1).
@@ -80,20 +80,54 @@ class ReidConfig:
     # --- documented additions (not in the paper); each can be switched off to get the paper ---
     # A candidate must be the best one below lambda_d in this many consecutive frames before it is
     # adopted (1 = the paper: adopt at once).
-    confirm_frames: int = 1
+    confirm_frames: int = 3
     # Update the target model only while the kept target's distance is below this multiple of
     # lambda_d (0 = the paper: always update).
-    update_gate: float = 0.0
+    update_gate: float = 1.5
     # Drop the kept MOT ID (treat the target as lost) after this many consecutive frames in which its
     # distance exceeds drop_gate * lambda_d (0 = the paper: trust the MOT ID unconditionally).
-    drop_gate: float = 0.0
+    drop_gate: float = 1.2
     drop_frames: int = 3
     # Adopt only if the best candidate's distance is at most this fraction of the second best's
     # (1.0 = the paper: no ratio test).
     ratio_test: float = 1.0
+    # Accept a candidate above lambda_d but below clear_winner_gate * lambda_d when its distance is at
+    # most clear_winner_ratio times that of everybody else in view (0 = the paper: never above lambda_d).
+    clear_winner_gate: float = 2.0
+    clear_winner_ratio: float = 0.6
     # Blacklist only IDs whose box overlaps the target's box by at most this IoU; an ID that sits on
     # the target (a duplicate track of the same person) is not blacklisted (1.0 = the paper).
     blacklist_max_iou: float = 1.0
+    # A blacklisted ID blocks re-identification only while its look (unit appearance vector, a running
+    # mean with weight blacklist_look_alpha) has cosine >= this to the look it was blacklisted with; a
+    # tracker that hands the ID to someone else un-blocks it (-1 = the paper: blocked forever).
+    blacklist_min_cos: float = 0.6
+    # Blacklist others only while the kept target's distance is <= blacklist_gate * lambda_d (0 = the
+    # paper: whenever the target keeps its MOT ID).
+    blacklist_gate: float = 1.0
+    # On a drop, forget the blacklist entries gathered since the last identity change.
+    drop_forgets_blacklist: bool = False
+    blacklist_look_alpha: float = 0.2
+
+
+PAPER_REID = {
+    # Algorithm 1 read literally: every documented addition off, k = 2.
+    "threshold_k": 2.0,
+    "confirm_frames": 1,
+    "update_gate": 0.0,
+    "drop_gate": 0.0,
+    "ratio_test": 1.0,
+    "clear_winner_gate": 0.0,
+    "blacklist_max_iou": 1.0,
+    "blacklist_min_cos": -1.0,
+    "blacklist_gate": 0.0,
+    "drop_forgets_blacklist": False,
+}
+
+
+def paper_reid(**changes) -> ReidConfig:
+    """The re-identifier exactly as the paper describes it (gaps closed as documented), plus `changes`."""
+    return ReidConfig(**{**PAPER_REID, **changes})
 
 
 @dataclass(frozen=True)

@@ -222,8 +222,8 @@ class Decision:
             raise ValueError(f"Decision.source must be one of {DECISION_SOURCES}, got {self.source!r}")
         if (self.target_id is None) != (self.box is None):
             raise ValueError("Decision: target_id and box are both set or both None")
-        if self.target_id is None and self.source != "none":
-            raise ValueError("Decision: a decision without target must have source 'none'")
+        if (self.target_id is None) != (self.source == "none"):
+            raise ValueError("Decision: source is 'none' exactly when there is no target")
 
     def to_json_dict(self) -> dict:
         """The stable decisions-file record (see README, 'Decisions file')."""

@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from carpe.config import ReidConfig
+from carpe.config import ReidConfig, paper_reid
 from carpe.reid.carpe_id import CarpeId, FaceEvidence, ReidState
 
 DIM = 32
@@ -37,7 +37,7 @@ def run(reid, state, frames):
 @pytest.fixture
 def warm():
     """30 frames of target 1 beside distractor 2 (so 2 is blacklisted)."""
-    reid = CarpeId(ReidConfig(sigma_floor=0.01, warmup_updates=10))
+    reid = CarpeId(paper_reid(sigma_floor=0.01, warmup_updates=10))
     rng = np.random.default_rng(1)
     target, distractor = person(10), person(20)
     state = CarpeId.select(ReidState(), 1)
@@ -74,7 +74,7 @@ def test_nothing_is_adopted_above_lambda(warm):
 
 
 def test_no_reidentification_before_warmup():
-    reid = CarpeId(ReidConfig(warmup_updates=10))
+    reid = CarpeId(paper_reid(warmup_updates=10))
     rng = np.random.default_rng(2)
     target = person(10)
     state = CarpeId.select(ReidState(), 1)
@@ -85,14 +85,14 @@ def test_no_reidentification_before_warmup():
 
 def test_mot_only_never_reidentifies(warm):
     _, state, rng, target, distractor = warm
-    mot_only = CarpeId(ReidConfig(enabled=False))
+    mot_only = CarpeId(ReidConfig(enabled=False))  # defaults otherwise: no re-identification at all
     state, outcomes = run(mot_only, state, [[(2, noisy(distractor, rng), 100), (3, noisy(target, rng), 5)] for _ in range(5)])
     assert all(o.target_id is None for o in outcomes)
 
 
 def test_confirm_frames_delays_adoption(warm):
     _, state, rng, target, distractor = warm
-    reid = CarpeId(ReidConfig(sigma_floor=0.01, warmup_updates=10, confirm_frames=3))
+    reid = CarpeId(paper_reid(sigma_floor=0.01, warmup_updates=10, confirm_frames=3))
     state, outcomes = run(reid, state, [[(2, noisy(distractor, rng), 100), (3, noisy(target, rng), 5)] for _ in range(4)])
     assert [o.event for o in outcomes] == ["pending", "pending", "reid", "kept"]
     assert outcomes[2].target_id == 3
@@ -101,21 +101,20 @@ def test_confirm_frames_delays_adoption(warm):
 def test_drop_gate_releases_a_wrong_identity(warm):
     """The tracker hands the target's ID to a stranger: with drop_gate the ID is dropped and blacklisted."""
     _, state, rng, target, _ = warm
-    reid = CarpeId(ReidConfig(sigma_floor=0.01, warmup_updates=10, drop_gate=2.0, drop_frames=3, update_gate=2.0))
+    reid = CarpeId(paper_reid(sigma_floor=0.01, warmup_updates=10, drop_gate=2.0, drop_frames=3, update_gate=2.0))
     stranger = person(40)
     state, outcomes = run(reid, state, [[(1, noisy(stranger, rng), 0)] for _ in range(4)])
     assert [o.event for o in outcomes] == ["kept", "kept", "drop", ""]
     assert outcomes[2].target_id is None and state.tracked_id is None
-    assert 1 in state.blacklisted_ids
-    # the entries gathered under the dropped identity (distractor 2) are forgotten
-    assert 2 not in state.blacklisted_ids
+    # a drop does not blacklist the dropped ID; the distractor stays blacklisted
+    assert state.blacklisted_ids == {2}
 
 
 def test_without_the_update_gate_the_paper_absorbs_a_stranger(warm):
     """Why update_gate exists: the paper updates the model with whatever the kept ID shows, and one
     stranger frame inflates sigma so much that the stranger's distance falls under lambda_d in 3 frames."""
     _, state, rng, _, _ = warm
-    reid = CarpeId(ReidConfig(sigma_floor=0.01, warmup_updates=10))
+    reid = CarpeId(paper_reid(sigma_floor=0.01, warmup_updates=10))
     stranger = person(40)
     state, outcomes = run(reid, state, [[(1, noisy(stranger, rng), 0)] for _ in range(4)])
     assert outcomes[0].distance > 5 * outcomes[0].threshold
@@ -157,3 +156,30 @@ def test_steps_are_deterministic():
 
     (s1, o1), (s2, o2) = once(), once()
     assert s1 == s2 and o1 == o2
+
+
+def test_blacklist_follows_the_look_when_the_tracker_hands_an_id_to_the_target(warm):
+    """With blacklist_min_cos, a blacklisted ID that now shows the target (a tracker ID swap) is not blocked."""
+    _, state, rng, target, _ = warm
+    reid = CarpeId(paper_reid(sigma_floor=0.01, warmup_updates=10, blacklist_min_cos=0.6))
+    state, outcomes = run(reid, state, [[(2, noisy(target, rng), 100)] for _ in range(2)])
+    assert outcomes[0].source == "reid" and outcomes[0].target_id == 2
+    paper = CarpeId(paper_reid(sigma_floor=0.01, warmup_updates=10))
+    _, outcomes = run(paper, warm[1], [[(2, noisy(target, rng), 100)] for _ in range(2)])
+    assert all(o.target_id is None for o in outcomes)
+
+
+def test_clear_winner_above_lambda(warm):
+    """clear_winner_gate adopts a candidate a little above lambda_d when everybody else is far away."""
+    _, state, rng, target, distractor = warm
+    lam = state.lambda_d
+    reid = CarpeId(paper_reid(sigma_floor=0.01, warmup_updates=10, clear_winner_gate=3.0, clear_winner_ratio=0.6))
+    # eq. (1) is linear along a ray from mu: scale a direction so that the distance is exactly 2 lambda
+    direction = person(50)
+    near = state.mu + direction * (2 * lam / reid.distances(state, np.array([state.mu + direction]))[0])
+    assert reid.distances(state, np.array([near]))[0] == pytest.approx(2 * lam)
+    state_paper, out = CarpeId(paper_reid(sigma_floor=0.01, warmup_updates=10)).step(
+        state, np.array([2, 5]), np.array([box(100), box(0)]), np.array([noisy(distractor, rng), near]))
+    assert out.target_id is None  # the paper: above lambda_d, never
+    state, out = reid.step(state, np.array([2, 5]), np.array([box(100), box(0)]), np.array([noisy(distractor, rng), near]))
+    assert out.target_id == 5 and out.source == "reid"

@@ -20,7 +20,7 @@ TUD = DATA / "tud-stadtmitte"
 needs_pets = pytest.mark.skipif(not (PETS / "gt" / "gt.txt").exists(), reason=f"PETS09-S2L1 data not found in {PETS}")
 needs_tud = pytest.mark.skipif(not (TUD / "gt" / "gt.txt").exists(), reason=f"TUD-Stadtmitte data not found in {TUD}")
 
-T = (0.0, 0.0, 10.0, 10.0)  # the target's gt box in the hand-made sequences; P = another person
+T = (0.0, 0.0, 10.0, 10.0)  # the target's gt box in the hand-made sequences
 P = (100.0, 0.0, 110.0, 10.0)  # somebody else
 
 

@@ -5,7 +5,7 @@ import math
 import numpy as np
 import pytest
 
-from carpe.config import ReidConfig
+from carpe.config import ReidConfig, paper_reid
 from carpe.reid import maths
 from carpe.reid.carpe_id import CarpeId, ReidState
 
@@ -58,7 +58,7 @@ def test_eq2_threshold():
 
 def test_short_dema_sequence_of_the_target_model_by_hand():
     """Init with x0, then two frames kept by MOT ID; every number below is worked out by hand."""
-    reid = CarpeId(ReidConfig(sigma_floor=1.0, n_max=100, threshold_k=2.0, warmup_updates=1))
+    reid = CarpeId(paper_reid(sigma_floor=1.0, n_max=100, threshold_k=2.0, warmup_updates=1))
     state = CarpeId.select(ReidState(), 1)
     ids, boxes = np.array([1]), np.array([[0.0, 0, 10, 20]])
 
@@ -102,7 +102,7 @@ def test_short_dema_sequence_of_the_target_model_by_hand():
 
 def test_paper_variance_readings_are_available():
     """distance_scale / threshold_scale = "variance" reproduce the pseudo-code literally."""
-    reid = CarpeId(ReidConfig(sigma_floor=1.0, distance_scale="variance", threshold_scale="variance", warmup_updates=1))
+    reid = CarpeId(paper_reid(sigma_floor=1.0, distance_scale="variance", threshold_scale="variance", warmup_updates=1))
     state = CarpeId.select(ReidState(), 1)
     ids, boxes = np.array([1]), np.array([[0.0, 0, 10, 20]])
     for x in ([0.0, 0.0], [1.0, 1.0], [1.0, 3.0]):
@@ -112,7 +112,7 @@ def test_paper_variance_readings_are_available():
 
 
 def test_n_counter_is_capped_at_n_max():
-    reid = CarpeId(ReidConfig(n_max=3, warmup_updates=1))
+    reid = CarpeId(paper_reid(n_max=3, warmup_updates=1))
     state = CarpeId.select(ReidState(), 1)
     for k in range(8):
         state, _ = reid.step(state, np.array([1]), np.array([[0.0, 0, 10, 20]]), np.array([[k * 0.01, 0.0]]))
@@ -122,7 +122,7 @@ def test_n_counter_is_capped_at_n_max():
 def test_state_round_trips_through_json_exactly():
     import json
 
-    reid = CarpeId(ReidConfig(warmup_updates=1))
+    reid = CarpeId(paper_reid(warmup_updates=1))
     state = CarpeId.select(ReidState(), 1)
     rng = np.random.default_rng(0)
     for _ in range(5):

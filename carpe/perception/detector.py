@@ -61,7 +61,9 @@ def decode(raw: np.ndarray, size: int, strides: tuple[int, ...] = STRIDES) -> tu
     in letterbox pixels and person scores = objectness * P(person)."""
     grid, stride = make_grid(size, strides)
     if raw.shape[0] != len(grid):
-        raise ValueError(f"YOLOX output has {raw.shape[0]} points, a {size}px input with strides {strides} gives {len(grid)}")
+        raise ValueError(
+            f"YOLOX output has {raw.shape[0]} points, a {size}px input with strides {strides} gives {len(grid)}"
+        )
     raw = raw.astype(np.float32, copy=False)
     centre = (raw[:, :2] + grid) * stride[:, None]
     half = np.exp(raw[:, 2:4]) * stride[:, None] / 2

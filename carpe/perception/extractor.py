@@ -84,12 +84,16 @@ class _Extractor:
 
     def extract(self, frame: Frame, tracks: Tracks) -> Embeddings:
         if len(tracks) == 0:
-            return Embeddings(frame.index, np.zeros(0, np.int64), np.zeros((0, self.dim), np.float32), self.weights_hash)
+            return Embeddings(
+                frame.index, np.zeros(0, np.int64), np.zeros((0, self.dim), np.float32), self.weights_hash
+            )
         vectors = self._embed(crops_of(frame, tracks)).astype(np.float32, copy=False)
         finite = np.isfinite(vectors).all(axis=1)
         if not finite.all():
             bad = int(tracks.ids[np.flatnonzero(~finite)[0]])
-            raise ValueError(f"frame {frame.index}: the embedding of track {bad} is not finite (model {self.model_path})")
+            raise ValueError(
+                f"frame {frame.index}: the embedding of track {bad} is not finite (model {self.model_path})"
+            )
         if self.config.normalize:
             # Same eps as torch.nn.functional.normalize: an all-zero vector stays zero instead of NaN.
             vectors = vectors / np.maximum(np.linalg.norm(vectors, axis=1, keepdims=True), np.float32(1e-12))
@@ -150,7 +154,9 @@ class OnnxReidExtractor(_Extractor):
             raise ValueError(f"{self.model_path}: batch dimension fixed to {shape[0]}; only 1 or dynamic is supported")
         self.batch = 1 if isinstance(shape[0], int) else max(1, config.batch_size)
         out_dim = self.session.get_outputs()[0].shape[-1]
-        self.dim = out_dim if isinstance(out_dim, int) else self._embed([np.zeros((CROP_HEIGHT, CROP_WIDTH, 3), np.uint8)]).shape[1]
+        if not isinstance(out_dim, int):  # symbolic in the file: ask the model
+            out_dim = self._embed([np.zeros((CROP_HEIGHT, CROP_WIDTH, 3), np.uint8)]).shape[1]
+        self.dim = int(out_dim)
 
     def _embed(self, crops: list[np.ndarray]) -> np.ndarray:
         prepare = osnet_input if self.layout == "nchw" else omz_input

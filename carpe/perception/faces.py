@@ -36,6 +36,14 @@ GALLERY_VERSION = 1
 YUNET_THREADS = 2
 YUNET_TOP_K = 5000  # candidates kept before NMS (OpenCV's default)
 
+# Faces turned further than this (see face_turn) are not embedded. dlib's embedding and 5-point model
+# were trained on faces found by its frontal HOG detector, but YuNet also finds profiles. On the Hamilton
+# clip the profile close-up of Alex Lacamoire (|turn| median 1.2) lies 0.57-0.66 from BOTH portraits and
+# was named Lin-Manuel Miranda in 3 frames and Alex in 6; a blurred audience face turned 0.57 matched
+# Alex at 0.575. Portraits and test photos are at |turn| <= 0.2, Lin-Manuel on stage at <= 0.54 (97 %
+# under 0.5), Alex's small three-quarter face at the piano at 0.19-0.47. 0.5 is about 50 degrees of yaw.
+MAX_FACE_TURN = 0.5
+
 # dlib model files shipped by the face_recognition_models package.
 _PREDICTOR_FILE = "shape_predictor_5_face_landmarks.dat"
 _ENCODER_FILE = "dlib_face_recognition_resnet_model_v1.dat"
@@ -59,6 +67,21 @@ def _dlib_model_path(filename: str) -> Path:
     if not path.is_file():
         raise FaceError(f"dlib model file {path} is missing from face_recognition_models")
     return path
+
+
+def face_turn(landmarks: np.ndarray) -> np.ndarray:
+    """How far each face is turned sideways, from YuNet's landmarks (M x 10): 0 = frontal.
+
+    The nose tip's offset from the midpoint of the eyes, measured along the eye line (so that a tilted
+    head does not count), in inter-ocular distances; roughly 0.4 * tan(yaw) for an average head.
+    """
+    points = np.asarray(landmarks, np.float64).reshape(-1, 5, 2)
+    eye_line = points[:, 1] - points[:, 0]
+    eye_distance = np.linalg.norm(eye_line, axis=1)
+    offset = np.einsum("md,md->m", points[:, 2] - (points[:, 0] + points[:, 1]) / 2, eye_line)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        turn = offset / eye_distance**2
+    return np.where(eye_distance > 0, turn, np.inf)
 
 
 class YuNetFaceDetector:
@@ -278,6 +301,8 @@ class FaceGallery:
 
 def read_image(path: str | Path) -> np.ndarray:
     """A BGR uint8 image from disk (alpha dropped), or a FaceError naming the file."""
+    if not Path(path).is_file():  # checked first: imread only logs a warning and returns None
+        raise FaceError(f"cannot read image {path}: no such file")
     image = cv2.imread(str(path), cv2.IMREAD_COLOR)
     if image is None:
         raise FaceError(f"cannot read image {path} (missing, or not an image format OpenCV knows)")
@@ -293,15 +318,23 @@ class FaceRecognizer:
         gallery: FaceGallery | None = None,
         detector: YuNetFaceDetector | None = None,
         encoder: DlibFaceEncoder | None = None,
+        max_turn: float = MAX_FACE_TURN,
     ) -> None:
         self.config = config
+        self.max_turn = max_turn
         self.gallery = gallery if gallery is not None else FaceGallery(config.tolerance)
         self.detector = detector if detector is not None else YuNetFaceDetector(config)
         self.encoder = encoder if encoder is not None else DlibFaceEncoder()
 
+    def frontal_faces(self, image_bgr: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Boxes and scores of the detected faces turned at most max_turn (the ones dlib can embed)."""
+        boxes, scores, landmarks = self.detector.detect(image_bgr)
+        keep = np.abs(face_turn(landmarks)) <= self.max_turn
+        return boxes[keep], scores[keep]
+
     def recognize(self, frame: Frame) -> Faces:
-        """Faces of `frame` with their names; with an empty gallery every name is None and distance inf."""
-        boxes, scores, _ = self.detector.detect(frame.image)
+        """Frontal faces of `frame` with their names; with an empty gallery names are None, distances inf."""
+        boxes, scores = self.frontal_faces(frame.image)
         vectors = self.encoder.encode(frame.image, boxes)
         if len(self.gallery) == 0:
             names: list[str | None] = [None] * len(boxes)
@@ -313,7 +346,7 @@ class FaceRecognizer:
     def enroll(self, name: str, image_paths: Iterable[str | Path]) -> list[np.ndarray]:
         """Embed one face per image, add the embeddings to the gallery under `name` and return them.
 
-        An image without a face is an error (naming the file). With several faces the largest box is
+        An image without a frontal face (see MAX_FACE_TURN) is an error naming the file. With several faces the largest box is
         taken: enrolment portraits often show bystanders, and the enrolled person is the one in front.
         """
         paths = [Path(p) for p in image_paths]
@@ -322,9 +355,9 @@ class FaceRecognizer:
         vectors: list[np.ndarray] = []
         for path in paths:
             image = read_image(path)
-            boxes, _, _ = self.detector.detect(image)
+            boxes, _ = self.frontal_faces(image)
             if len(boxes) == 0:
-                raise FaceError(f"enroll({name!r}): no face found in {path}")
+                raise FaceError(f"enroll({name!r}): no frontal face found in {path}")
             areas = (boxes[:, 2] - boxes[:, 0]) * (boxes[:, 3] - boxes[:, 1])
             largest = boxes[int(np.argmax(areas))]  # argmax takes the first (highest score) on equal areas
             vectors.append(self.encoder.encode(image, largest[None])[0])

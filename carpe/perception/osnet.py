@@ -195,5 +195,7 @@ def load_osnet_x0_25(path: str | Path) -> OSNet:
         result = model.load_state_dict(state, strict=False)
         missing = [k for k in result.missing_keys if not k.startswith("classifier.")]
         if missing or result.unexpected_keys:
-            raise ValueError(f"{path}: not an OSNet x0.25 checkpoint: missing {missing}, unexpected {result.unexpected_keys}")
+            raise ValueError(
+                f"{path}: not an OSNet x0.25 checkpoint: missing {missing}, unexpected {result.unexpected_keys}"
+            )
     return model.eval()

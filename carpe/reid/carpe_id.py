@@ -44,6 +44,8 @@ class ReidState:
     updates: int = 0  # target-model updates so far (for the warm-up gap)
     tenure: int = 0  # incremented whenever the followed identity is replaced or dropped
     blacklist: tuple[tuple[int, int], ...] = ()  # (track id, tenure it was added in), sorted by id
+    # unit appearance vector of each blacklisted ID as last seen beside the target (aligned with blacklist)
+    blacklist_looks: tuple[np.ndarray, ...] = ()
     pending_id: int | None = None  # candidate waiting for confirmation (confirm_frames > 1)
     pending_count: int = 0
     strikes: int = 0  # consecutive frames the kept target was above the drop gate
@@ -70,6 +72,7 @@ class ReidState:
             "updates": self.updates,
             "tenure": self.tenure,
             "blacklist": [list(item) for item in self.blacklist],
+            "blacklist_looks": [look.tolist() for look in self.blacklist_looks],
             "pending_id": self.pending_id,
             "pending_count": self.pending_count,
             "strikes": self.strikes,
@@ -92,6 +95,7 @@ class ReidState:
             updates=int(values["updates"]),
             tenure=int(values["tenure"]),
             blacklist=tuple((int(a), int(b)) for a, b in values["blacklist"]),
+            blacklist_looks=tuple(_readonly(np.asarray(v, dtype=np.float64)) for v in values["blacklist_looks"]),
             pending_id=values["pending_id"],
             pending_count=int(values["pending_count"]),
             strikes=int(values["strikes"]),
@@ -178,7 +182,7 @@ class CarpeId:
         row = {track_id: index for index, track_id in enumerate(ids)}
         dists = self.distances(state, vectors)
         threshold_used = state.lambda_d
-        blacklisted = state.blacklisted_ids
+        blacklisted = self._blocked(state, ids, vectors)
         excluded = set(faces.other_tracks)
 
         target: int | None = None
@@ -192,7 +196,8 @@ class CarpeId:
             if state.tracked_id is not None and state.tracked_id != target:
                 # The face contradicts the followed ID: what was learnt under it (its blacklist) is
                 # suspect, and the old ID is someone else if it is still in view.
-                state = self._new_tenure(state)
+                old = row.get(state.tracked_id)
+                state = self._new_tenure(state, None if old is None else vectors[old])
                 event = "face-switch"
             else:
                 event = "face"
@@ -221,7 +226,7 @@ class CarpeId:
         # 3. Re-identification (lines 12-19) when the target is not in view under its ID.
         min_dist: float | None = None
         if target is None and cfg.enabled and state.warm and state.updates >= cfg.warmup_updates:
-            blacklisted = state.blacklisted_ids
+            blacklisted = self._blocked(state, ids, vectors)
             chosen, min_dist, state = self._reidentify(state, ids, dists, blacklisted | excluded)
             if chosen is not None:
                 target, source, event = chosen, "reid", "reid"
@@ -255,8 +260,8 @@ class CarpeId:
                 # target's own distance; "paper" updates the threshold only on re-identification frames.
                 threshold_input = own if cfg.target_distance == "own" else min_dist
                 state = self._update(state, x, own, threshold_input)
-            if source in ("mot", "face") and cfg.blacklist:
-                state = self._blacklist_others(state, target, ids, boxes, row)
+            if cfg.blacklist and self._trusted(state if threshold_used is None else replace(state, lambda_d=threshold_used), source, distance):
+                state = self._blacklist_others(state, target, ids, boxes, vectors, row)
 
         outcome = ReidOutcome(
             target_id=target,
@@ -280,19 +285,22 @@ class CarpeId:
         """Lines 12-19: the nearest non-blacklisted track below lambda_d (ties: lowest id)."""
         cfg = self.config
         assert state.lambda_d is not None
-        best_id, best, second = None, math.inf, math.inf
+        best_id, best = None, math.inf
         for index, track_id in enumerate(ids):
-            if track_id in blocked:
-                continue
-            d = float(dists[index])
-            if d < best:
-                best_id, best, second = track_id, d, best
-            elif d < second:
-                second = d
-        if best_id is None or not best < state.lambda_d:
-            return None, None, replace(state, pending_id=None, pending_count=0)
+            if track_id not in blocked and float(dists[index]) < best:
+                best_id, best = track_id, float(dists[index])
+        # the runner-up is anyone else in view, blacklisted or not: it is how far the other people are
+        second = min((float(d) for t, d in zip(ids, dists, strict=True) if t != best_id), default=math.inf)
+        clear = math.isfinite(second) and best <= cfg.clear_winner_ratio * second
+        accepted = best < state.lambda_d
         # Documented addition: the best must be clearly better than the runner-up (1.0 = the paper).
-        if cfg.ratio_test < 1.0 and math.isfinite(second) and best > cfg.ratio_test * second:
+        if accepted and cfg.ratio_test < 1.0 and math.isfinite(second) and best > cfg.ratio_test * second:
+            accepted = False
+        # Documented addition: above lambda_d but below clear_winner_gate * lambda_d, a candidate is still
+        # accepted when it is much nearer the model than everybody else in view (0 = the paper: never).
+        if not accepted and cfg.clear_winner_gate > 0 and best < cfg.clear_winner_gate * state.lambda_d and clear:
+            accepted = True
+        if best_id is None or not accepted:
             return None, None, replace(state, pending_id=None, pending_count=0)
         # Documented addition: the same candidate must win confirm_frames frames in a row (1 = the paper).
         count = state.pending_count + 1 if state.pending_id == best_id else 1
@@ -310,6 +318,22 @@ class CarpeId:
             updates=1,
             lambda_d=self.config.initial_lambda_d if self.config.initial_lambda_d > 0 else None,
         )
+
+    def _trusted(self, state: ReidState, source: DecisionSource, distance: float | None) -> bool:
+        """Whether this frame's target is sure enough to call everyone else a distractor.
+
+        The paper blacklists whenever the target keeps its MOT ID. Documented addition: with
+        blacklist_gate > 0, only while the kept target's distance is at most blacklist_gate * lambda_d,
+        so that a tracker ID swap (the kept ID now on somebody else) does not blacklist the real target.
+        """
+        if source == "face":
+            return True
+        if source != "mot":
+            return False
+        gate = self.config.blacklist_gate
+        if gate <= 0 or state.lambda_d is None or distance is None:
+            return True
+        return distance <= gate * state.lambda_d
 
     def _may_update(self, state: ReidState, source: DecisionSource, distance: float | None) -> bool:
         """Documented addition: skip the update when a kept target is far from the model (0 = the paper)."""
@@ -356,34 +380,94 @@ class CarpeId:
         )
 
     def _blacklist_others(
-        self, state: ReidState, target: int, ids: list[int], boxes: np.ndarray, row: dict[int, int]
+        self, state: ReidState, target: int, ids: list[int], boxes: np.ndarray, vectors: np.ndarray, row: dict[int, int]
     ) -> ReidState:
-        """Section III-B: while the target keeps its ID, everyone else in view is a distractor."""
+        """Section III-B: while the target keeps its ID, everyone else in view is a distractor.
+
+        Each entry also keeps the distractor's look (a running mean of its unit vectors), refreshed each
+        time it is seen beside the target, so that `_blocked` can tell when the tracker has handed the ID
+        to somebody else.
+        """
         target_box = boxes[row[target]]
-        entries = dict(state.blacklist)
+        entries = {track_id: (tenure, look) for (track_id, tenure), look in zip(state.blacklist, state.blacklist_looks, strict=True)}
         for track_id in ids:
-            if track_id == target or track_id in entries:
+            if track_id == target:
                 continue
             if self.config.blacklist_max_iou < 1.0 and _iou(boxes[row[track_id]], target_box) > self.config.blacklist_max_iou:
                 continue  # a second track on the target itself, not a distractor
-            entries[track_id] = state.tenure
-        return replace(state, blacklist=tuple(sorted(entries.items())))
+            seen = _unit(vectors[row[track_id]])
+            if track_id in entries:
+                tenure, look = entries[track_id]
+                if float(np.dot(look, seen)) >= self.config.blacklist_min_cos:
+                    seen = _unit(look + self.config.blacklist_look_alpha * (seen - look))
+                entries[track_id] = (tenure, _readonly(seen))
+            else:
+                entries[track_id] = (state.tenure, _readonly(seen))
+        ordered = sorted(entries.items())
+        return replace(
+            state,
+            blacklist=tuple((track_id, tenure) for track_id, (tenure, _) in ordered),
+            blacklist_looks=tuple(look for _, (_, look) in ordered),
+        )
 
-    def _new_tenure(self, state: ReidState) -> ReidState:
-        """Forget the blacklist entries gathered under the identity now known to be wrong."""
-        kept = tuple(item for item in state.blacklist if item[1] != state.tenure)
-        if state.tracked_id is not None:
-            kept = tuple(sorted(dict(kept) | {state.tracked_id: state.tenure + 1}.items()))
-        return replace(state, blacklist=kept, tenure=state.tenure + 1)
+    def _blocked(self, state: ReidState, ids: list[int], vectors: np.ndarray) -> frozenset[int]:
+        """The blacklisted IDs of this frame that still show the distractor they were blacklisted for.
+
+        Documented addition: a tracker can hand a distractor's ID to the target after a crossing. An ID
+        whose current look has cosine < blacklist_min_cos to its blacklisted look is no longer blocked
+        (blacklist_min_cos = -1 is the paper: an ID once blacklisted is blocked forever).
+        """
+        if self.config.blacklist_min_cos <= -1.0:
+            return state.blacklisted_ids
+        looks = {track_id: look for (track_id, _), look in zip(state.blacklist, state.blacklist_looks, strict=True)}
+        blocked = set()
+        for index, track_id in enumerate(ids):
+            look = looks.get(track_id)
+            if look is not None and float(np.dot(look, _unit(vectors[index]))) >= self.config.blacklist_min_cos:
+                blocked.add(track_id)
+        return frozenset(blocked)
+
+    def _new_tenure(self, state: ReidState, old_look: np.ndarray | None = None) -> ReidState:
+        """Forget the blacklist entries gathered under the identity now known to be wrong; the old ID itself
+        becomes a distractor, with the look it shows now (`old_look`), else the model's."""
+        keep = [i for i, (_, tenure) in enumerate(state.blacklist) if tenure != state.tenure]
+        entries = {state.blacklist[i][0]: (state.blacklist[i][1], state.blacklist_looks[i]) for i in keep}
+        look = old_look if old_look is not None else state.mu
+        if state.tracked_id is not None and look is not None:
+            entries[state.tracked_id] = (state.tenure + 1, _readonly(_unit(look)))
+        ordered = sorted(entries.items())
+        return replace(
+            state,
+            blacklist=tuple((track_id, tenure) for track_id, (tenure, _) in ordered),
+            blacklist_looks=tuple(look for _, (_, look) in ordered),
+            tenure=state.tenure + 1,
+        )
 
     def _drop(self, state: ReidState) -> ReidState:
-        """The kept ID is no longer the target: blacklist it, forget its tenure's blacklist, re-identify."""
-        state = self._new_tenure(state)
+        """The kept ID no longer looks like the target: let it go and re-identify.
+
+        It is not blacklisted: a drop can be wrong (an occluded crop), and a dropped target that looks
+        like itself again is re-adopted through the ordinary re-identification rule. The blacklist entries
+        gathered under it are forgotten when `drop_forgets_blacklist` is set.
+        """
+        if self.config.drop_forgets_blacklist:
+            state = self._new_tenure(replace(state, tracked_id=None))
         return replace(state, tracked_id=None, strikes=0, pending_id=None, pending_count=0)
 
     @staticmethod
     def _unblacklist(state: ReidState, track_id: int) -> ReidState:
-        return replace(state, blacklist=tuple(item for item in state.blacklist if item[0] != track_id))
+        keep = [i for i, (entry_id, _) in enumerate(state.blacklist) if entry_id != track_id]
+        return replace(
+            state,
+            blacklist=tuple(state.blacklist[i] for i in keep),
+            blacklist_looks=tuple(state.blacklist_looks[i] for i in keep),
+        )
+
+
+def _unit(vector: np.ndarray) -> np.ndarray:
+    vector = np.asarray(vector, dtype=np.float64)
+    norm = float(np.linalg.norm(vector))
+    return vector / norm if norm > 0 else vector
 
 
 def _iou(a: np.ndarray, b: np.ndarray) -> float:
