@@ -21,7 +21,10 @@ class DetectorConfig:
     score_threshold: float = 0.3  # obj * cls score a person box must reach
     nms_iou: float = 0.45
     min_box_height: float = 0.0  # pixels; smaller boxes are dropped
-    threads: int = 2
+    threads: int = 1
+    # Decode and detect the next frame in a background thread while the tracker, extractor and
+    # re-identifier work on this one. Outputs are identical either way; only throughput changes.
+    prefetch: bool = True
 
 
 @dataclass(frozen=True)
@@ -43,7 +46,9 @@ class ExtractorConfig:
     model: str = "osnet_x0_25_msmt17"
     backend: str = "torch"  # "torch" (trainable module, batched) or "onnx"
     batch_size: int = 16
-    threads: int = 2
+    # One intra-op thread: on 2 cores a batch of ~7 crops runs faster on one thread than on two (measured
+    # in benchmarks/pipeline_speed.py), and the other core is left to the prefetching detector.
+    threads: int = 1
     normalize: bool = True  # L2-normalise vectors (torchreid does this before matching)
 
 

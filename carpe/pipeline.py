@@ -6,8 +6,11 @@ state. Stage timings are measured for reporting only; nothing in a decision read
 
 from __future__ import annotations
 
+import queue
+import threading
 import time
 from collections import defaultdict
+from collections.abc import Iterable, Iterator
 from dataclasses import dataclass, replace
 from pathlib import Path
 
@@ -110,10 +113,26 @@ class Pipeline:
         self.baseline = Follower(config, target, reid_enabled=False) if with_baseline else None
         self.timings: dict[str, list[float]] = defaultdict(list)
 
-    def process(self, frame: Frame) -> FrameResult:
+    def frames_with_detections(self, frames: Iterable[Frame]) -> Iterator[tuple[Frame, Detections]]:
+        """(frame, detections) pairs; with detector.prefetch the detector runs one frame ahead in a thread."""
+        if not self.config.detector.prefetch:
+            for frame in frames:
+                yield frame, self._timed_detect(frame)
+            return
+        yield from prefetched(frames, self._timed_detect, depth=2)
+
+    def _timed_detect(self, frame: Frame) -> Detections:
+        start = time.perf_counter()  # timing for the benchmark only; never read by a decision
+        detections = self.detector.detect(frame)
+        self.timings["detector"].append(time.perf_counter() - start)
+        return detections
+
+    def process(self, frame: Frame, detections: Detections | None = None) -> FrameResult:
+        """All stages on one frame; `detections` when the detector already ran (see frames_with_detections)."""
         clock = time.perf_counter  # timing for the benchmark only; never read by a decision
         t0 = clock()
-        detections = self.detector.detect(frame)
+        if detections is None:
+            detections = self._timed_detect(frame)
         t1 = clock()
         tracks = self.tracker.update(detections)
         t2 = clock()
@@ -131,12 +150,11 @@ class Pipeline:
             baseline, _ = self.baseline.step(frame, tracks, embeddings, evidence)
         t5 = clock()
         for stage, seconds in (
-            ("detector", t1 - t0),
             ("tracker", t2 - t1),
             ("extractor", t3 - t2),
             ("faces", t4 - t3),
             ("reid", t5 - t4),
-            ("total", t5 - t0),
+            ("total", t5 - t0),  # the main thread's time per frame (with prefetch, the detector's is hidden)
         ):
             self.timings[stage].append(seconds)
         return FrameResult(
@@ -154,6 +172,46 @@ class Pipeline:
     def latency_summary(self) -> dict[str, float]:
         """Median milliseconds per frame of each stage."""
         return {stage: float(np.median(values) * 1000.0) for stage, values in self.timings.items() if values}
+
+
+def prefetched(items: Iterable, work, depth: int = 2) -> Iterator[tuple]:
+    """Yield (item, work(item)) in order, computing work() for the next items in a background thread.
+
+    Order is preserved and every item is processed exactly once, so the results are those of a plain loop.
+    An exception in the worker is re-raised in the consumer.
+    """
+    results: queue.Queue = queue.Queue(maxsize=depth)
+    stop = threading.Event()
+    done = object()
+
+    def worker() -> None:
+        try:
+            for item in items:
+                if stop.is_set():
+                    return
+                results.put((item, work(item)))
+            results.put(done)
+        except BaseException as error:  # handed to the consumer, which re-raises it
+            results.put(error)
+
+    thread = threading.Thread(target=worker, name="carpe-prefetch", daemon=True)
+    thread.start()
+    try:
+        while True:
+            entry = results.get()
+            if entry is done:
+                return
+            if isinstance(entry, BaseException):
+                raise entry
+            yield entry
+    finally:
+        stop.set()
+        while thread.is_alive():  # unblock a worker waiting on a full queue, then let it finish
+            try:
+                results.get(timeout=0.05)
+            except queue.Empty:
+                pass
+        thread.join()
 
 
 def _build_face_recognizer(config: PipelineConfig, target: TargetSpec):

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import itertools
+import time
 from contextlib import ExitStack
 from dataclasses import dataclass, field
 
@@ -23,6 +25,12 @@ class RunSummary:
     baseline: list[dict] | None = None
     events: dict[str, int] = field(default_factory=dict)
     latency_ms: dict[str, float] = field(default_factory=dict)
+    wall_s: float = 0.0  # wall time of the frame loop, for the throughput line only
+    track_count: int = 0
+
+    @property
+    def tracks_per_frame(self) -> float:
+        return self.track_count / max(1, self.frames)
 
     def describe(self) -> str:
         with_target = sum(1 for d in self.decisions if d["target_id"] is not None)
@@ -34,9 +42,8 @@ class RunSummary:
             "  events: " + (", ".join(f"{k} {v}" for k, v in sorted(self.events.items()) if k) or "none"),
             "  median latency (ms/frame): " + ", ".join(f"{k} {v:.1f}" for k, v in self.latency_ms.items()),
         ]
-        total = self.latency_ms.get("total")
-        if total:
-            lines.append(f"  pipeline throughput: {1000.0 / total:.1f} frames/s (median)")
+        if self.wall_s > 0:
+            lines.append(f"  end-to-end: {self.frames / self.wall_s:.1f} frames/s over {self.wall_s:.1f} s")
         return "\n".join(lines)
 
 
@@ -70,11 +77,12 @@ def run_pipeline(
 
             video_out = stack.enter_context(AnnotatedVideoWriter(video_path, info.fps, info.width, info.height))
         bar = stack.enter_context(tqdm(total=total, unit="frame", disable=not progress, desc="carpe run"))
-        for frame in source:
-            if max_frames is not None and frame.index >= max_frames:
-                break
-            result: FrameResult = pipeline.process(frame)
+        frames = source if max_frames is None else itertools.islice(source, max_frames)
+        started = time.perf_counter()  # throughput report only
+        for frame, detections in pipeline.frames_with_detections(frames):
+            result: FrameResult = pipeline.process(frame, detections)
             summary.frames += 1
+            summary.track_count += len(result.tracks)
             summary.decisions.append(result.decision.to_json_dict())
             summary.events[result.event] = summary.events.get(result.event, 0) + 1
             if decisions_out is not None:
@@ -89,5 +97,6 @@ def run_pipeline(
             if on_frame is not None:
                 on_frame(result)
             bar.update(1)
+    summary.wall_s = time.perf_counter() - started
     summary.latency_ms = pipeline.latency_summary()
     return summary

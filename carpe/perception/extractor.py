@@ -109,6 +109,8 @@ class TorchReidExtractor(_Extractor):
         self.weights_hash = models.sha256_of(self.model_path)
         # Process-wide, like every torch thread setting; a fixed count keeps CPU results reproducible.
         torch.set_num_threads(config.threads)
+        # Denormal floats are flushed to zero: about 10 % faster OSNet on this CPU, and just as fixed.
+        torch.set_flush_denormal(True)
         self.model = load_osnet_x0_25(self.model_path).eval()
         self.dim = self.model.feature_dim
 
