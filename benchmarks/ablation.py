@@ -13,7 +13,6 @@ import hashlib
 import json
 import os
 import sys
-from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -41,8 +40,12 @@ def cache_perception(video: Path, config: PipelineConfig, cache: Path) -> Path:
     from carpe.perception.extractor import build_extractor
     from carpe.perception.tracker import ByteTracker
 
-    stages = {"video": str(video), "detector": config.to_dict()["detector"], "tracker": config.to_dict()["tracker"],
-              "extractor": config.to_dict()["extractor"]}
+    stages = {
+        "video": str(video),
+        "detector": config.to_dict()["detector"],
+        "tracker": config.to_dict()["tracker"],
+        "extractor": config.to_dict()["extractor"],
+    }
     key = hashlib.sha256(json.dumps(stages, sort_keys=True).encode()).hexdigest()[:12]
     path = cache / f"{video.stem}-{key}.npz"
     if path.exists():
@@ -124,7 +127,11 @@ def main() -> int:
     for item in args.variant:
         name, _, body = item.partition(":")
         variants[name] = [kv for kv in body.split(",") if kv]
-    header = f"{'variant':34s} " + " ".join(f"{name:>22s}" for name in PETS_TARGETS) + f" {'mean correct':>13s} {'wrong %':>8s}"
+    header = (
+        f"{'variant':34s} "
+        + " ".join(f"{name:>22s}" for name in PETS_TARGETS)
+        + f" {'mean correct':>13s} {'wrong %':>8s}"
+    )
     print(header)
     print(f"{'':34s} " + " ".join(f"{'correct% / wrong fr':>22s}" for _ in PETS_TARGETS))
     for name, overrides in [("MOT only", [])] + list(variants.items()):
@@ -138,8 +145,11 @@ def main() -> int:
             correct.append(result["visible_correct_pct"])
             wrong += result["wrong"]
             reported += result["reported_frames"]
-        print(f"{name:34s} " + " ".join(f"{c:>22s}" for c in cells)
-              + f" {np.mean(correct):13.1f} {100.0 * wrong / max(1, reported):8.1f}")
+        print(
+            f"{name:34s} "
+            + " ".join(f"{c:>22s}" for c in cells)
+            + f" {np.mean(correct):13.1f} {100.0 * wrong / max(1, reported):8.1f}"
+        )
     return 0
 
 

@@ -43,7 +43,9 @@ def main() -> int:
             people.append(summary.tracks_per_frame)
         print(f"{name}: {summary.frames} frames, {statistics.mean(people):.1f} tracks/frame, {args.runs} runs")
         print("  median ms/frame: " + ", ".join(f"{s} {statistics.median(v):.1f}" for s, v in stages.items()))
-        print(f"  end-to-end: {statistics.median(fps):.1f} frames/s (median; runs: {', '.join(f'{v:.1f}' for v in fps)})")
+        print(
+            f"  end-to-end: {statistics.median(fps):.1f} frames/s (median; runs: {', '.join(f'{v:.1f}' for v in fps)})"
+        )
     return 0
 
 

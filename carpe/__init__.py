@@ -1,2 +1,3 @@
 """carpe: follow one person through a crowd."""
+
 __version__ = "0.1.0"

@@ -45,24 +45,57 @@ def main() -> None:
 
 @main.command()
 @click.argument("source")
-@click.option("--target", "target_text", default="auto", show_default=True,
-              help="Whom to follow: a MOT ID, auto, face:NAME or box:X,Y,W,H@FRAME.")
+@click.option(
+    "--target",
+    "target_text",
+    default="auto",
+    show_default=True,
+    help="Whom to follow: a MOT ID, auto, face:NAME or box:X,Y,W,H@FRAME.",
+)
 @click.option("--config", "config_path", type=click.Path(dir_okay=False), help="Pipeline config (TOML).")
-@click.option("--set", "overrides", multiple=True, metavar="KEY=VALUE", help="Override a config value, e.g. reid.threshold_k=2.5.")
-@click.option("--gallery", type=click.Path(dir_okay=False), help="Face gallery from `carpe faces enroll` (enables faces).")
-@click.option("--decisions", "decisions_path", type=click.Path(dir_okay=False), help="Write one JSON decision per frame.")
-@click.option("--baseline-decisions", "baseline_path", type=click.Path(dir_okay=False),
-              help="Also write the 'MOT only' decisions (no re-ID layer) of the same run.")
+@click.option(
+    "--set", "overrides", multiple=True, metavar="KEY=VALUE", help="Override a config value, e.g. reid.threshold_k=2.5."
+)
+@click.option(
+    "--gallery", type=click.Path(dir_okay=False), help="Face gallery from `carpe faces enroll` (enables faces)."
+)
+@click.option(
+    "--decisions", "decisions_path", type=click.Path(dir_okay=False), help="Write one JSON decision per frame."
+)
+@click.option(
+    "--baseline-decisions",
+    "baseline_path",
+    type=click.Path(dir_okay=False),
+    help="Also write the 'MOT only' decisions (no re-ID layer) of the same run.",
+)
 @click.option("--video", "video_path", type=click.Path(dir_okay=False), help="Write an annotated MP4.")
 @click.option("--max-frames", type=int, default=None, help="Stop after this many frames.")
 @click.option("--fps", type=float, default=None, help="Frame rate, when the source does not declare one.")
-@click.option("--gt", "gt_path", type=click.Path(exists=True, dir_okay=False), help="MOT gt.txt to score the run against.")
+@click.option(
+    "--gt", "gt_path", type=click.Path(exists=True, dir_okay=False), help="MOT gt.txt to score the run against."
+)
 @click.option("--target-ids", default=None, help="With --gt: the gt ids that are the target person, e.g. 1,19.")
-@click.option("--gt-boxes", type=click.Path(exists=True, dir_okay=False), help="Per-frame target boxes to score against.")
+@click.option(
+    "--gt-boxes", type=click.Path(exists=True, dir_okay=False), help="Per-frame target boxes to score against."
+)
 @click.option("--quiet", is_flag=True, help="No progress bar.")
 @_fail_cleanly
-def run(source, target_text, config_path, overrides, gallery, decisions_path, baseline_path, video_path,
-        max_frames, fps, gt_path, target_ids, gt_boxes, quiet):
+def run(
+    source,
+    target_text,
+    config_path,
+    overrides,
+    gallery,
+    decisions_path,
+    baseline_path,
+    video_path,
+    max_frames,
+    fps,
+    gt_path,
+    target_ids,
+    gt_boxes,
+    quiet,
+):
     """Run the live pipeline on SOURCE (video file, image-sequence folder or camera index)."""
     from carpe.runner import run_pipeline
 
@@ -151,8 +184,14 @@ def _fps_from_stamps(records: list[dict]) -> float:
 @main.command()
 @click.argument("source")
 @click.option("--seconds", type=float, default=3.0, show_default=True, help="How much of the start to look at.")
-@click.option("--out", "out_path", type=click.Path(dir_okay=False), default="targets.jpg", show_default=True,
-              help="Contact sheet image to write.")
+@click.option(
+    "--out",
+    "out_path",
+    type=click.Path(dir_okay=False),
+    default="targets.jpg",
+    show_default=True,
+    help="Contact sheet image to write.",
+)
 @click.option("--config", "config_path", type=click.Path(dir_okay=False), help="Pipeline config (TOML).")
 @click.option("--set", "overrides", multiple=True, metavar="KEY=VALUE")
 @_fail_cleanly

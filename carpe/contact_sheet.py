@@ -53,7 +53,9 @@ def make_contact_sheet(
         tile = cv2.resize(crop, (max(1, int(crop.shape[1] * scale)), max(1, int(crop.shape[0] * scale))))
         top, left = (n // columns) * (_TILE_H + 24), (n % columns) * _TILE_W
         sheet[top + 24 : top + 24 + tile.shape[0], left : left + tile.shape[1]] = tile
-        cv2.putText(sheet, f"id {track_id}", (left + 4, top + 17), cv2.FONT_HERSHEY_SIMPLEX, 0.55, (0, 0, 200), 1, cv2.LINE_AA)
+        cv2.putText(
+            sheet, f"id {track_id}", (left + 4, top + 17), cv2.FONT_HERSHEY_SIMPLEX, 0.55, (0, 0, 200), 1, cv2.LINE_AA
+        )
     Path(out_path).parent.mkdir(parents=True, exist_ok=True)
     if not cv2.imwrite(str(out_path), sheet):
         raise OSError(f"cannot write {out_path}")

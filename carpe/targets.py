@@ -1,10 +1,10 @@
 """How a user says whom to follow, and how that becomes a MOT ID.
 
-  `--target 7`                 follow MOT ID 7 (as the paper's user picks from the database)
-  `--target auto`              the largest person in the first frame that has people
-  `--target face:NAME`         whoever shows NAME's enrolled face (eqs. 5-8 of Kuroiwa et al.)
-  `--target box:X,Y,W,H@F`     the track that best overlaps this box at frame F (for evaluation
-                               against ground truth: a person picked at first appearance)
+`--target 7`                 follow MOT ID 7 (as the paper's user picks from the database)
+`--target auto`              the largest person in the first frame that has people
+`--target face:NAME`         whoever shows NAME's enrolled face (eqs. 5-8 of Kuroiwa et al.)
+`--target box:X,Y,W,H@F`     the track that best overlaps this box at frame F (for evaluation
+                             against ground truth: a person picked at first appearance)
 """
 
 from __future__ import annotations

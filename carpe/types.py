@@ -105,8 +105,10 @@ class Tracks:
             order = np.argsort(ids, kind="stable")
             if len(np.unique(ids)) != len(ids):
                 raise ValueError(f"Tracks: duplicate ids {ids.tolist()}")
-            ids, boxes, scores = (_frozen_array(a[order], a.dtype, a.shape[1:], n) for a, n in
-                                  ((ids, "ids"), (boxes, "boxes"), (scores, "scores")))
+            ids, boxes, scores = (
+                _frozen_array(a[order], a.dtype, a.shape[1:], n)
+                for a, n in ((ids, "ids"), (boxes, "boxes"), (scores, "scores"))
+            )
         _freeze(self, "ids", ids)
         _freeze(self, "boxes", boxes)
         _freeze(self, "scores", scores)

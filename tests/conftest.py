@@ -13,5 +13,7 @@ PETS_GT = DATA / "pets09-s2l1" / "gt" / "gt.txt"
 TUD_VIDEO = DATA / "tud-stadtmitte" / "TUD-Stadtmitte.mp4"
 FACES = DATA / "faces"
 
-needs_pets = pytest.mark.skipif(not PETS_VIDEO.exists(), reason=f"PETS09 data not found at {PETS_VIDEO} (set CARPE_DATA)")
+needs_pets = pytest.mark.skipif(
+    not PETS_VIDEO.exists(), reason=f"PETS09 data not found at {PETS_VIDEO} (set CARPE_DATA)"
+)
 needs_faces = pytest.mark.skipif(not FACES.is_dir(), reason=f"face data not found at {FACES} (set CARPE_DATA)")

@@ -41,7 +41,9 @@ def warm():
     rng = np.random.default_rng(1)
     target, distractor = person(10), person(20)
     state = CarpeId.select(ReidState(), 1)
-    state, outcomes = run(reid, state, [[(1, noisy(target, rng), 0), (2, noisy(distractor, rng), 100)] for _ in range(30)])
+    state, outcomes = run(
+        reid, state, [[(1, noisy(target, rng), 0), (2, noisy(distractor, rng), 100)] for _ in range(30)]
+    )
     assert all(o.target_id == 1 and o.source == "mot" for o in outcomes)
     return reid, state, rng, target, distractor
 
@@ -49,7 +51,9 @@ def warm():
 def test_id_jump_of_the_target_is_recovered(warm):
     reid, state, rng, target, distractor = warm
     # The tracker loses the target and gives it a new ID 3; distractor 2 stays.
-    state, outcomes = run(reid, state, [[(2, noisy(distractor, rng), 100), (3, noisy(target, rng), 5)] for _ in range(5)])
+    state, outcomes = run(
+        reid, state, [[(2, noisy(distractor, rng), 100), (3, noisy(target, rng), 5)] for _ in range(5)]
+    )
     assert outcomes[0].source == "reid" and outcomes[0].target_id == 3
     assert outcomes[0].distance < outcomes[0].threshold
     assert all(o.target_id == 3 and o.source == "mot" for o in outcomes[1:])
@@ -86,14 +90,18 @@ def test_no_reidentification_before_warmup():
 def test_mot_only_never_reidentifies(warm):
     _, state, rng, target, distractor = warm
     mot_only = CarpeId(ReidConfig(enabled=False))  # defaults otherwise: no re-identification at all
-    state, outcomes = run(mot_only, state, [[(2, noisy(distractor, rng), 100), (3, noisy(target, rng), 5)] for _ in range(5)])
+    state, outcomes = run(
+        mot_only, state, [[(2, noisy(distractor, rng), 100), (3, noisy(target, rng), 5)] for _ in range(5)]
+    )
     assert all(o.target_id is None for o in outcomes)
 
 
 def test_confirm_frames_delays_adoption(warm):
     _, state, rng, target, distractor = warm
     reid = CarpeId(paper_reid(sigma_floor=0.01, warmup_updates=10, confirm_frames=3))
-    state, outcomes = run(reid, state, [[(2, noisy(distractor, rng), 100), (3, noisy(target, rng), 5)] for _ in range(4)])
+    state, outcomes = run(
+        reid, state, [[(2, noisy(distractor, rng), 100), (3, noisy(target, rng), 5)] for _ in range(4)]
+    )
     assert [o.event for o in outcomes] == ["pending", "pending", "reid", "kept"]
     assert outcomes[2].target_id == 3
 
@@ -179,7 +187,10 @@ def test_clear_winner_above_lambda(warm):
     near = state.mu + direction * (2 * lam / reid.distances(state, np.array([state.mu + direction]))[0])
     assert reid.distances(state, np.array([near]))[0] == pytest.approx(2 * lam)
     state_paper, out = CarpeId(paper_reid(sigma_floor=0.01, warmup_updates=10)).step(
-        state, np.array([2, 5]), np.array([box(100), box(0)]), np.array([noisy(distractor, rng), near]))
+        state, np.array([2, 5]), np.array([box(100), box(0)]), np.array([noisy(distractor, rng), near])
+    )
     assert out.target_id is None  # the paper: above lambda_d, never
-    state, out = reid.step(state, np.array([2, 5]), np.array([box(100), box(0)]), np.array([noisy(distractor, rng), near]))
+    state, out = reid.step(
+        state, np.array([2, 5]), np.array([box(100), box(0)]), np.array([noisy(distractor, rng), near])
+    )
     assert out.target_id == 5 and out.source == "reid"

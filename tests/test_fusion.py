@@ -73,10 +73,20 @@ def test_enrolled_gallery_file(gallery):
 @pytest.mark.slow
 def test_target_face_follows_the_named_person_on_the_clip(gallery, tmp_path):
     out = tmp_path / "lin.jsonl"
-    result = CliRunner().invoke(main, [
-        "run", str(FACES / "short_hamilton_clip.mp4"), "--target", "face:lin-manuel-miranda",
-        "--gallery", str(gallery), "--decisions", str(out), "--quiet",
-    ])
+    result = CliRunner().invoke(
+        main,
+        [
+            "run",
+            str(FACES / "short_hamilton_clip.mp4"),
+            "--target",
+            "face:lin-manuel-miranda",
+            "--gallery",
+            str(gallery),
+            "--decisions",
+            str(out),
+            "--quiet",
+        ],
+    )
     assert result.exit_code == 0, result.output
     records = [json.loads(line) for line in out.read_text().splitlines()]
     assert len(records) == 275
@@ -97,10 +107,22 @@ def test_target_face_follows_the_named_person_on_the_clip(gallery, tmp_path):
 @needs_faces
 def test_target_face_of_the_other_person(gallery, tmp_path):
     out = tmp_path / "alex.jsonl"
-    result = CliRunner().invoke(main, [
-        "run", str(FACES / "short_hamilton_clip.mp4"), "--target", "face:alex-lacamoire",
-        "--gallery", str(gallery), "--decisions", str(out), "--quiet", "--max-frames", "12",
-    ])
+    result = CliRunner().invoke(
+        main,
+        [
+            "run",
+            str(FACES / "short_hamilton_clip.mp4"),
+            "--target",
+            "face:alex-lacamoire",
+            "--gallery",
+            str(gallery),
+            "--decisions",
+            str(out),
+            "--quiet",
+            "--max-frames",
+            "12",
+        ],
+    )
     assert result.exit_code == 0, result.output
     records = [json.loads(line) for line in out.read_text().splitlines()]
     face = [r for r in records if r["source"] == "face"]
@@ -112,8 +134,17 @@ def test_target_face_of_the_other_person(gallery, tmp_path):
 
 @needs_faces
 def test_unknown_target_name_is_a_clear_error(gallery):
-    result = CliRunner().invoke(main, [
-        "run", str(FACES / "short_hamilton_clip.mp4"), "--target", "face:nobody", "--gallery", str(gallery), "--quiet",
-    ])
+    result = CliRunner().invoke(
+        main,
+        [
+            "run",
+            str(FACES / "short_hamilton_clip.mp4"),
+            "--target",
+            "face:nobody",
+            "--gallery",
+            str(gallery),
+            "--quiet",
+        ],
+    )
     assert result.exit_code != 0
     assert "'nobody' is not enrolled" in result.output

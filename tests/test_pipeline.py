@@ -60,15 +60,26 @@ def test_decisions_file_matches_the_summary(pets_run):
 
 def test_two_runs_give_byte_identical_decision_files(tmp_path):
     for name in ("a", "b"):
-        run_pipeline(str(PETS_VIDEO), "box:499,158,31,75@0", decisions_path=str(tmp_path / f"{name}.jsonl"),
-                     max_frames=150, progress=False)
+        run_pipeline(
+            str(PETS_VIDEO),
+            "box:499,158,31,75@0",
+            decisions_path=str(tmp_path / f"{name}.jsonl"),
+            max_frames=150,
+            progress=False,
+        )
     assert (tmp_path / "a.jsonl").read_bytes() == (tmp_path / "b.jsonl").read_bytes()
 
 
 def test_prefetching_the_detector_changes_nothing(tmp_path):
     for name, prefetch in (("on", "true"), ("off", "false")):
-        run_pipeline(str(PETS_VIDEO), "auto", overrides=[f"detector.prefetch={prefetch}"],
-                     decisions_path=str(tmp_path / f"{name}.jsonl"), max_frames=60, progress=False)
+        run_pipeline(
+            str(PETS_VIDEO),
+            "auto",
+            overrides=[f"detector.prefetch={prefetch}"],
+            decisions_path=str(tmp_path / f"{name}.jsonl"),
+            max_frames=60,
+            progress=False,
+        )
     assert (tmp_path / "on.jsonl").read_bytes() == (tmp_path / "off.jsonl").read_bytes()
 
 

@@ -5,14 +5,16 @@ import math
 import numpy as np
 import pytest
 
-from carpe.config import ReidConfig, paper_reid
+from carpe.config import paper_reid
 from carpe.reid import maths
 from carpe.reid.carpe_id import CarpeId, ReidState
 
 
 def test_eq1_statistical_distance_by_hand():
     # z = ((1-0)/1, (2-0)/2) = (1, 1): d = sqrt((1 + 1) / 2) = 1
-    assert maths.statistical_distance(np.array([1.0, 2.0]), np.zeros(2), np.array([1.0, 2.0]), 1e-6) == pytest.approx(1.0)
+    assert maths.statistical_distance(np.array([1.0, 2.0]), np.zeros(2), np.array([1.0, 2.0]), 1e-6) == pytest.approx(
+        1.0
+    )
     # z = (3, 0, 0, 0): d = sqrt(9 / 4) = 1.5
     assert maths.statistical_distance(np.array([3.0, 0, 0, 0]), np.zeros(4), np.ones(4), 1e-6) == pytest.approx(1.5)
 
@@ -126,7 +128,9 @@ def test_state_round_trips_through_json_exactly():
     state = CarpeId.select(ReidState(), 1)
     rng = np.random.default_rng(0)
     for _ in range(5):
-        state, _ = reid.step(state, np.array([1, 2]), np.array([[0.0, 0, 10, 20], [50, 0, 60, 20]]), rng.normal(size=(2, 8)))
+        state, _ = reid.step(
+            state, np.array([1, 2]), np.array([[0.0, 0, 10, 20], [50, 0, 60, 20]]), rng.normal(size=(2, 8))
+        )
     restored = ReidState.from_dict(json.loads(json.dumps(state.to_dict())))
     assert restored == state
     np.testing.assert_array_equal(restored.mu, state.mu)

@@ -260,7 +260,9 @@ class CarpeId:
                 # target's own distance; "paper" updates the threshold only on re-identification frames.
                 threshold_input = own if cfg.target_distance == "own" else min_dist
                 state = self._update(state, x, own, threshold_input)
-            if cfg.blacklist and self._trusted(state if threshold_used is None else replace(state, lambda_d=threshold_used), source, distance):
+            if cfg.blacklist and self._trusted(
+                state if threshold_used is None else replace(state, lambda_d=threshold_used), source, distance
+            ):
                 state = self._blacklist_others(state, target, ids, boxes, vectors, row)
 
         outcome = ReidOutcome(
@@ -389,11 +391,17 @@ class CarpeId:
         to somebody else.
         """
         target_box = boxes[row[target]]
-        entries = {track_id: (tenure, look) for (track_id, tenure), look in zip(state.blacklist, state.blacklist_looks, strict=True)}
+        entries = {
+            track_id: (tenure, look)
+            for (track_id, tenure), look in zip(state.blacklist, state.blacklist_looks, strict=True)
+        }
         for track_id in ids:
             if track_id == target:
                 continue
-            if self.config.blacklist_max_iou < 1.0 and _iou(boxes[row[track_id]], target_box) > self.config.blacklist_max_iou:
+            if (
+                self.config.blacklist_max_iou < 1.0
+                and _iou(boxes[row[track_id]], target_box) > self.config.blacklist_max_iou
+            ):
                 continue  # a second track on the target itself, not a distractor
             seen = _unit(vectors[row[track_id]])
             if track_id in entries:

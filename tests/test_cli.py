@@ -1,0 +1,139 @@
+"""The `carpe` command line: help everywhere, clear errors, real runs on short real clips."""
+
+from __future__ import annotations
+
+import json
+import shutil
+
+import pytest
+from click.testing import CliRunner
+
+from carpe import models
+from carpe.cli import main
+from tests.conftest import PETS_GT, PETS_VIDEO, needs_pets
+
+COMMANDS = [
+    [],
+    ["run"],
+    ["eval"],
+    ["targets"],
+    ["faces"],
+    ["faces", "enroll"],
+    ["faces", "list"],
+    ["models"],
+    ["models", "list"],
+    ["models", "verify"],
+    ["models", "pull"],
+    ["config"],
+]
+
+
+@pytest.mark.parametrize("command", COMMANDS, ids=lambda c: " ".join(c) or "carpe")
+def test_every_command_has_help(command):
+    result = CliRunner().invoke(main, [*command, "--help"])
+    assert result.exit_code == 0, result.output
+    assert "Usage:" in result.output
+
+
+def test_models_verify_checks_every_registered_file():
+    result = CliRunner().invoke(main, ["models", "verify"])
+    if any(models.find(name) is None for name in models.REGISTRY):
+        pytest.skip("not every model file is present here")
+    assert result.exit_code == 0, result.output
+    assert result.output.count("OK ") == len(models.REGISTRY)
+
+
+def test_corrupt_model_is_a_clear_error_naming_file_and_hash(tmp_path, monkeypatch):
+    source = models.find("yolox_nano_416x416")
+    if source is None:
+        pytest.skip("YOLOX model not present")
+    broken = tmp_path / "yolox_nano_416x416.onnx"
+    shutil.copyfile(source, broken)
+    with broken.open("r+b") as handle:
+        handle.seek(1000)
+        handle.write(b"\x00" * 16)
+    monkeypatch.setenv("CARPE_MODELS", str(tmp_path))
+    result = CliRunner().invoke(main, ["models", "verify", "yolox_nano_416x416"])
+    assert result.exit_code == 1
+    assert str(broken) in result.output and models.entry("yolox_nano_416x416").sha256 in result.output
+    run = CliRunner().invoke(main, ["run", str(PETS_VIDEO), "--quiet", "--max-frames", "1"])
+    assert run.exit_code == 1 and "corrupted" in run.output and str(broken) in run.output
+
+
+def test_missing_model_is_a_clear_error(monkeypatch, tmp_path):
+    monkeypatch.setattr(models, "search_dirs", lambda: [tmp_path])
+    with pytest.raises(models.ModelError, match="not found: no file yolox_nano_416x416.onnx .sha256 695e750a"):
+        models.resolve("yolox_nano_416x416")
+
+
+def test_config_overrides_and_errors():
+    result = CliRunner().invoke(main, ["config", "--set", "reid.threshold_k=3"])
+    assert result.exit_code == 0 and json.loads(result.output)["reid"]["threshold_k"] == 3.0
+    bad = CliRunner().invoke(main, ["config", "--set", "reid.no_such_key=1"])
+    assert bad.exit_code == 1 and "unknown key 'no_such_key'" in bad.output
+    wrong_type = CliRunner().invoke(main, ["config", "--set", "reid.confirm_frames=many"])
+    assert wrong_type.exit_code == 1 and "expected int" in wrong_type.output
+
+
+@needs_pets
+def test_run_then_eval_on_a_short_clip(tmp_path):
+    decisions = tmp_path / "d.jsonl"
+    video = tmp_path / "annotated.mp4"
+    result = CliRunner().invoke(
+        main,
+        [
+            "run",
+            str(PETS_VIDEO),
+            "--target",
+            "box:633,242,42,81@0",
+            "--max-frames",
+            "40",
+            "--quiet",
+            "--decisions",
+            str(decisions),
+            "--video",
+            str(video),
+        ],
+    )
+    assert result.exit_code == 0, result.output
+    assert "40 frames at 10 fps" in result.output
+    assert video.stat().st_size > 10_000
+    import cv2
+
+    capture = cv2.VideoCapture(str(video))
+    assert int(capture.get(cv2.CAP_PROP_FRAME_COUNT)) == 40
+    capture.release()
+    evaluated = CliRunner().invoke(
+        main, ["eval", str(decisions), "--gt", str(PETS_GT), "--target-ids", "1,19", "--json"]
+    )
+    assert evaluated.exit_code == 0, evaluated.output
+    figures = json.loads(evaluated.output)["d.jsonl"]
+    assert figures["frames"] == 40 and figures["visible_frames"] == 40
+    # measured 57.5 %: followed by its MOT ID for 2 s, then occluded by the lamp post and lost until frame 64
+    assert 50.0 <= figures["visible_correct_pct"] <= 70.0
+    # the rest are frames where the kept box, cut by the lamp post, overlaps the gt box by IoU < 0.5
+    assert figures["wrong"] <= 20 and figures["reidentifications"] == 0
+
+
+@needs_pets
+def test_targets_contact_sheet(tmp_path):
+    sheet = tmp_path / "sheet.jpg"
+    result = CliRunner().invoke(main, ["targets", str(PETS_VIDEO), "--seconds", "1", "--out", str(sheet)])
+    assert result.exit_code == 0, result.output
+    import cv2
+
+    image = cv2.imread(str(sheet))
+    assert image is not None and image.shape[0] >= 200
+    assert result.output.count("  id ") == 3  # the three people of PETS's first second (gt ids 9, 15, 19)
+
+
+@needs_pets
+def test_eval_needs_ground_truth(tmp_path):
+    decisions = tmp_path / "d.jsonl"
+    decisions.write_text(
+        '{"frame":0,"stamp_ns":0,"target_id":null,"box":null,"source":"none","distance":null,"threshold":null}\n'
+    )
+    result = CliRunner().invoke(main, ["eval", str(decisions)])
+    assert result.exit_code != 0 and "--gt" in result.output
+    result = CliRunner().invoke(main, ["eval", str(decisions), "--gt", str(PETS_GT)])
+    assert result.exit_code != 0 and "--target-ids" in result.output
