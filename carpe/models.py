@@ -11,6 +11,7 @@ Every resolved file is checked against its sha256 before use; a mismatch is an e
 from __future__ import annotations
 
 import hashlib
+import importlib.util
 import os
 import shutil
 import tempfile
@@ -28,6 +29,7 @@ class ModelEntry:
     licence: str
     kind: str  # detector / reid / face-detector / face-embedding
     description: str
+    package: str = ""  # a Python package whose models/ folder ships the file (searched last)
 
 
 REGISTRY: dict[str, ModelEntry] = {
@@ -124,6 +126,26 @@ REGISTRY: dict[str, ModelEntry] = {
             "YuNet face detector for cv2.FaceDetectorYN",
         ),
         ModelEntry(
+            "dlib_face_recognition_resnet_v1",
+            "dlib_face_recognition_resnet_model_v1.dat",
+            "55533b28a95800a551ba546ba62fe69625c7e95a7061c338adffead08719da30",
+            "https://pypi.org/project/face-recognition-models/0.3.0/",
+            "CC0-1.0",
+            "face-embedding",
+            "dlib ResNet face embedding (128-d), as face_recognition uses",
+            package="face_recognition_models",
+        ),
+        ModelEntry(
+            "dlib_shape_predictor_5",
+            "shape_predictor_5_face_landmarks.dat",
+            "c4b1e9804792707d3a405c2c16a80a20269e6675021f64a41d30fffafbc41888",
+            "https://pypi.org/project/face-recognition-models/0.3.0/",
+            "CC0-1.0",
+            "face-embedding",
+            "dlib 5-point face landmarks, aligns faces for the embedding",
+            package="face_recognition_models",
+        ),
+        ModelEntry(
             "ultraface_slim_320",
             "version-slim-320.onnx",
             "e9adbd0f920ddcce9368434c4d34d72520dc0c19b526fd44b4ef49bde2c3b1a8",
@@ -185,11 +207,23 @@ def entry(name: str) -> ModelEntry:
 def find(name: str) -> Path | None:
     """The first existing file for `name` in the search folders (not yet verified), or None."""
     model = entry(name)
-    for folder in search_dirs():
+    folders = search_dirs()
+    if model.package:
+        folders.append(_package_models_dir(model.package))
+    for folder in folders:
         path = folder / model.filename
         if path.is_file():
             return path
     return None
+
+
+def _package_models_dir(package: str) -> Path:
+    # find_spec locates the package without importing it (face_recognition_models imports the
+    # deprecated pkg_resources on import).
+    spec = importlib.util.find_spec(package)
+    if spec is None or not spec.submodule_search_locations:
+        return Path(package) / "models"  # not installed: a path that does not exist
+    return Path(next(iter(spec.submodule_search_locations))) / "models"
 
 
 def verify(name: str, path: Path) -> None:

@@ -10,7 +10,6 @@ YuNet box is turned into the box the dlib landmark model expects.
 
 from __future__ import annotations
 
-import importlib.util
 import json
 import math
 from collections.abc import Iterable, Sequence
@@ -44,9 +43,9 @@ YUNET_TOP_K = 5000  # candidates kept before NMS (OpenCV's default)
 # under 0.5), Alex's small three-quarter face at the piano at 0.19-0.47. 0.5 is about 50 degrees of yaw.
 MAX_FACE_TURN = 0.5
 
-# dlib model files shipped by the face_recognition_models package.
-_PREDICTOR_FILE = "shape_predictor_5_face_landmarks.dat"
-_ENCODER_FILE = "dlib_face_recognition_resnet_model_v1.dat"
+# dlib model files shipped by the face_recognition_models package (registered in carpe.models).
+_PREDICTOR_FILE = "dlib_shape_predictor_5"
+_ENCODER_FILE = "dlib_face_recognition_resnet_v1"
 
 
 class FaceError(ValueError):
@@ -57,16 +56,9 @@ class GalleryError(FaceError):
     """A gallery file is missing or malformed, a vector has the wrong length, or the gallery is empty."""
 
 
-def _dlib_model_path(filename: str) -> Path:
-    # find_spec locates the package without importing it: its __init__ imports pkg_resources, which
-    # warns on import and is gone from setuptools >= 81.
-    spec = importlib.util.find_spec("face_recognition_models")
-    if spec is None or not spec.submodule_search_locations:
-        raise FaceError("package face_recognition_models is not installed (it holds the dlib face models)")
-    path = Path(next(iter(spec.submodule_search_locations))) / "models" / filename
-    if not path.is_file():
-        raise FaceError(f"dlib model file {path} is missing from face_recognition_models")
-    return path
+def _dlib_model_path(name: str) -> Path:
+    """A dlib model from the store (shipped by face_recognition_models), checked by sha256."""
+    return models.resolve(name)
 
 
 def face_turn(landmarks: np.ndarray) -> np.ndarray:
