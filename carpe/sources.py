@@ -50,17 +50,7 @@ class VideoSource:
         self.info = SourceInfo(f"video:{self.path.name}", self.fps, first.shape[1], first.shape[0], count or None)
 
     def __iter__(self) -> Iterator[Frame]:
-        capture = cv2.VideoCapture(str(self.path))
-        try:
-            index = 0
-            while True:
-                ok, image = capture.read()
-                if not ok:
-                    break
-                yield Frame(index=index, stamp_ns=stamp_ns(index, self.fps), image=image)
-                index += 1
-        finally:
-            capture.release()
+        return _read_capture(cv2.VideoCapture(str(self.path)), self.fps)
 
 
 class ImageSequenceSource:
@@ -109,17 +99,7 @@ class CameraSource:
         self.info = SourceInfo(f"camera:{index}", self.fps, first.shape[1], first.shape[0], None)
 
     def __iter__(self) -> Iterator[Frame]:
-        capture = cv2.VideoCapture(self.index)
-        try:
-            index = 0
-            while True:
-                ok, image = capture.read()
-                if not ok:
-                    break
-                yield Frame(index=index, stamp_ns=stamp_ns(index, self.fps), image=image)
-                index += 1
-        finally:
-            capture.release()
+        return _read_capture(cv2.VideoCapture(self.index), self.fps)
 
 
 Source = VideoSource | ImageSequenceSource | CameraSource
@@ -129,6 +109,20 @@ def stamp_ns(index: int, fps: float) -> int:
     """Source time of frame `index` in nanoseconds; computed from the index (not by adding a rounded
     period each frame) so that long sessions do not drift."""
     return int(round(index * 1e9 / fps))
+
+
+def _read_capture(capture: cv2.VideoCapture, fps: float) -> Iterator[Frame]:
+    """Frames of an OpenCV capture until it ends, stamped from their index."""
+    try:
+        index = 0
+        while True:
+            ok, image = capture.read()
+            if not ok:
+                break
+            yield Frame(index=index, stamp_ns=stamp_ns(index, fps), image=image)
+            index += 1
+    finally:
+        capture.release()
 
 
 def _read_image(path: Path):

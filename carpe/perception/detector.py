@@ -15,10 +15,10 @@ from pathlib import Path
 
 import cv2
 import numpy as np
-import onnxruntime as ort
 
 from carpe import models
 from carpe.config import DetectorConfig
+from carpe.perception.onnx import cpu_session
 from carpe.types import Detections, Frame
 
 STRIDES: tuple[int, ...] = (8, 16, 32)
@@ -120,11 +120,7 @@ class YoloxDetector:
     def __init__(self, config: DetectorConfig, model_path: Path | None = None):
         self.config = config
         self.model_path = Path(model_path) if model_path is not None else models.resolve(config.model)
-        options = ort.SessionOptions()
-        options.intra_op_num_threads = config.threads
-        options.inter_op_num_threads = 1
-        options.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
-        self.session = ort.InferenceSession(str(self.model_path), options, providers=["CPUExecutionProvider"])
+        self.session = cpu_session(self.model_path, config.threads)
         model_input = self.session.get_inputs()[0]
         self.input_name = model_input.name
         expected = [1, 3, config.input_size, config.input_size]

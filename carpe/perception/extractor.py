@@ -16,11 +16,11 @@ from pathlib import Path
 
 import cv2
 import numpy as np
-import onnxruntime as ort
 import torch
 
 from carpe import models
 from carpe.config import ExtractorConfig
+from carpe.perception.onnx import cpu_session
 from carpe.perception.osnet import load_osnet_x0_25
 from carpe.types import Embeddings, Frame, Tracks
 
@@ -138,11 +138,7 @@ class OnnxReidExtractor(_Extractor):
         self.config = config
         self.model_path = Path(model_path) if model_path is not None else models.resolve(config.model)
         self.weights_hash = models.sha256_of(self.model_path)
-        options = ort.SessionOptions()
-        options.intra_op_num_threads = config.threads
-        options.inter_op_num_threads = 1
-        options.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
-        self.session = ort.InferenceSession(str(self.model_path), options, providers=["CPUExecutionProvider"])
+        self.session = cpu_session(self.model_path, config.threads)
         model_input = self.session.get_inputs()[0]
         self.input_name = model_input.name
         shape = list(model_input.shape)
