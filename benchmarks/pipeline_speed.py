@@ -29,7 +29,15 @@ def main() -> int:
     parser.add_argument("--runs", type=int, default=3)
     parser.add_argument("--frames", type=int, default=300)
     parser.add_argument("--set", dest="overrides", action="append", default=[], help="config override key=value")
+    parser.add_argument(
+        "--versus",
+        default="",
+        help="comma-separated overrides of a second variant, run alternately "
+        "with the first on PETS; prints the fps ratio, e.g. detector.prefetch=false,extractor.threads=2",
+    )
     args = parser.parse_args()
+    if args.versus:
+        return versus(args)
     for name, (video, target) in SEQUENCES.items():
         if not video.exists():
             print(f"{name}: no data at {video}", file=sys.stderr)
@@ -46,6 +54,21 @@ def main() -> int:
         print(
             f"  end-to-end: {statistics.median(fps):.1f} frames/s (median; runs: {', '.join(f'{v:.1f}' for v in fps)})"
         )
+    return 0
+
+
+def versus(args) -> int:
+    """Alternate the two variants run by run on PETS, so that both see the same machine noise."""
+    video, target = SEQUENCES["PETS09-S2L1"]
+    other = args.overrides + [kv for kv in args.versus.split(",") if kv]
+    fps: dict[str, list[float]] = {"default": [], "versus": []}
+    for _ in range(args.runs):
+        for name, overrides in (("default", args.overrides), ("versus", other)):
+            summary = run_pipeline(str(video), target, overrides=overrides, max_frames=args.frames, progress=False)
+            fps[name].append(summary.frames / summary.wall_s)
+    a, b = statistics.median(fps["default"]), statistics.median(fps["versus"])
+    print(f"PETS09-S2L1, {args.frames} frames, {args.runs} alternating runs each")
+    print(f"  default: {a:.1f} frames/s   {args.versus}: {b:.1f} frames/s   ratio default/versus {a / b:.2f}")
     return 0
 
 
