@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import os
 import sys
 from pathlib import Path
 
@@ -29,6 +30,8 @@ def _fail_cleanly(function):
         try:
             return function(*args, **kwargs)
         except (ConfigError, ModelError, SourceError, TargetError, ValueError, OSError) as error:
+            if os.environ.get("CARPE_DEBUG"):
+                raise  # the full traceback, for bug reports
             raise CarpeError(str(error)) from error
 
     return wrapper
@@ -37,7 +40,10 @@ def _fail_cleanly(function):
 @click.group(context_settings={"help_option_names": ["-h", "--help"]})
 @click.version_option(__version__, prog_name="carpe")
 def main() -> None:
-    """carpe: follow one person through a crowd (CARPE-ID re-identification with face fusion)."""
+    """carpe: follow one person through a crowd (CARPE-ID re-identification with face fusion).
+
+    Errors are printed in one line; set CARPE_DEBUG=1 for the full traceback.
+    """
 
 
 # -- run ------------------------------------------------------------------------------------------
