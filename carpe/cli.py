@@ -123,14 +123,16 @@ def run(
     if ground_truth is not None:
         from replay.metrics import evaluate, format_table
 
-        results = {"CARPE-ID": evaluate(summary.decisions, ground_truth, summary.fps, summary.frames)}
+        gt, others = ground_truth
+        results = {"CARPE-ID": evaluate(summary.decisions, gt, summary.fps, summary.frames, others=others)}
         if summary.baseline is not None:
-            results["MOT only"] = evaluate(summary.baseline, ground_truth, summary.fps, summary.frames)
+            results["MOT only"] = evaluate(summary.baseline, gt, summary.fps, summary.frames, others=others)
         click.echo(format_table(results))
 
 
 def _load_ground_truth(gt_path, target_ids, gt_boxes):
-    from replay.metrics import load_gt_boxes, load_mot_gt
+    """(target boxes by frame, everybody else's boxes by frame or None), or None without ground truth."""
+    from replay.metrics import load_gt_boxes, load_mot_gt, load_mot_others
 
     if gt_path and gt_boxes:
         raise CarpeError("give --gt or --gt-boxes, not both")
@@ -141,9 +143,9 @@ def _load_ground_truth(gt_path, target_ids, gt_boxes):
             ids = [int(v) for v in target_ids.split(",") if v.strip()]
         except ValueError:
             raise CarpeError(f"--target-ids {target_ids!r}: expected comma-separated integers") from None
-        return load_mot_gt(gt_path, ids)
+        return load_mot_gt(gt_path, ids), load_mot_others(gt_path, ids)
     if gt_boxes:
-        return load_gt_boxes(gt_boxes)
+        return load_gt_boxes(gt_boxes), None
     return None
 
 
@@ -166,11 +168,12 @@ def eval_(decisions, gt_path, target_ids, gt_boxes, fps, as_json):
     ground_truth = _load_ground_truth(gt_path, target_ids, gt_boxes)
     if ground_truth is None:
         raise CarpeError("give --gt with --target-ids, or --gt-boxes")
+    gt, others = ground_truth
     results = {}
     for path in decisions:
         records = read_decisions(path)
         rate = fps or _fps_from_stamps(records)
-        results[Path(path).name] = evaluate(records, ground_truth, rate, len(records))
+        results[Path(path).name] = evaluate(records, gt, rate, len(records), others=others)
     if as_json:
         click.echo(json.dumps({name: result.to_dict() for name, result in results.items()}, indent=2))
     else:

@@ -94,6 +94,25 @@ def load_mot_gt(path: str | Path, target_ids: Sequence[int]) -> dict[int, Box]:
     return {frame: best[frame][1] for frame in sorted(best)}
 
 
+def load_mot_others(path: str | Path, target_ids: Sequence[int]) -> dict[int, list[Box]]:
+    """Everybody but the target in a MOT gt file: {0-based frame: [x1y1x2y2, ...]} (rows in file order)."""
+    excluded = {int(track_id) for track_id in target_ids}
+    others: dict[int, list[Box]] = {}
+    with Path(path).open(encoding="utf-8") as handle:
+        for number, line in enumerate(handle, 1):
+            fields = line.strip().split(",")
+            if len(fields) < 6:
+                continue
+            try:
+                frame, track_id = int(float(fields[0])), int(float(fields[1]))
+                x, y, w, h = (float(v) for v in fields[2:6])
+            except ValueError:
+                raise ValueError(f"{path}:{number}: not a MOT row") from None
+            if track_id not in excluded:
+                others.setdefault(frame - 1, []).append((x, y, x + w, y + h))
+    return others
+
+
 def load_gt_boxes(path: str | Path) -> dict[int, Box]:
     """Per-frame target boxes, one line per frame: `frame x y w h` (spaces or commas).
 
@@ -164,6 +183,7 @@ class EvalResult:
     f1: float | None
     wrong_pct_of_reported: float | None  # 100 * wrong / reported
     wrong_pct_of_frames: float | None  # 100 * wrong / frames
+    wrong_on_other_person: int | None  # wrong frames whose box is another gt person's (None: not known)
     id_switches: int  # reported target_id changed to a different id (null gaps ignored)
     reidentifications: int  # frames with source "reid"
     reid_delay_count: int  # recovered waits
@@ -226,6 +246,7 @@ def evaluate(
     fps: float,
     num_frames: int | None = None,
     iou_threshold: float = 0.5,
+    others: Mapping[int, Sequence[Sequence[float]]] | None = None,
 ) -> EvalResult:
     """Score `decisions` (records of `read_decisions`, or Decisions) against `gt` {0-based frame: x1y1x2y2}.
 
@@ -242,6 +263,9 @@ def evaluate(
       long they were open;
     * tracking lengths: runs of consecutive frames reporting the same non-null target_id, broken by a
       null, another id or a frame without a record; length = frames / fps seconds.
+    * wrong_on_other_person (only with `others`, {frame: boxes of everybody else in the gt}): the wrong
+      frames whose box is another person's (IoU >= iou_threshold with one of theirs), as opposed to a
+      box on the target that overlaps its gt box too little (occlusion) or a box on nobody annotated.
     """
     if not fps > 0:
         raise ValueError(f"evaluate: fps must be positive, got {fps}")
@@ -261,7 +285,7 @@ def evaluate(
     visible: list[bool] = []
     tp: list[bool] = []
     ids: list[int | None] = []
-    counts = dict(tp=0, tn=0, wrong_visible=0, wrong_absent=0, missed=0)
+    counts = dict(tp=0, tn=0, wrong_visible=0, wrong_absent=0, missed=0, on_other=0)
     for t in range(num_frames):
         record = by_frame.get(t)
         box = None if record is None else record["box"]
@@ -273,6 +297,9 @@ def evaluate(
             counts["missed"] += 1
         else:
             counts["tp" if hit else "wrong_visible"] += 1
+        if box is not None and not hit and others is not None:
+            if any(iou(box, other) >= iou_threshold for other in others.get(t, ())):
+                counts["on_other"] += 1
         visible.append(target is not None)
         tp.append(hit)
         ids.append(None if record is None else record["target_id"])
@@ -321,6 +348,7 @@ def evaluate(
         f1=_ratio(2 * tp_n, reported + visible_n),
         wrong_pct_of_reported=_ratio(wrong, reported, 100.0),
         wrong_pct_of_frames=_ratio(wrong, num_frames, 100.0),
+        wrong_on_other_person=None if others is None else counts["on_other"],
         id_switches=id_switches,
         reidentifications=reidentifications,
         reid_delay_count=len(delays),
@@ -343,7 +371,7 @@ _ROWS: tuple[tuple[str, str, str], ...] = (
     ("visible frames", "visible_frames", "d"),
     ("reported frames", "reported_frames", "d"),
     ("correct", "correct", "d"),
-    ("wrong (wrong person)", "wrong", "d"),
+    ("wrong (box not on the target)", "wrong", "d"),
     ("missed", "missed", "d"),
     ("visible frames correct %", "visible_correct_pct", ".1f"),
     ("precision", "precision", ".3f"),
@@ -351,6 +379,7 @@ _ROWS: tuple[tuple[str, str, str], ...] = (
     ("F1", "f1", ".3f"),
     ("wrong % of reported", "wrong_pct_of_reported", ".1f"),
     ("wrong % of frames", "wrong_pct_of_frames", ".1f"),
+    ("  of them on another person", "wrong_on_other_person", "d"),
     ("target id switches", "id_switches", "d"),
     ("re-identifications", "reidentifications", "d"),
     ("re-ID delay count", "reid_delay_count", "d"),

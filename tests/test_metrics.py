@@ -387,3 +387,28 @@ def test_mot_only_on_real_tracker_results(tmp_path):
     assert (len(mine), hits, result.missed) == (147, 147, 572)
     assert result.waits == (Wait("reappear", 223, None, 572, "end"),)
     assert isinstance(result, EvalResult)
+
+
+def test_wrong_frames_on_another_person_by_hand():
+    from replay.metrics import evaluate
+
+    target = {0: (0, 0, 10, 10), 1: (0, 0, 10, 10), 2: (0, 0, 10, 10)}
+    others = {0: [(50, 0, 60, 10)], 1: [(50, 0, 60, 10)], 2: [(50, 0, 60, 10)], 3: [(50, 0, 60, 10)]}
+    decisions = [
+        {"frame": 0, "box": [0, 0, 10, 10], "target_id": 1, "source": "mot"},  # correct
+        {"frame": 1, "box": [50, 0, 60, 10], "target_id": 2, "source": "reid"},  # on the other person
+        {"frame": 2, "box": [0, 0, 10, 3], "target_id": 2, "source": "mot"},  # on the target, IoU 0.3: poor box
+        {"frame": 3, "box": [51, 0, 61, 10], "target_id": 2, "source": "mot"},  # target absent, other person
+    ]
+    result = evaluate(decisions, target, fps=1.0, num_frames=4, others=others)
+    assert result.wrong == 3
+    assert result.wrong_on_other_person == 2
+    assert evaluate(decisions, target, fps=1.0, num_frames=4).wrong_on_other_person is None
+
+
+def test_load_mot_others_excludes_the_target(tmp_path):
+    from replay.metrics import load_mot_others
+
+    gt = tmp_path / "gt.txt"
+    gt.write_text("1,1,0,0,10,10,1,-1,-1,-1\n1,2,50,0,10,10,1,-1,-1,-1\n2,3,5,5,1,1,1,-1,-1,-1\n")
+    assert load_mot_others(gt, [1]) == {0: [(50.0, 0.0, 60.0, 10.0)], 1: [(5.0, 5.0, 6.0, 6.0)]}
