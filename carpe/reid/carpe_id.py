@@ -254,15 +254,13 @@ class CarpeId:
             x = np.asarray(vectors[row[target]], dtype=np.float64)
             if state.mu is None:
                 state = self._initialise(state, x)
-            elif self._may_update(state, source, distance):
+            elif self._may_update(source, distance, threshold_used):
                 own = distance if distance is not None else 0.0
                 # Gap: line 26 feeds min_dist, still MAX_FLOAT when the target kept its ID. "own" uses the
                 # target's own distance; "paper" updates the threshold only on re-identification frames.
                 threshold_input = own if cfg.target_distance == "own" else min_dist
                 state = self._update(state, x, own, threshold_input)
-            if cfg.blacklist and self._trusted(
-                state if threshold_used is None else replace(state, lambda_d=threshold_used), source, distance
-            ):
+            if cfg.blacklist and self._trusted(source, distance, threshold_used):
                 state = self._blacklist_others(state, target, ids, boxes, vectors, row)
 
         outcome = ReidOutcome(
@@ -321,7 +319,7 @@ class CarpeId:
             lambda_d=self.config.initial_lambda_d if self.config.initial_lambda_d > 0 else None,
         )
 
-    def _trusted(self, state: ReidState, source: DecisionSource, distance: float | None) -> bool:
+    def _trusted(self, source: DecisionSource, distance: float | None, threshold: float | None) -> bool:
         """Whether this frame's target is sure enough to call everyone else a distractor.
 
         The paper blacklists whenever the target keeps its MOT ID. Documented addition: with
@@ -333,17 +331,16 @@ class CarpeId:
         if source != "mot":
             return False
         gate = self.config.blacklist_gate
-        if gate <= 0 or state.lambda_d is None or distance is None:
+        if gate <= 0 or threshold is None or distance is None:
             return True
-        return distance <= gate * state.lambda_d
+        return distance <= gate * threshold
 
-    def _may_update(self, state: ReidState, source: DecisionSource, distance: float | None) -> bool:
+    def _may_update(self, source: DecisionSource, distance: float | None, threshold: float | None) -> bool:
         """Documented addition: skip the update when a kept target is far from the model (0 = the paper)."""
         gate = self.config.update_gate
-        if gate <= 0 or source != "mot" or not state.warm or distance is None:
+        if gate <= 0 or source != "mot" or threshold is None or distance is None:
             return True
-        assert state.lambda_d is not None
-        return distance <= gate * state.lambda_d
+        return distance <= gate * threshold
 
     def _update(self, state: ReidState, x: np.ndarray, distance: float, threshold_input: float | None) -> ReidState:
         cfg = self.config
