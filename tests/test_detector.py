@@ -2,9 +2,6 @@
 
 from __future__ import annotations
 
-import os
-from pathlib import Path
-
 import cv2
 import numpy as np
 import pytest
@@ -14,8 +11,8 @@ from carpe import models
 from carpe.config import DetectorConfig
 from carpe.perception.detector import YoloxDetector, box_iou, decode, letterbox, make_grid, nms, postprocess
 from carpe.types import Frame
+from tests.conftest import DATA
 
-DATA = Path(os.environ.get("CARPE_DATA", Path(__file__).resolve().parents[1].parent / "shared" / "data"))
 PETS = DATA / "pets09-s2l1"
 
 # Measured: recall 0.957 (111 of 116 gt boxes) on every 40th PETS frame, 0.910 over all 795 frames

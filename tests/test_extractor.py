@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import os
 from pathlib import Path
 
 import cv2
@@ -24,8 +23,8 @@ from carpe.perception.extractor import (
 )
 from carpe.perception.osnet import OSBlock, OSNet, load_osnet_x0_25, osnet_x0_25
 from carpe.types import Frame, Tracks
+from tests.conftest import DATA
 
-DATA = Path(os.environ.get("CARPE_DATA", Path(__file__).resolve().parents[1].parent / "shared" / "data"))
 PETS = DATA / "pets09-s2l1"
 PETS_FRAMES = tuple(range(0, 795, 50))  # 16 frames spread over the whole sequence
 # PETS gt gives a person who leaves and re-enters a new id; these are the same people (shared/data/README).

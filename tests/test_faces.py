@@ -7,7 +7,6 @@ The data lives outside the project (see shared/data/README.md): $CARPE_DATA/face
 from __future__ import annotations
 
 import json
-import os
 import time
 from pathlib import Path
 
@@ -29,8 +28,8 @@ from carpe.perception.faces import (
     read_image,
 )
 from carpe.types import Frame
+from tests.conftest import DATA
 
-DATA = Path(os.environ.get("CARPE_DATA", Path(__file__).resolve().parents[1].parent / "shared" / "data"))
 FACES = DATA / "faces"
 KNN = FACES / "knn_examples"
 CLIP = FACES / "short_hamilton_clip.mp4"

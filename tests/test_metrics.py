@@ -4,8 +4,6 @@ from __future__ import annotations
 
 import json
 import math
-import os
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -13,8 +11,8 @@ import pytest
 from carpe.decisions_io import DecisionsFormatError, DecisionsWriter, read_decisions, write_decisions
 from carpe.types import Decision, TargetPose
 from replay.metrics import EvalResult, Wait, evaluate, format_table, iou, load_gt_boxes, load_mot_gt
+from tests.conftest import DATA
 
-DATA = Path(os.environ.get("CARPE_DATA", Path(__file__).resolve().parents[1] / ".." / "shared" / "data"))
 PETS = DATA / "pets09-s2l1"
 TUD = DATA / "tud-stadtmitte"
 needs_pets = pytest.mark.skipif(not (PETS / "gt" / "gt.txt").exists(), reason=f"PETS09-S2L1 data not found in {PETS}")

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import os
 import time
 from pathlib import Path
 
@@ -13,8 +12,8 @@ from carpe.config import TrackerConfig
 from carpe.perception.kalman import KalmanFilterXYAH, xyah_to_xyxy, xyxy_to_xyah
 from carpe.perception.tracker import ByteTracker, Tracker, iou_matrix, linear_assignment
 from carpe.types import Detections, Tracks
+from tests.conftest import DATA
 
-DATA = Path(os.environ.get("CARPE_DATA", Path(__file__).resolve().parents[1].parent / "shared" / "data"))
 PETS_GT = DATA / "pets09-s2l1" / "gt" / "gt.txt"
 
 
