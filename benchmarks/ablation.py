@@ -32,6 +32,23 @@ PETS_TARGETS = {
     "pets 3+11": ("box:715,283,37,112@16", [3, 11]),
     "pets 5+9": ("box:499,158,31,75@0", [5, 9]),
 }
+# TUD-Stadtmitte: nobody leaves and comes back, but people cross and occlude each other; each person
+# picked at first appearance. A check that the defaults chosen on PETS carry over.
+TUD_TARGETS = {
+    "tud 2": ("box:181,95,76,227@0", [2]),
+    "tud 3": ("box:184,96,35,154@0", [3]),
+    "tud 6": ("box:513,111,37,122@0", [6]),
+    "tud 7": ("box:576,84,62,196@0", [7]),
+    "tud 8": ("box:616,108,24,127@5", [8]),
+}
+SEQUENCES = {
+    "PETS09-S2L1": (DATA / "pets09-s2l1" / "vtest.avi", DATA / "pets09-s2l1" / "gt" / "gt.txt", PETS_TARGETS),
+    "TUD-Stadtmitte": (
+        DATA / "tud-stadtmitte" / "TUD-Stadtmitte.mp4",
+        DATA / "tud-stadtmitte" / "gt" / "gt.txt",
+        TUD_TARGETS,
+    ),
+}
 
 
 def cache_perception(video: Path, config: PipelineConfig, cache: Path) -> Path:
@@ -82,7 +99,7 @@ def replay_decisions(cached: Path, config: PipelineConfig, target: str, reid_ena
     data = np.load(cached)
     width, height = (int(v) for v in data["size"])
     blank = np.zeros((height, width, 3), np.uint8)
-    follower = Follower(config, parse_target(target), reid_enabled=reid_enabled)
+    follower = Follower(config, parse_target(target), float(data["fps"]), reid_enabled=reid_enabled)
     decisions, start = [], 0
     for index, stamp, count in zip(data["frame"], data["stamp"], data["count"], strict=True):
         end = start + int(count)
@@ -116,40 +133,40 @@ def main() -> int:
     parser.add_argument("--variant", action="append", default=[], help="NAME:key=value,key=value (repeatable)")
     args = parser.parse_args()
     base = load_config(args.config)
-    video = DATA / "pets09-s2l1" / "vtest.avi"
-    if not video.exists():
-        print(f"no data at {DATA}", file=sys.stderr)
-        return 2
-    cached = cache_perception(video, base, Path("out/cache"))
-    fps = float(np.load(cached)["fps"])
-    frames = len(np.load(cached)["frame"])
-    variants = dict(VARIANTS)
+    variants = {"MOT only": None, **VARIANTS}
     for item in args.variant:
         name, _, body = item.partition(":")
         variants[name] = [kv for kv in body.split(",") if kv]
-    header = (
-        f"{'variant':34s} "
-        + " ".join(f"{name:>22s}" for name in PETS_TARGETS)
-        + f" {'mean correct':>13s} {'wrong %':>8s}"
-    )
-    print(header)
-    print(f"{'':34s} " + " ".join(f"{'correct% / wrong fr':>22s}" for _ in PETS_TARGETS))
-    for name, overrides in [("MOT only", [])] + list(variants.items()):
-        config = apply_overrides(base, overrides)
-        cells, correct, wrong, reported = [], [], 0, 0
-        for target, ids in PETS_TARGETS.values():
-            gt = load_mot_gt(DATA / "pets09-s2l1" / "gt" / "gt.txt", ids)
-            decisions = replay_decisions(cached, config, target, reid_enabled=False if name == "MOT only" else None)
-            result = evaluate(decisions, gt, fps, frames).to_dict()
-            cells.append(f"{result['visible_correct_pct']:6.1f} / {result['wrong']:4d}")
-            correct.append(result["visible_correct_pct"])
-            wrong += result["wrong"]
-            reported += result["reported_frames"]
+    for sequence, (video, gt_path, targets) in SEQUENCES.items():
+        if not video.exists():
+            print(f"no data at {video}", file=sys.stderr)
+            return 2
+        cached = cache_perception(video, base, Path("out/cache"))
+        fps = float(np.load(cached)["fps"])
+        frames = len(np.load(cached)["frame"])
+        width = 15 if len(targets) > 3 else 22
+        print(f"\n{sequence}: correct % of visible frames / frames with a box not on the target")
         print(
-            f"{name:34s} "
-            + " ".join(f"{c:>22s}" for c in cells)
-            + f" {np.mean(correct):13.1f} {100.0 * wrong / max(1, reported):8.1f}"
+            f"{'variant':34s} "
+            + " ".join(f"{t:>{width}s}" for t in targets)
+            + f" {'mean correct':>13s} {'wrong %':>8s}"
         )
+        for name, overrides in variants.items():
+            config = apply_overrides(base, overrides or [])
+            cells, correct, wrong, reported = [], [], 0, 0
+            for target, ids in targets.values():
+                gt = load_mot_gt(gt_path, ids)
+                decisions = replay_decisions(cached, config, target, reid_enabled=False if overrides is None else None)
+                result = evaluate(decisions, gt, fps, frames).to_dict()
+                cells.append(f"{result['visible_correct_pct']:5.1f} / {result['wrong']:3d}")
+                correct.append(result["visible_correct_pct"])
+                wrong += result["wrong"]
+                reported += result["reported_frames"]
+            print(
+                f"{name:34s} "
+                + " ".join(f"{c:>{width}s}" for c in cells)
+                + f" {np.mean(correct):13.1f} {100.0 * wrong / max(1, reported):8.1f}"
+            )
     return 0
 
 

@@ -42,11 +42,14 @@ class FrameResult:
 class Follower:
     """Target selection + CARPE-ID + the re-identifier state: turns one frame's stage outputs into a Decision."""
 
-    def __init__(self, config: PipelineConfig, target: TargetSpec, reid_enabled: bool | None = None) -> None:
+    def __init__(
+        self, config: PipelineConfig, target: TargetSpec, frame_rate: float, reid_enabled: bool | None = None
+    ) -> None:
         reid_config = config.reid if reid_enabled is None else replace(config.reid, enabled=reid_enabled)
         self.config = config
         self.reid = CarpeId(reid_config)
-        self.resolver = TargetResolver(target)
+        # a box target may wait up to 2 s for a track that matches it (see TargetResolver)
+        self.resolver = TargetResolver(target, box_window=max(10, int(round(2 * frame_rate))))
         self.target = target
         self.state = ReidState()
         self.selected = False
@@ -109,8 +112,8 @@ class Pipeline:
         self.target_name = target.name if target.kind == "face" else None
         if target.kind == "face" or config.faces.enabled:
             self.face_recognizer = _build_face_recognizer(config, target)
-        self.follower = Follower(config, target)
-        self.baseline = Follower(config, target, reid_enabled=False) if with_baseline else None
+        self.follower = Follower(config, target, frame_rate)
+        self.baseline = Follower(config, target, frame_rate, reid_enabled=False) if with_baseline else None
         self.timings: dict[str, list[float]] = defaultdict(list)
 
     def frames_with_detections(self, frames: Iterable[Frame]) -> Iterator[tuple[Frame, Detections]]:

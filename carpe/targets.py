@@ -69,10 +69,12 @@ class TargetResolver:
     """Turns a spec into a MOT ID, frame by frame, until it succeeds.
 
     A box spec looks from its frame on (at most `box_window` frames): ByteTrack confirms a new track on
-    its second detection, so a person who appears at frame F may get a track only at F + 1.
+    its second detection, so a person who appears at frame F may get a track only at F + 1, and a
+    person half hidden at F may be detected only later. The track must overlap the box by IoU >= 0.5,
+    the criterion `carpe eval` scores with: a lower bar picks the occluder of a half-hidden person.
     """
 
-    def __init__(self, spec: TargetSpec, box_min_iou: float = 0.3, box_window: int = 10) -> None:
+    def __init__(self, spec: TargetSpec, box_min_iou: float = 0.5, box_window: int = 20) -> None:
         self.spec = spec
         self.box_min_iou = box_min_iou
         self.box_window = box_window

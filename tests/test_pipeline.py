@@ -84,7 +84,7 @@ def test_prefetching_the_detector_changes_nothing(tmp_path):
 
 
 def test_a_frame_with_no_people_gives_a_defined_decision():
-    follower = Follower(PipelineConfig(), parse_target("auto"))
+    follower = Follower(PipelineConfig(), parse_target("auto"), frame_rate=10.0)
     frame = Frame(0, 0, np.zeros((48, 64, 3), np.uint8))
     empty = Tracks(0, np.zeros(0), np.zeros((0, 4)), np.zeros(0))
     decision, _ = follower.step(frame, empty, Embeddings(0, np.zeros(0), np.zeros((0, 512))), _no_faces())
