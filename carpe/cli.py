@@ -120,6 +120,8 @@ def run(
         with_baseline=bool(baseline_path or ground_truth is not None),
     )
     click.echo(summary.describe())
+    if summary.interrupted:
+        sys.exit(130)  # the shell's code for "ended by SIGINT"
     if ground_truth is not None:
         from replay.metrics import evaluate, format_table
 

@@ -26,6 +26,7 @@ class RunSummary:
     events: dict[str, int] = field(default_factory=dict)
     latency_ms: dict[str, float] = field(default_factory=dict)
     wall_s: float = 0.0  # wall time of the frame loop, for the throughput line only
+    interrupted: bool = False  # stopped by Ctrl-C; every output holds the frames done so far
     track_count: int = 0
 
     @property
@@ -36,7 +37,8 @@ class RunSummary:
         with_target = sum(1 for d in self.decisions if d["target_id"] is not None)
         by_source = {s: sum(1 for d in self.decisions if d["source"] == s) for s in ("mot", "face", "reid", "none")}
         lines = [
-            f"{self.source}: {self.frames} frames at {self.fps:g} fps",
+            f"{self.source}: {self.frames} frames at {self.fps:g} fps"
+            + (" (interrupted: the outputs hold every frame up to here)" if self.interrupted else ""),
             f"  target reported in {with_target} frames ({100.0 * with_target / max(1, self.frames):.1f} %); "
             + ", ".join(f"{s} {n}" for s, n in by_source.items()),
             "  events: " + (", ".join(f"{k} {v}" for k, v in sorted(self.events.items()) if k) or "none"),
@@ -79,24 +81,28 @@ def run_pipeline(
         bar = stack.enter_context(tqdm(total=total, unit="frame", disable=not progress, desc="carpe run"))
         frames = source if max_frames is None else itertools.islice(source, max_frames)
         started = time.perf_counter()  # throughput report only
-        for frame, detections in pipeline.frames_with_detections(frames):
-            result: FrameResult = pipeline.process(frame, detections)
-            summary.frames += 1
-            summary.track_count += len(result.tracks)
-            summary.decisions.append(result.decision.to_json_dict())
-            summary.events[result.event] = summary.events.get(result.event, 0) + 1
-            if decisions_out is not None:
-                decisions_out.write(result.decision)
-            if result.baseline is not None:
-                assert summary.baseline is not None
-                summary.baseline.append(result.baseline.to_json_dict())
-                if baseline_out is not None:
-                    baseline_out.write(result.baseline)
-            if video_out is not None:
-                video_out.write(frame.image, result.tracks, result.decision, result.faces)
-            if on_frame is not None:
-                on_frame(result)
-            bar.update(1)
+        try:
+            for frame, detections in pipeline.frames_with_detections(frames):
+                result: FrameResult = pipeline.process(frame, detections)
+                summary.frames += 1
+                summary.track_count += len(result.tracks)
+                summary.decisions.append(result.decision.to_json_dict())
+                summary.events[result.event] = summary.events.get(result.event, 0) + 1
+                if decisions_out is not None:
+                    decisions_out.write(result.decision)
+                if result.baseline is not None:
+                    assert summary.baseline is not None
+                    summary.baseline.append(result.baseline.to_json_dict())
+                    if baseline_out is not None:
+                        baseline_out.write(result.baseline)
+                if video_out is not None:
+                    video_out.write(frame.image, result.tracks, result.decision, result.faces)
+                if on_frame is not None:
+                    on_frame(result)
+                bar.update(1)
+        except KeyboardInterrupt:
+            # Ctrl-C ends the run cleanly: the with-block closes every writer, so nothing is lost.
+            summary.interrupted = True
     summary.wall_s = time.perf_counter() - started
     summary.latency_ms = pipeline.latency_summary()
     return summary

@@ -137,3 +137,91 @@ def test_eval_needs_ground_truth(tmp_path):
     assert result.exit_code != 0 and "--gt" in result.output
     result = CliRunner().invoke(main, ["eval", str(decisions), "--gt", str(PETS_GT)])
     assert result.exit_code != 0 and "--target-ids" in result.output
+
+
+@needs_pets
+def test_ctrl_c_ends_a_run_cleanly_and_keeps_every_decision(tmp_path):
+    """A real `carpe run` process gets SIGINT mid-video: exit 130, a summary, a valid decisions file."""
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    from carpe.decisions_io import read_decisions
+
+    decisions = tmp_path / "d.jsonl"
+    process = subprocess.Popen(
+        [sys.executable, "-m", "carpe.cli", "run", str(PETS_VIDEO), "--quiet", "--decisions", str(decisions)],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+        env={**os.environ, "PYTHONUNBUFFERED": "1"},
+    )
+    deadline = time.monotonic() + 120
+    while time.monotonic() < deadline and (not decisions.exists() or decisions.read_text().count("\n") < 20):
+        time.sleep(0.2)
+    process.send_signal(signal.SIGINT)
+    output, _ = process.communicate(timeout=60)
+    assert process.returncode == 130, output
+    assert "interrupted" in output and "Traceback" not in output
+    records = read_decisions(decisions)
+    assert 20 <= len(records) < 795
+    assert f"{len(records)} frames at 10 fps" in output
+
+
+@needs_pets
+def test_target_auto_and_by_id(tmp_path):
+    """auto = the largest person in the first frame with people; an ID is followed as given."""
+    from carpe.decisions_io import read_decisions
+
+    auto = tmp_path / "auto.jsonl"
+    by_id = tmp_path / "id.jsonl"
+    for target, out in (("auto", auto), ("2", by_id)):
+        result = CliRunner().invoke(
+            main, ["run", str(PETS_VIDEO), "--target", target, "--max-frames", "5", "--quiet", "--decisions", str(out)]
+        )
+        assert result.exit_code == 0, result.output
+    first = read_decisions(auto)[0]
+    # in frame 0 the largest person is gt id 19, at 633,242 (42 x 81)
+    from replay.metrics import iou
+
+    assert iou(first["box"], (633, 242, 675, 323)) >= 0.5
+    assert all(r["target_id"] == 2 for r in read_decisions(by_id))
+
+
+@needs_pets
+def test_eval_with_gt_boxes_file_matches_mot_gt(tmp_path):
+    """The same target written as a per-frame box file (zeros when absent) scores exactly as --gt does."""
+    from replay.metrics import load_mot_gt
+
+    decisions = tmp_path / "d.jsonl"
+    result = CliRunner().invoke(
+        main,
+        [
+            "run",
+            str(PETS_VIDEO),
+            "--target",
+            "box:633,242,42,81@0",
+            "--max-frames",
+            "30",
+            "--quiet",
+            "--decisions",
+            str(decisions),
+        ],
+    )
+    assert result.exit_code == 0, result.output
+    gt = load_mot_gt(PETS_GT, [1, 19])
+    lines = []
+    for frame in range(30):
+        box = gt.get(frame)
+        x, y, w, h = (0, 0, 0, 0) if box is None else (box[0], box[1], box[2] - box[0], box[3] - box[1])
+        lines.append(f"{frame} {x} {y} {w} {h}")
+    boxes = tmp_path / "target.txt"
+    boxes.write_text("\n".join(lines) + "\n")
+    a = CliRunner().invoke(main, ["eval", str(decisions), "--gt-boxes", str(boxes), "--json"])
+    b = CliRunner().invoke(main, ["eval", str(decisions), "--gt", str(PETS_GT), "--target-ids", "1,19", "--json"])
+    assert a.exit_code == 0 and b.exit_code == 0, a.output + b.output
+    figures_a, figures_b = json.loads(a.output)["d.jsonl"], json.loads(b.output)["d.jsonl"]
+    figures_b.pop("wrong_on_other_person"), figures_a.pop("wrong_on_other_person")  # only MOT gt knows the others
+    assert figures_a == figures_b
