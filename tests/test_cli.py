@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import math
 import shutil
 
 import pytest
@@ -225,3 +226,30 @@ def test_eval_with_gt_boxes_file_matches_mot_gt(tmp_path):
     figures_a, figures_b = json.loads(a.output)["d.jsonl"], json.loads(b.output)["d.jsonl"]
     figures_b.pop("wrong_on_other_person"), figures_a.pop("wrong_on_other_person")  # only MOT gt knows the others
     assert figures_a == figures_b
+
+
+@needs_pets
+def test_pose_is_part_of_each_decision_when_intrinsics_are_configured(tmp_path):
+    from carpe.decisions_io import read_decisions
+
+    out = tmp_path / "pose.jsonl"
+    camera = [
+        "camera.fx=700",
+        "camera.fy=700",
+        "camera.cx=384",
+        "camera.cy=288",
+        "camera.height_m=6",
+        "camera.pitch_rad=0.6",
+    ]
+    args = ["run", str(PETS_VIDEO), "--target", "box:633,242,42,81@0", "--max-frames", "3", "--quiet"]
+    result = CliRunner().invoke(main, [*args, "--decisions", str(out), *sum((["--set", kv] for kv in camera), [])])
+    assert result.exit_code == 0, result.output
+    for record in read_decisions(out):
+        u = (record["box"][0] + record["box"][2]) / 2
+        assert record["bearing_rad"] == pytest.approx(math.atan((u - 384) / 700), abs=1e-5)
+        v = record["box"][3]
+        expected = 6 / math.tan(math.atan((v - 288) / 700) + 0.6)
+        assert record["distance_m"] == pytest.approx(expected, abs=1e-3)
+    plain = tmp_path / "plain.jsonl"
+    CliRunner().invoke(main, [*args, "--decisions", str(plain)])
+    assert "bearing_rad" not in plain.read_text()
