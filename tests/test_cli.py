@@ -94,10 +94,17 @@ def test_run_then_eval_on_a_short_clip(tmp_path):
             str(decisions),
             "--video",
             str(video),
+            "--gt",
+            str(PETS_GT),
+            "--target-ids",
+            "1,19",
         ],
     )
     assert result.exit_code == 0, result.output
     assert "40 frames at 10 fps" in result.output
+    # `run --gt` scores CARPE-ID and the MOT-only baseline of the same run side by side
+    header = next(line for line in result.output.splitlines() if line.startswith("metric"))
+    assert header.split()[1:] == ["CARPE-ID", "MOT", "only"]
     assert video.stat().st_size > 10_000
     import cv2
 
