@@ -117,7 +117,7 @@ PAPER = [f"reid.{key}={value}" for key, value in PAPER_REID.items()]
 VARIANTS: dict[str, list[str]] = {
     "paper (Algorithm 1 as written)": PAPER,
     "default (all additions)": [],
-    "  without threshold_k=2.5 (k=2)": ["reid.threshold_k=2"],
+    "  with threshold_k=2.5 (paper: 2)": ["reid.threshold_k=2.5"],
     "  without confirm_frames=3": ["reid.confirm_frames=1"],
     "  without update_gate": ["reid.update_gate=0"],
     "  without drop_gate": ["reid.drop_gate=0"],

@@ -58,7 +58,7 @@ class ReidConfig:
 
     enabled: bool = True  # False = "MOT only": follow the first ID, never re-identify
     n_max: int = 100  # upper bound N_max of the DEMA update counter (paper: "a fixed upper bound")
-    threshold_k: float = 2.5  # lambda_d = mu_d + k * sigma_d; the paper's eq. (2) has k = 2 (a lever we tune)
+    threshold_k: float = 2.0  # lambda_d = mu_d + k * sigma_d, eq. (2): k = 2
     # Gap: sigma starts at zero and eq. (1) divides by it. Each sigma_i is floored at this value.
     sigma_floor: float = 0.01
     # Gap: Algorithm 1 stores a *variance* (compute_var) in sigma and divides by it in eq. (1).
@@ -99,7 +99,7 @@ class ReidConfig:
     # Accept a candidate above lambda_d but below clear_winner_gate * lambda_d when its distance is at
     # most clear_winner_ratio times that of everybody else in view (0 = the paper: never above lambda_d).
     clear_winner_gate: float = 2.0
-    clear_winner_ratio: float = 0.6
+    clear_winner_ratio: float = 0.7
     # Blacklist only IDs whose box overlaps the target's box by at most this IoU; an ID that sits on
     # the target (a duplicate track of the same person) is not blacklisted (1.0 = the paper).
     blacklist_max_iou: float = 1.0

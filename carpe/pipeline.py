@@ -45,7 +45,12 @@ class Follower:
     def __init__(
         self, config: PipelineConfig, target: TargetSpec, frame_rate: float, reid_enabled: bool | None = None
     ) -> None:
-        reid_config = config.reid if reid_enabled is None else replace(config.reid, enabled=reid_enabled)
+        reid_config = config.reid
+        if reid_enabled is False:
+            # "MOT only": follow the first ID for as long as the tracker keeps it, nothing else
+            reid_config = replace(config.reid, enabled=False, drop_gate=0.0)
+        elif reid_enabled:
+            reid_config = replace(config.reid, enabled=True)
         self.config = config
         self.reid = CarpeId(reid_config)
         # a box target may wait up to 2 s for a track that matches it (see TargetResolver)
