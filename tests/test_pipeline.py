@@ -36,7 +36,7 @@ def test_carpe_id_follows_the_person_through_exits_and_reentries(pets_run):
     gt = load_mot_gt(PETS_GT, [1, 19])
     carpe = evaluate(read_decisions(out / "decisions.jsonl"), gt, summary.fps, summary.frames)
     mot = evaluate(read_decisions(out / "mot_only.jsonl"), gt, summary.fps, summary.frames)
-    # Measured with benchmarks/ablation.py: ~82 % of visible frames correct, MOT only ~5 %.
+    # Measured with benchmarks/pets_targets.sh: 79.6 % of visible frames correct, MOT only 4.9 %.
     assert carpe.visible_correct_pct >= 70.0
     assert carpe.wrong_pct_of_reported < 8.0
     assert carpe.reidentifications >= 3  # the person leaves and comes back: re-identified each time
