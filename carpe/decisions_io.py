@@ -109,13 +109,16 @@ class DecisionsWriter:
         self.count = 0
 
     def write(self, decision: Decision) -> None:
+        self.write_record(decision.to_json_dict())
+
+    def write_record(self, record: dict) -> None:
+        """Write one `Decision.to_json_dict()` record (for a caller that already has it)."""
         if self._handle is None:
             raise ValueError(f"{self.path}: writer is closed")
-        record = decision.to_json_dict()
         try:
             validate_record(record, self._previous_frame)
         except ValueError as error:
-            raise DecisionsFormatError(f"{self.path}: decision for frame {decision.frame}: {error}") from None
+            raise DecisionsFormatError(f"{self.path}: decision for frame {record.get('frame')}: {error}") from None
         self._handle.write(encode_record(record))
         self._handle.flush()
         self._previous_frame = record["frame"]

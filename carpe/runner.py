@@ -86,15 +86,17 @@ def run_pipeline(
                 result: FrameResult = pipeline.process(frame, detections)
                 summary.frames += 1
                 summary.track_count += len(result.tracks)
-                summary.decisions.append(result.decision.to_json_dict())
+                record = result.decision.to_json_dict()
+                summary.decisions.append(record)
                 summary.events[result.event] = summary.events.get(result.event, 0) + 1
                 if decisions_out is not None:
-                    decisions_out.write(result.decision)
+                    decisions_out.write_record(record)
                 if result.baseline is not None:
                     assert summary.baseline is not None
-                    summary.baseline.append(result.baseline.to_json_dict())
+                    baseline = result.baseline.to_json_dict()
+                    summary.baseline.append(baseline)
                     if baseline_out is not None:
-                        baseline_out.write(result.baseline)
+                        baseline_out.write_record(baseline)
                 if video_out is not None:
                     video_out.write(frame.image, result.tracks, result.decision, result.faces)
                 if on_frame is not None:

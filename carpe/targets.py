@@ -13,6 +13,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from carpe.boxes import box_iou
 from carpe.types import Tracks
 
 
@@ -99,16 +100,7 @@ class TargetResolver:
             if len(tracks) == 0:
                 return None
             assert spec.box is not None
-            ious = box_ious(np.asarray(spec.box, dtype=np.float64), tracks.boxes.astype(np.float64))
+            ious = box_iou(np.asarray(spec.box, dtype=np.float64), tracks.boxes.astype(np.float64))
             best = int(np.argmax(ious))
             return int(tracks.ids[best]) if ious[best] >= self.box_min_iou else None
         return None  # face targets are resolved by face fusion
-
-
-def box_ious(box: np.ndarray, boxes: np.ndarray) -> np.ndarray:
-    """IoU of one x1y1x2y2 box with each row of `boxes`."""
-    ix = np.clip(np.minimum(box[2], boxes[:, 2]) - np.maximum(box[0], boxes[:, 0]), 0, None)
-    iy = np.clip(np.minimum(box[3], boxes[:, 3]) - np.maximum(box[1], boxes[:, 1]), 0, None)
-    inter = ix * iy
-    union = (box[2] - box[0]) * (box[3] - box[1]) + (boxes[:, 2] - boxes[:, 0]) * (boxes[:, 3] - boxes[:, 1]) - inter
-    return np.where(union > 0, inter / np.where(union > 0, union, 1), 0.0)

@@ -29,6 +29,12 @@ COMMANDS = [
 ]
 
 
+def run_pets(frames: int, *args: str):
+    """`carpe run` on the first `frames` PETS frames following gt person 1+19, picked at first appearance."""
+    target = ["--target", "box:633,242,42,81@0", "--max-frames", str(frames), "--quiet"]
+    return CliRunner().invoke(main, ["run", str(PETS_VIDEO), *target, *args])
+
+
 @pytest.mark.parametrize("command", COMMANDS, ids=lambda c: " ".join(c) or "carpe")
 def test_every_command_has_help(command):
     result = CliRunner().invoke(main, [*command, "--help"])
@@ -80,25 +86,8 @@ def test_config_overrides_and_errors():
 def test_run_then_eval_on_a_short_clip(tmp_path):
     decisions = tmp_path / "d.jsonl"
     video = tmp_path / "annotated.mp4"
-    result = CliRunner().invoke(
-        main,
-        [
-            "run",
-            str(PETS_VIDEO),
-            "--target",
-            "box:633,242,42,81@0",
-            "--max-frames",
-            "40",
-            "--quiet",
-            "--decisions",
-            str(decisions),
-            "--video",
-            str(video),
-            "--gt",
-            str(PETS_GT),
-            "--target-ids",
-            "1,19",
-        ],
+    result = run_pets(
+        40, "--decisions", str(decisions), "--video", str(video), "--gt", str(PETS_GT), "--target-ids", "1,19"
     )
     assert result.exit_code == 0, result.output
     assert "40 frames at 10 fps" in result.output
@@ -204,20 +193,7 @@ def test_eval_with_gt_boxes_file_matches_mot_gt(tmp_path):
     from replay.metrics import load_mot_gt
 
     decisions = tmp_path / "d.jsonl"
-    result = CliRunner().invoke(
-        main,
-        [
-            "run",
-            str(PETS_VIDEO),
-            "--target",
-            "box:633,242,42,81@0",
-            "--max-frames",
-            "30",
-            "--quiet",
-            "--decisions",
-            str(decisions),
-        ],
-    )
+    result = run_pets(30, "--decisions", str(decisions))
     assert result.exit_code == 0, result.output
     gt = load_mot_gt(PETS_GT, [1, 19])
     lines = []
@@ -248,8 +224,7 @@ def test_pose_is_part_of_each_decision_when_intrinsics_are_configured(tmp_path):
         "camera.height_m=6",
         "camera.pitch_rad=0.6",
     ]
-    args = ["run", str(PETS_VIDEO), "--target", "box:633,242,42,81@0", "--max-frames", "3", "--quiet"]
-    result = CliRunner().invoke(main, [*args, "--decisions", str(out), *sum((["--set", kv] for kv in camera), [])])
+    result = run_pets(3, "--decisions", str(out), *sum((["--set", kv] for kv in camera), []))
     assert result.exit_code == 0, result.output
     for record in read_decisions(out):
         u = (record["box"][0] + record["box"][2]) / 2
@@ -258,5 +233,5 @@ def test_pose_is_part_of_each_decision_when_intrinsics_are_configured(tmp_path):
         expected = 6 / math.tan(math.atan((v - 288) / 700) + 0.6)
         assert record["distance_m"] == pytest.approx(expected, abs=1e-3)
     plain = tmp_path / "plain.jsonl"
-    CliRunner().invoke(main, [*args, "--decisions", str(plain)])
+    run_pets(3, "--decisions", str(plain))
     assert "bearing_rad" not in plain.read_text()

@@ -8,8 +8,9 @@ import pytest
 from scipy.optimize import linear_sum_assignment
 
 from carpe import models
+from carpe.boxes import box_iou
 from carpe.config import DetectorConfig
-from carpe.perception.detector import YoloxDetector, box_iou, decode, letterbox, make_grid, nms, postprocess
+from carpe.perception.detector import YoloxDetector, decode, letterbox, make_grid, nms, postprocess
 from carpe.types import Frame
 from tests.conftest import DATA
 

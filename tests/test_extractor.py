@@ -11,8 +11,8 @@ import torch
 from scipy.stats import rankdata
 
 from carpe import models
+from carpe.boxes import box_iou
 from carpe.config import ExtractorConfig
-from carpe.perception.detector import box_iou
 from carpe.perception.extractor import (
     OnnxReidExtractor,
     TorchReidExtractor,

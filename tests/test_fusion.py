@@ -63,6 +63,16 @@ def gallery(tmp_path_factory):
     return path
 
 
+def follow_on_clip(gallery, tmp_path, name, *extra):
+    """`carpe run` on the two-person clip with --target face:NAME; the decision records."""
+    out = tmp_path / f"{name}.jsonl"
+    clip = str(FACES / "short_hamilton_clip.mp4")
+    args = ["run", clip, "--target", f"face:{name}", "--gallery", str(gallery), "--decisions", str(out), "--quiet"]
+    result = CliRunner().invoke(main, [*args, *extra])
+    assert result.exit_code == 0, result.output
+    return [json.loads(line) for line in out.read_text().splitlines()]
+
+
 @needs_faces
 def test_enrolled_gallery_file(gallery):
     data = json.loads(gallery.read_text())
@@ -72,23 +82,7 @@ def test_enrolled_gallery_file(gallery):
 @needs_faces
 @pytest.mark.slow
 def test_target_face_follows_the_named_person_on_the_clip(gallery, tmp_path):
-    out = tmp_path / "lin.jsonl"
-    result = CliRunner().invoke(
-        main,
-        [
-            "run",
-            str(FACES / "short_hamilton_clip.mp4"),
-            "--target",
-            "face:lin-manuel-miranda",
-            "--gallery",
-            str(gallery),
-            "--decisions",
-            str(out),
-            "--quiet",
-        ],
-    )
-    assert result.exit_code == 0, result.output
-    records = [json.loads(line) for line in out.read_text().splitlines()]
+    records = follow_on_clip(gallery, tmp_path, "lin-manuel-miranda")
     assert len(records) == 275
     face_frames = [r["frame"] for r in records if r["source"] == "face"]
     # Lin faces the camera in frames 82-210 (and on stage in 0-13): the face carries the identity there
@@ -106,25 +100,7 @@ def test_target_face_follows_the_named_person_on_the_clip(gallery, tmp_path):
 
 @needs_faces
 def test_target_face_of_the_other_person(gallery, tmp_path):
-    out = tmp_path / "alex.jsonl"
-    result = CliRunner().invoke(
-        main,
-        [
-            "run",
-            str(FACES / "short_hamilton_clip.mp4"),
-            "--target",
-            "face:alex-lacamoire",
-            "--gallery",
-            str(gallery),
-            "--decisions",
-            str(out),
-            "--quiet",
-            "--max-frames",
-            "12",
-        ],
-    )
-    assert result.exit_code == 0, result.output
-    records = [json.loads(line) for line in out.read_text().splitlines()]
+    records = follow_on_clip(gallery, tmp_path, "alex-lacamoire", "--max-frames", "12")
     face = [r for r in records if r["source"] == "face"]
     assert face, "Alex's face at the piano is recognised in the first frames"
     for r in records:

@@ -17,6 +17,7 @@ import cv2
 import numpy as np
 
 from carpe import models
+from carpe.boxes import box_iou
 from carpe.config import DetectorConfig
 from carpe.perception.onnx import cpu_session
 from carpe.types import Detections, Frame
@@ -70,17 +71,6 @@ def decode(raw: np.ndarray, size: int, strides: tuple[int, ...] = STRIDES) -> tu
     boxes = np.concatenate((centre - half, centre + half), axis=1)
     scores = raw[:, 4] * raw[:, 5 + PERSON]
     return boxes, scores
-
-
-def box_iou(box: np.ndarray, boxes: np.ndarray) -> np.ndarray:
-    """IoU of one x1 y1 x2 y2 box against N boxes (continuous coordinates, no +1)."""
-    w = np.clip(np.minimum(box[2], boxes[:, 2]) - np.maximum(box[0], boxes[:, 0]), 0, None)
-    h = np.clip(np.minimum(box[3], boxes[:, 3]) - np.maximum(box[1], boxes[:, 1]), 0, None)
-    inter = w * h
-    area = (box[2] - box[0]) * (box[3] - box[1])
-    areas = (boxes[:, 2] - boxes[:, 0]) * (boxes[:, 3] - boxes[:, 1])
-    union = area + areas - inter
-    return np.where(union > 0, inter / np.where(union > 0, union, 1), 0.0)
 
 
 def nms(boxes: np.ndarray, scores: np.ndarray, iou_threshold: float) -> np.ndarray:

@@ -44,8 +44,8 @@ YUNET_TOP_K = 5000  # candidates kept before NMS (OpenCV's default)
 MAX_FACE_TURN = 0.5
 
 # dlib model files shipped by the face_recognition_models package (registered in carpe.models).
-_PREDICTOR_FILE = "dlib_shape_predictor_5"
-_ENCODER_FILE = "dlib_face_recognition_resnet_v1"
+_PREDICTOR_MODEL = "dlib_shape_predictor_5"
+_ENCODER_MODEL = "dlib_face_recognition_resnet_v1"
 
 
 class FaceError(ValueError):
@@ -54,11 +54,6 @@ class FaceError(ValueError):
 
 class GalleryError(FaceError):
     """A gallery file is missing or malformed, a vector has the wrong length, or the gallery is empty."""
-
-
-def _dlib_model_path(name: str) -> Path:
-    """A dlib model from the store (shipped by face_recognition_models), checked by sha256."""
-    return models.resolve(name)
 
 
 def face_turn(landmarks: np.ndarray) -> np.ndarray:
@@ -136,8 +131,8 @@ class DlibFaceEncoder:
     def __init__(
         self, predictor_path: str | Path | None = None, encoder_path: str | Path | None = None, num_jitters: int = 1
     ) -> None:
-        predictor = Path(predictor_path) if predictor_path is not None else _dlib_model_path(_PREDICTOR_FILE)
-        encoder = Path(encoder_path) if encoder_path is not None else _dlib_model_path(_ENCODER_FILE)
+        predictor = Path(predictor_path) if predictor_path is not None else models.resolve(_PREDICTOR_MODEL)
+        encoder = Path(encoder_path) if encoder_path is not None else models.resolve(_ENCODER_MODEL)
         for path in (predictor, encoder):
             if not path.is_file():
                 raise FaceError(f"dlib model file not found: {path}")

@@ -18,6 +18,7 @@ from typing import Any
 
 import numpy as np
 
+from carpe.boxes import box_iou
 from carpe.config import ReidConfig
 from carpe.reid import maths
 from carpe.types import Candidate, DecisionSource
@@ -182,7 +183,6 @@ class CarpeId:
         row = {track_id: index for index, track_id in enumerate(ids)}
         dists = self.distances(state, vectors)
         threshold_used = state.lambda_d
-        blacklisted = self._blocked(state, ids, vectors)
         excluded = set(faces.other_tracks)
 
         target: int | None = None
@@ -224,9 +224,9 @@ class CarpeId:
                     target, source, event = tracked, "mot", "kept"
 
         # 3. Re-identification (lines 12-19) when the target is not in view under its ID.
+        blacklisted = self._blocked(state, ids, vectors)  # after 1-2, which may have changed the blacklist
         min_dist: float | None = None
         if target is None and cfg.enabled and state.warm and state.updates >= cfg.warmup_updates:
-            blacklisted = self._blocked(state, ids, vectors)
             chosen, min_dist, state = self._reidentify(state, ids, dists, blacklisted | excluded)
             if chosen is not None:
                 target, source, event = chosen, "reid", "reid"
@@ -397,7 +397,7 @@ class CarpeId:
                 continue
             if (
                 self.config.blacklist_max_iou < 1.0
-                and _iou(boxes[row[track_id]], target_box) > self.config.blacklist_max_iou
+                and box_iou(target_box, boxes[row[track_id]][None])[0] > self.config.blacklist_max_iou
             ):
                 continue  # a second track on the target itself, not a distractor
             seen = _unit(vectors[row[track_id]])
@@ -473,11 +473,3 @@ def _unit(vector: np.ndarray) -> np.ndarray:
     vector = np.asarray(vector, dtype=np.float64)
     norm = float(np.linalg.norm(vector))
     return vector / norm if norm > 0 else vector
-
-
-def _iou(a: np.ndarray, b: np.ndarray) -> float:
-    ix = max(0.0, min(a[2], b[2]) - max(a[0], b[0]))
-    iy = max(0.0, min(a[3], b[3]) - max(a[1], b[1]))
-    inter = ix * iy
-    union = (a[2] - a[0]) * (a[3] - a[1]) + (b[2] - b[0]) * (b[3] - b[1]) - inter
-    return float(inter / union) if union > 0 else 0.0
