@@ -15,6 +15,14 @@ _FACE = (255, 200, 0)
 _SOURCE_COLOUR = {"mot": (0, 200, 0), "face": (255, 200, 0), "reid": (0, 165, 255), "none": (128, 128, 128)}
 
 
+def decision_text(decision: Decision) -> str:
+    """One line: frame, target, decision source, distance and threshold."""
+    d = "-" if decision.distance is None else f"{decision.distance:.2f}"
+    lam = "-" if decision.threshold is None else f"{decision.threshold:.2f}"
+    target = "-" if decision.target_id is None else str(decision.target_id)
+    return f"frame {decision.frame}  target {target}  source {decision.source}  d {d}  lambda {lam}"
+
+
 def draw(image: np.ndarray, tracks: Tracks, decision: Decision, faces: Faces | None = None) -> np.ndarray:
     canvas = image.copy()
     for track_id, box in zip(tracks.ids.tolist(), tracks.boxes, strict=True):
@@ -29,10 +37,7 @@ def draw(image: np.ndarray, tracks: Tracks, decision: Decision, faces: Faces | N
             cv2.rectangle(canvas, (x1, y1), (x2, y2), _FACE, 1)
             if name:
                 cv2.putText(canvas, name, (x1, y2 + 14), cv2.FONT_HERSHEY_SIMPLEX, 0.45, _FACE, 1, cv2.LINE_AA)
-    d = "-" if decision.distance is None else f"{decision.distance:.2f}"
-    lam = "-" if decision.threshold is None else f"{decision.threshold:.2f}"
-    target = "-" if decision.target_id is None else str(decision.target_id)
-    text = f"frame {decision.frame}  target {target}  source {decision.source}  d {d}  lambda {lam}"
+    text = decision_text(decision)
     cv2.rectangle(canvas, (0, 0), (canvas.shape[1], 24), (0, 0, 0), -1)
     cv2.putText(canvas, text, (6, 17), cv2.FONT_HERSHEY_SIMPLEX, 0.5, _SOURCE_COLOUR[decision.source], 1, cv2.LINE_AA)
     return canvas

@@ -26,10 +26,21 @@ def _fail_cleanly(function):
         from carpe.models import ModelError
         from carpe.sources import SourceError
         from carpe.targets import TargetError
+        from recorder.recover import RecoverError
+        from recorder.writer import RecorderError
 
         try:
             return function(*args, **kwargs)
-        except (ConfigError, ModelError, SourceError, TargetError, ValueError, OSError) as error:
+        except (
+            ConfigError,
+            ModelError,
+            SourceError,
+            TargetError,
+            RecorderError,
+            RecoverError,
+            ValueError,
+            OSError,
+        ) as error:
             if os.environ.get("CARPE_DEBUG"):
                 raise  # the full traceback, for bug reports
             raise CarpeError(str(error)) from error
@@ -84,6 +95,15 @@ def main() -> None:
 @click.option(
     "--gt-boxes", type=click.Path(exists=True, dir_okay=False), help="Per-frame target boxes to score against."
 )
+@click.option(
+    "--record",
+    "record_path",
+    type=click.Path(dir_okay=False),
+    help="Record the session to this MCAP file (options: the [record] config section, see `carpe config`).",
+)
+@click.option("--overwrite", is_flag=True, help="With --record: replace an existing file.")
+@click.option("--attach-models", is_flag=True, help="With --record: attach the weights files used to the session.")
+@click.option("--topic", default=None, help="For a ROS 2 bag SOURCE: the image topic (default: its only one).")
 @click.option("--quiet", is_flag=True, help="No progress bar.")
 @_fail_cleanly
 def run(
@@ -100,14 +120,21 @@ def run(
     gt_path,
     target_ids,
     gt_boxes,
+    record_path,
+    overwrite,
+    attach_models,
+    topic,
     quiet,
 ):
-    """Run the live pipeline on SOURCE (video file, image-sequence folder or camera index)."""
+    """Run the live pipeline on SOURCE: a video file, an image-sequence folder, a camera index or a ROS 2 bag (.mcap)."""
     from carpe.runner import run_pipeline
 
     ground_truth = _load_ground_truth(gt_path, target_ids, gt_boxes)
+    recorder_factory = None
+    if record_path:
+        recorder_factory = _recorder_factory(Path(record_path), target_text, overwrite, attach_models)
     summary = run_pipeline(
-        source_spec=source,
+        source_spec=_open_source(source, topic, fps),
         target_text=target_text,
         config_path=config_path,
         overrides=list(overrides) + ([f"faces.gallery={gallery}"] if gallery else []),
@@ -118,10 +145,11 @@ def run(
         fps=fps,
         progress=not quiet,
         with_baseline=bool(baseline_path or ground_truth is not None),
+        recorder_factory=recorder_factory,
     )
     click.echo(summary.describe())
     if summary.interrupted:
-        sys.exit(130)  # the shell's code for "ended by SIGINT"
+        sys.exit(143 if summary.stopped_by == "SIGTERM" else 130)  # the shell's codes for SIGTERM / SIGINT
     if ground_truth is not None:
         from replay.metrics import evaluate, format_table
 
@@ -130,6 +158,44 @@ def run(
         if summary.baseline is not None:
             results["MOT only"] = evaluate(summary.baseline, gt, summary.fps, summary.frames, others=others)
         click.echo(format_table(results))
+
+
+def _open_source(spec: str, topic: str | None, fps: float | None):
+    """A ROS 2 bag for a .mcap path, else whatever `carpe.sources.open_source` makes of the spec."""
+    if spec.lower().endswith(".mcap"):
+        from recorder.ros2 import Ros2BagSource
+
+        return Ros2BagSource(spec, topic=topic, fps=fps)
+    if topic is not None:
+        raise CarpeError("--topic is for ROS 2 bag sources (.mcap)")
+    return spec
+
+
+def _recorder_factory(path: Path, target_text: str, overwrite: bool, attach_models: bool):
+    """Checks the path now (before the models load), and builds the recorder once the pipeline exists."""
+    from recorder.writer import Recorder, RecorderError, SessionInfo
+
+    if path.exists() and not overwrite:
+        raise RecorderError(f"{path} exists: pass --overwrite to replace it, or choose another name")
+    if not path.parent.is_dir():
+        raise RecorderError(f"cannot record to {path}: folder {path.parent} does not exist")
+
+    def build(pipeline, info, config):
+        session = SessionInfo(
+            source=info.description,
+            fps=info.fps,
+            width=info.width,
+            height=info.height,
+            num_frames=info.num_frames,
+            target=target_text,
+            config=config,
+            models=pipeline.model_files(),
+            gallery=Path(config.faces.gallery) if pipeline.face_recognizer is not None else None,
+            attach_models=attach_models,
+        )
+        return Recorder(path, session, overwrite=overwrite)
+
+    return build
 
 
 def _load_ground_truth(gt_path, target_ids, gt_boxes):

@@ -163,6 +163,40 @@ class CameraConfig:
 
 
 @dataclass(frozen=True)
+class RecordConfig:
+    """How `carpe run --record` writes a session (see recorder/). Nothing here changes a decision."""
+
+    compression: str = "zstd"  # "zstd", "lz4" or "none", per chunk
+    chunk_size: int = 1 << 20  # bytes of messages per chunk; a killed recorder loses at most one chunk
+    image_format: str = "jpeg"  # "jpeg" (foxglove.CompressedImage), "raw" (foxglove.RawImage) or "none"
+    jpeg_quality: int = 90
+    queue_frames: int = 64  # frames waiting for the writer thread before back-pressure applies
+    # "block": the frame loop waits for the writer (nothing lost); "drop": the frame is not recorded,
+    # and a carpe.v1.DroppedFrame message says so.
+    backpressure: str = "block"
+    snapshot_every: int = 100  # re-identifier state every N frames (and at every identity event)
+    split_size_mb: float = 0.0  # start a new numbered file past this size (0 = one file)
+    split_duration_s: float = 0.0  # start a new numbered file past this much source time (0 = one file)
+
+    def __post_init__(self) -> None:
+        choices = {
+            "compression": ("zstd", "lz4", "none"),
+            "image_format": ("jpeg", "raw", "none"),
+            "backpressure": ("block", "drop"),
+        }
+        for name, allowed in choices.items():
+            if getattr(self, name) not in allowed:
+                raise ConfigError(f"record.{name}: expected one of {list(allowed)}, got {getattr(self, name)!r}")
+        if not 1 <= self.jpeg_quality <= 100:
+            raise ConfigError(f"record.jpeg_quality: expected 1..100, got {self.jpeg_quality}")
+        for name in ("chunk_size", "queue_frames", "snapshot_every"):
+            if getattr(self, name) < 1:
+                raise ConfigError(f"record.{name}: must be >= 1, got {getattr(self, name)}")
+        if self.split_size_mb < 0 or self.split_duration_s < 0:
+            raise ConfigError("record.split_size_mb / split_duration_s: must be >= 0 (0 = no splitting)")
+
+
+@dataclass(frozen=True)
 class PipelineConfig:
     detector: DetectorConfig = field(default_factory=DetectorConfig)
     tracker: TrackerConfig = field(default_factory=TrackerConfig)
@@ -170,6 +204,7 @@ class PipelineConfig:
     reid: ReidConfig = field(default_factory=ReidConfig)
     faces: FaceConfig = field(default_factory=FaceConfig)
     camera: CameraConfig = field(default_factory=CameraConfig)
+    record: RecordConfig = field(default_factory=RecordConfig)
 
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)

@@ -36,6 +36,8 @@ class FrameResult:
     decision: Decision
     state: ReidState
     event: str
+    selected: bool  # the target has been picked (part of the follower's state, with `state`)
+    faces_ran: bool  # face recognition ran on this frame (faces.every_n_frames); else `faces` is empty
     baseline: Decision | None = None  # the "MOT only" decision of the same frame, when asked for
 
 
@@ -121,6 +123,17 @@ class Pipeline:
         self.baseline = Follower(config, target, frame_rate, reid_enabled=False) if with_baseline else None
         self.timings: dict[str, list[float]] = defaultdict(list)
 
+    def model_files(self) -> dict[str, Path]:
+        """The weights file of each model this pipeline loaded, by model-store name (for a recording's metadata)."""
+        files = {
+            self.config.detector.model: self.detector.model_path,
+            self.config.extractor.model: self.extractor.model_path,
+        }
+        if self.face_recognizer is not None:
+            files.update(self.face_recognizer.detector.model_files)
+            files.update(self.face_recognizer.encoder.model_files)
+        return files
+
     def frames_with_detections(self, frames: Iterable[Frame]) -> Iterator[tuple[Frame, Detections]]:
         """(frame, detections) pairs; with detector.prefetch the detector runs one frame ahead in a thread."""
         if not self.config.detector.prefetch:
@@ -148,7 +161,8 @@ class Pipeline:
         t3 = clock()
         faces = Faces.empty(frame.index)
         evidence = NO_FACES
-        if self.face_recognizer is not None and frame.index % self.config.faces.every_n_frames == 0:
+        faces_ran = self.face_recognizer is not None and frame.index % self.config.faces.every_n_frames == 0
+        if faces_ran:
             faces = self.face_recognizer.recognize(frame)
             evidence = face_evidence(faces, tracks, self.target_name)
         t4 = clock()
@@ -174,6 +188,8 @@ class Pipeline:
             decision=decision,
             state=self.follower.state,
             event=event,
+            selected=self.follower.selected,
+            faces_ran=faces_ran,
             baseline=baseline,
         )
 

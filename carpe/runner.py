@@ -3,16 +3,20 @@
 from __future__ import annotations
 
 import itertools
+import signal
+import threading
 import time
-from contextlib import ExitStack
+from collections.abc import Callable
+from contextlib import ExitStack, contextmanager
 from dataclasses import dataclass, field
+from typing import Any
 
 from tqdm import tqdm
 
 from carpe.config import load_config
 from carpe.decisions_io import DecisionsWriter
 from carpe.pipeline import FrameResult, Pipeline
-from carpe.sources import open_source
+from carpe.sources import Source, SourceInfo, open_source
 from carpe.targets import parse_target
 
 
@@ -26,8 +30,10 @@ class RunSummary:
     events: dict[str, int] = field(default_factory=dict)
     latency_ms: dict[str, float] = field(default_factory=dict)
     wall_s: float = 0.0  # wall time of the frame loop, for the throughput line only
-    interrupted: bool = False  # stopped by Ctrl-C; every output holds the frames done so far
+    interrupted: bool = False  # stopped by Ctrl-C or SIGTERM; every output holds the frames done so far
+    stopped_by: str = ""  # "SIGINT" or "SIGTERM" when interrupted
     track_count: int = 0
+    recording: Any = None  # what the recorder reports on closing, when recording (has describe())
 
     @property
     def tracks_per_frame(self) -> float:
@@ -46,11 +52,38 @@ class RunSummary:
         ]
         if self.wall_s > 0:
             lines.append(f"  end-to-end: {self.frames / self.wall_s:.1f} frames/s over {self.wall_s:.1f} s")
+        if self.recording is not None:
+            lines.append(f"  {self.recording.describe()}")
         return "\n".join(lines)
 
 
+class _Terminated(KeyboardInterrupt):
+    """SIGTERM, handled as Ctrl-C is: the run stops and every output is closed properly."""
+
+
+@contextmanager
+def _sigterm_stops_the_run():
+    if threading.current_thread() is not threading.main_thread():
+        yield  # signal handlers can only be set from the main thread
+        return
+
+    def stop(signum, frame):
+        raise _Terminated()
+
+    previous = signal.signal(signal.SIGTERM, stop)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+
+
+# A recorder for the run: built from the pipeline, its source and config; has record(FrameResult) and
+# close(ended) -> report, and is a context manager (closed with the failure when the run fails).
+RecorderFactory = Callable[[Pipeline, SourceInfo, Any], Any]
+
+
 def run_pipeline(
-    source_spec: str,
+    source_spec: str | Source,
     target_text: str = "auto",
     config_path: str | None = None,
     overrides: list[str] | None = None,
@@ -62,15 +95,19 @@ def run_pipeline(
     progress: bool = True,
     with_baseline: bool = False,
     on_frame=None,
+    recorder_factory: RecorderFactory | None = None,
 ) -> RunSummary:
+    """`source_spec` is a source spec (see `open_source`) or an opened source (e.g. a ROS 2 bag)."""
     config = load_config(config_path, overrides or [])
     target = parse_target(target_text)
-    source = open_source(source_spec, fps)
+    source = open_source(source_spec, fps) if isinstance(source_spec, str) else source_spec
     info = source.info
     pipeline = Pipeline(config, target, frame_rate=info.fps, with_baseline=with_baseline or bool(baseline_path))
     summary = RunSummary(source=info.description, fps=info.fps, baseline=[] if pipeline.baseline else None)
     total = info.num_frames if max_frames is None else min(max_frames, info.num_frames or max_frames)
     with ExitStack() as stack:
+        stack.enter_context(_sigterm_stops_the_run())
+        recorder = stack.enter_context(recorder_factory(pipeline, info, config)) if recorder_factory else None
         decisions_out = stack.enter_context(DecisionsWriter(decisions_path)) if decisions_path else None
         baseline_out = stack.enter_context(DecisionsWriter(baseline_path)) if baseline_path else None
         video_out = None
@@ -99,12 +136,20 @@ def run_pipeline(
                         baseline_out.write_record(baseline)
                 if video_out is not None:
                     video_out.write(frame.image, result.tracks, result.decision, result.faces)
+                if recorder is not None:
+                    recorder.record(result)
                 if on_frame is not None:
                     on_frame(result)
                 bar.update(1)
-        except KeyboardInterrupt:
-            # Ctrl-C ends the run cleanly: the with-block closes every writer, so nothing is lost.
+        except KeyboardInterrupt as stop:
+            # Ctrl-C or SIGTERM ends the run cleanly: the with-block closes every writer, so nothing is lost.
             summary.interrupted = True
+            summary.stopped_by = "SIGTERM" if isinstance(stop, _Terminated) else "SIGINT"
+        if recorder is not None:
+            ended = f"stopped by {summary.stopped_by}" if summary.interrupted else "end of source"
+            if max_frames is not None and summary.frames >= max_frames:
+                ended = "max frames"
+            summary.recording = recorder.close(ended)
     summary.wall_s = time.perf_counter() - started
     summary.latency_ms = pipeline.latency_summary()
     return summary

@@ -80,6 +80,7 @@ class YuNetFaceDetector:
             raise FaceError(f"YuNet model file not found: {path}")
         self.config = config
         self.threads = threads
+        self.model_files = {config.detector_model: path}
         self._size = (320, 320)  # replaced by the first image's size
         self._detector = cv2.FaceDetectorYN.create(
             str(path), "", self._size, config.score_threshold, config.nms_iou, YUNET_TOP_K
@@ -136,6 +137,7 @@ class DlibFaceEncoder:
         for path in (predictor, encoder):
             if not path.is_file():
                 raise FaceError(f"dlib model file not found: {path}")
+        self.model_files = {_PREDICTOR_MODEL: predictor, _ENCODER_MODEL: encoder}
         self._predictor = dlib.shape_predictor(str(predictor))
         self._encoder = dlib.face_recognition_model_v1(str(encoder))
         # num_jitters > 1 averages randomly distorted chips (dlib seeds its own generator, so it stays

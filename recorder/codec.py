@@ -1,0 +1,242 @@
+"""carpe values <-> carpe.v1 protobuf messages, both ways and bit for bit.
+
+Boxes and scores are float32 in the pipeline and travel as packed protobuf floats (exact); vectors
+travel as raw little-endian bytes (exact, and far cheaper than repeated floats); the re-identifier's
+float64 model as raw float64 bytes, so a restored state is equal to the recorded one.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from carpe.reid.carpe_id import ReidState
+from carpe.types import Candidate, Decision, Detections, Embeddings, Faces, TargetPose, Tracks
+from recorder.schemas import carpe_v1_pb2 as pb
+
+SCHEMA_VERSION = 1
+SCHEMA_PACKAGE = "carpe.v1"
+
+_F32 = np.dtype("<f4")
+_F64 = np.dtype("<f8")
+
+
+def _boxes(values) -> np.ndarray:
+    return np.asarray(values, dtype=np.float32).reshape(-1, 4)
+
+
+def _vectors(data: bytes, rows: int, dim: int, dtype: np.dtype = _F32) -> np.ndarray:
+    return np.frombuffer(data, dtype=dtype).reshape(rows, dim) if rows else np.zeros((0, dim), np.float32)
+
+
+# -- detections, tracks, embeddings, faces --------------------------------------------------------
+
+
+def detections_to_pb(detections: Detections, stamp_ns: int) -> pb.Detections:
+    return pb.Detections(
+        frame=detections.frame_index,
+        stamp_ns=stamp_ns,
+        boxes=detections.boxes.ravel().tolist(),
+        scores=detections.scores.tolist(),
+    )
+
+
+def detections_from_pb(msg: pb.Detections) -> Detections:
+    return Detections(int(msg.frame), _boxes(msg.boxes), np.asarray(msg.scores, np.float32))
+
+
+def tracks_to_pb(tracks: Tracks, stamp_ns: int) -> pb.Tracks:
+    return pb.Tracks(
+        frame=tracks.frame_index,
+        stamp_ns=stamp_ns,
+        ids=tracks.ids.tolist(),
+        boxes=tracks.boxes.ravel().tolist(),
+        scores=tracks.scores.tolist(),
+    )
+
+
+def tracks_from_pb(msg: pb.Tracks) -> Tracks:
+    return Tracks(int(msg.frame), np.asarray(msg.ids, np.int64), _boxes(msg.boxes), np.asarray(msg.scores, np.float32))
+
+
+def embeddings_to_pb(embeddings: Embeddings, stamp_ns: int) -> pb.Embeddings:
+    return pb.Embeddings(
+        frame=embeddings.frame_index,
+        stamp_ns=stamp_ns,
+        ids=embeddings.ids.tolist(),
+        dim=embeddings.dim,
+        vectors=embeddings.vectors.astype(_F32, copy=False).tobytes(),
+        weights_sha256=embeddings.weights_hash,
+    )
+
+
+def embeddings_from_pb(msg: pb.Embeddings) -> Embeddings:
+    ids = np.asarray(msg.ids, np.int64)
+    return Embeddings(int(msg.frame), ids, _vectors(msg.vectors, len(ids), msg.dim), msg.weights_sha256)
+
+
+def faces_to_pb(faces: Faces, stamp_ns: int) -> pb.Faces:
+    vectors = faces.vectors
+    return pb.Faces(
+        frame=faces.frame_index,
+        stamp_ns=stamp_ns,
+        boxes=faces.boxes.ravel().tolist(),
+        scores=faces.scores.tolist(),
+        names=["" if name is None else name for name in faces.names],
+        distances=faces.distances.tolist(),
+        vector_dim=0 if vectors is None else vectors.shape[1],
+        vectors=b"" if vectors is None else vectors.astype(_F32, copy=False).tobytes(),
+    )
+
+
+def faces_from_pb(msg: pb.Faces) -> Faces:
+    boxes = _boxes(msg.boxes)
+    vectors = _vectors(msg.vectors, len(boxes), msg.vector_dim) if msg.vector_dim else None
+    return Faces(
+        int(msg.frame),
+        boxes,
+        np.asarray(msg.scores, np.float32),
+        tuple(name or None for name in msg.names),
+        np.asarray(msg.distances, np.float32),
+        vectors,
+    )
+
+
+# -- decisions and poses --------------------------------------------------------------------------
+
+
+def _optional(msg, name: str):
+    return getattr(msg, name) if msg.HasField(name) else None
+
+
+def decision_to_pb(decision: Decision, event: str) -> pb.Decision:
+    msg = pb.Decision(
+        frame=decision.frame,
+        stamp_ns=decision.stamp_ns,
+        box=[] if decision.box is None else list(decision.box),
+        source=decision.source,
+        event=event,
+        candidates=[
+            pb.Candidate(
+                track_id=c.track_id, distance=c.distance, blacklisted=c.blacklisted, face_name=c.face_name or ""
+            )
+            for c in decision.candidates
+        ],
+    )
+    # proto3 optional fields: absent (not zero) when the value is None
+    for name, value in (
+        ("target_id", decision.target_id),
+        ("distance", decision.distance),
+        ("threshold", decision.threshold),
+    ):
+        if value is not None:
+            setattr(msg, name, value)
+    if decision.pose is not None:
+        msg.bearing_rad = decision.pose.bearing_rad
+        msg.pose_method = decision.pose.method
+        if decision.pose.distance_m is not None:
+            msg.distance_m = decision.pose.distance_m
+    return msg
+
+
+def decision_from_pb(msg: pb.Decision) -> tuple[Decision, str]:
+    """The Decision and the re-identifier's event of that frame."""
+    pose = None
+    if msg.HasField("bearing_rad"):
+        pose = TargetPose(msg.bearing_rad, _optional(msg, "distance_m"), msg.pose_method)
+    candidates = tuple(
+        Candidate(c.track_id, _optional(c, "distance"), c.blacklisted, c.face_name or None) for c in msg.candidates
+    )
+    decision = Decision(
+        frame=int(msg.frame),
+        stamp_ns=int(msg.stamp_ns),
+        target_id=_optional(msg, "target_id"),
+        box=tuple(msg.box) if len(msg.box) else None,
+        source=msg.source,
+        distance=_optional(msg, "distance"),
+        threshold=_optional(msg, "threshold"),
+        candidates=candidates,
+        pose=pose,
+    )
+    return decision, msg.event
+
+
+def pose_to_pb(decision: Decision) -> pb.TargetPose:
+    assert decision.pose is not None and decision.target_id is not None
+    msg = pb.TargetPose(
+        frame=decision.frame,
+        stamp_ns=decision.stamp_ns,
+        target_id=decision.target_id,
+        bearing_rad=decision.pose.bearing_rad,
+        method=decision.pose.method,
+    )
+    if decision.pose.distance_m is not None:
+        msg.distance_m = decision.pose.distance_m
+    return msg
+
+
+# -- re-identifier state --------------------------------------------------------------------------
+
+
+def _f64_bytes(array: np.ndarray | None) -> bytes:
+    return b"" if array is None else np.asarray(array, _F64).tobytes()
+
+
+def _f64_array(data: bytes) -> np.ndarray | None:
+    if not data:
+        return None
+    array = np.frombuffer(data, dtype=_F64).astype(np.float64)  # a native, owned copy
+    array.setflags(write=False)
+    return array
+
+
+def state_to_pb(state: ReidState, selected: bool, frame: int, stamp_ns: int, reason: str) -> pb.ReidState:
+    msg = pb.ReidState(
+        frame=frame,
+        stamp_ns=stamp_ns,
+        reason=reason,
+        selected=selected,
+        mu=_f64_bytes(state.mu),
+        var=_f64_bytes(state.var),
+        mu_d=state.mu_d,
+        var_d=state.var_d,
+        n_f=state.n_f,
+        n_d=state.n_d,
+        updates=state.updates,
+        tenure=state.tenure,
+        blacklist=[
+            pb.BlacklistEntry(track_id=track_id, tenure=tenure, look=_f64_bytes(look))
+            for (track_id, tenure), look in zip(state.blacklist, state.blacklist_looks, strict=True)
+        ],
+        pending_count=state.pending_count,
+        strikes=state.strikes,
+    )
+    for name, value in (
+        ("tracked_id", state.tracked_id),
+        ("lambda_d", state.lambda_d),
+        ("pending_id", state.pending_id),
+    ):
+        if value is not None:
+            setattr(msg, name, value)
+    return msg
+
+
+def state_from_pb(msg: pb.ReidState) -> tuple[ReidState, bool]:
+    """The re-identifier state after `msg.frame` and whether the target had been selected."""
+    state = ReidState(
+        tracked_id=_optional(msg, "tracked_id"),
+        mu=_f64_array(msg.mu),
+        var=_f64_array(msg.var),
+        mu_d=msg.mu_d,
+        var_d=msg.var_d,
+        lambda_d=_optional(msg, "lambda_d"),
+        n_f=msg.n_f,
+        n_d=msg.n_d,
+        updates=msg.updates,
+        tenure=msg.tenure,
+        blacklist=tuple((entry.track_id, entry.tenure) for entry in msg.blacklist),
+        blacklist_looks=tuple(_f64_array(entry.look) for entry in msg.blacklist),
+        pending_id=_optional(msg, "pending_id"),
+        pending_count=msg.pending_count,
+        strikes=msg.strikes,
+    )
+    return state, msg.selected

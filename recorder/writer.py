@@ -1,0 +1,433 @@
+"""Sessions to MCAP: `SessionWriter` (synchronous, one thread) and `Recorder` (what the frame loop talks to).
+
+The split follows rosbag2's recorder / storage separation: the frame loop hands each frame's stage
+outputs (frozen values, shared without copying) to a bounded queue; a background thread encodes the
+image, builds every message and writes chunks. A full queue either blocks the loop or drops the frame
+(`record.backpressure`); a dropped frame is written as a `carpe.v1.DroppedFrame` message and counted
+in the closing metadata, never silent.
+
+Crash safety: the file is written unbuffered, and the mcap writer emits a chunk with its message
+indexes in one write, so a recorder killed at any moment leaves every finished chunk on disk;
+`carpe recover` rebuilds the indexes and summary from them.
+"""
+
+from __future__ import annotations
+
+import datetime
+import json
+import os
+import platform
+import queue
+import threading
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from mcap.well_known import MessageEncoding
+from mcap.writer import CompressionType, IndexType
+from mcap.writer import Writer as McapWriter
+from mcap_protobuf.schema import register_schema
+
+from carpe import __version__
+from carpe.config import PipelineConfig, RecordConfig
+from carpe.models import sha256_of
+from carpe.pipeline import FrameResult
+from recorder import codec, foxglove
+from recorder.schemas import carpe_v1_pb2 as pb
+
+PROFILE = "carpe"
+
+# One topic per stage output; Foxglove's standard schemas for what a person looks at.
+TOPIC_IMAGE = "/camera/image/compressed"
+TOPIC_RAW_IMAGE = "/camera/image"
+TOPIC_ANNOTATIONS = "/camera/annotations"
+TOPIC_DETECTIONS = "/carpe/detections"
+TOPIC_TRACKS = "/carpe/tracks"
+TOPIC_EMBEDDINGS = "/carpe/embeddings"
+TOPIC_FACES = "/carpe/faces"
+TOPIC_DECISION = "/carpe/decision"
+TOPIC_BASELINE = "/carpe/baseline_decision"
+TOPIC_STATE = "/carpe/reid_state"
+TOPIC_POSE = "/carpe/target_pose"
+TOPIC_DROPPED = "/carpe/dropped_frames"
+
+# Re-identifier events after which the state is snapshotted (besides every record.snapshot_every frames).
+SNAPSHOT_EVENTS = frozenset({"init", "reid", "face-switch", "drop"})
+
+_COMPRESSION = {"zstd": CompressionType.ZSTD, "lz4": CompressionType.LZ4, "none": CompressionType.NONE}
+
+
+class RecorderError(RuntimeError):
+    """The session cannot be written (unwritable path, full disk, ...)."""
+
+
+@dataclass(frozen=True)
+class SessionInfo:
+    """What a session file says about where it came from (written as metadata, never read by a decision)."""
+
+    source: str
+    fps: float
+    width: int
+    height: int
+    num_frames: int | None
+    target: str
+    config: PipelineConfig
+    models: dict[str, Path]  # model name -> weights file used
+    gallery: Path | None = None  # face gallery, attached when present: replaying faces needs it
+    attach_models: bool = False
+
+    def metadata(self, part: int, started_at: str) -> dict[str, dict[str, str]]:
+        session = {
+            "schema_version": str(codec.SCHEMA_VERSION),
+            "schema_package": codec.SCHEMA_PACKAGE,
+            "carpe_version": __version__,
+            "source": self.source,
+            "fps": repr(self.fps),
+            "width": str(self.width),
+            "height": str(self.height),
+            "num_frames": "" if self.num_frames is None else str(self.num_frames),
+            "target": self.target,
+            "part": str(part),
+            # Wall-clock time, as data only: no decision reads it (replays are functions of the file).
+            "started_at": started_at,
+            "python": platform.python_version(),
+            "platform": platform.platform(),
+        }
+        config = {"json": self.config.to_json()}
+        config.update(_flatten(self.config.to_dict()))
+        models = {}
+        for name, path in sorted(self.models.items()):
+            models[name] = sha256_of(path)
+            models[f"{name}.file"] = path.name
+        return {"carpe.session": session, "carpe.config": config, "carpe.models": models}
+
+
+def _flatten(values: dict, prefix: str = "") -> dict[str, str]:
+    """Dotted keys for the human view of the config (Foxglove and `carpe info` show metadata as a table)."""
+    flat: dict[str, str] = {}
+    for key, value in values.items():
+        if isinstance(value, dict):
+            flat.update(_flatten(value, f"{prefix}{key}."))
+        else:
+            flat[f"{prefix}{key}"] = json.dumps(value)
+    return flat
+
+
+class _UnbufferedFile:
+    """A write-only file with no user-space buffer: what the mcap writer hands over reaches the OS at once.
+
+    The mcap writer keeps the chunk being built in memory and writes it, with its indexes, in one call,
+    so the file on disk always ends at a record boundary or inside the one record being written.
+    """
+
+    def __init__(self, path: Path, overwrite: bool) -> None:
+        flags = os.O_WRONLY | os.O_CREAT | (os.O_TRUNC if overwrite else os.O_EXCL)
+        try:
+            self._fd = os.open(path, flags, 0o644)
+        except FileExistsError:
+            raise RecorderError(f"{path} exists: pass --overwrite to replace it, or choose another name") from None
+        except OSError as error:
+            raise RecorderError(f"cannot create {path}: {error.strerror}") from None
+        self._position = 0
+
+    def write(self, data) -> int:
+        view = memoryview(data)
+        while view:
+            written = os.write(self._fd, view)
+            self._position += written
+            view = view[written:]
+        return len(data)
+
+    def tell(self) -> int:
+        return self._position
+
+    def flush(self) -> None:
+        pass
+
+    def close(self) -> None:
+        if self._fd >= 0:
+            os.close(self._fd)
+            self._fd = -1
+
+
+def part_paths(path: Path, part: int, splitting: bool) -> Path:
+    """SESSION.mcap, or SESSION_000.mcap, SESSION_001.mcap, ... when the session is split (as rosbag2 does)."""
+    return path.with_name(f"{path.stem}_{part:03d}{path.suffix}") if splitting else path
+
+
+@dataclass
+class RecordingSummary:
+    paths: list[Path] = field(default_factory=list)
+    frames: int = 0
+    dropped: int = 0
+    messages: int = 0
+    bytes: int = 0
+    ended: str = ""
+
+    def describe(self) -> str:
+        files = ", ".join(str(p) for p in self.paths)
+        return (
+            f"recorded {self.frames} frames ({self.dropped} dropped), {self.messages} messages, "
+            f"{self.bytes / 1e6:.1f} MB: {files}"
+        )
+
+
+class SessionWriter:
+    """Writes frames' stage outputs as MCAP messages, one file or numbered parts. Not thread-safe: one writer thread."""
+
+    def __init__(self, path: str | Path, info: SessionInfo, overwrite: bool = False) -> None:
+        self.path = Path(path)
+        self.info = info
+        self.config: RecordConfig = info.config.record
+        self.overwrite = overwrite
+        self.splitting = self.config.split_size_mb > 0 or self.config.split_duration_s > 0
+        self.started_at = datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds")
+        self.summary = RecordingSummary()
+        self._metadata_cache: dict[str, dict[str, str]] | None = None
+        self._part = -1
+        self._file: _UnbufferedFile | None = None
+        self._mcap: McapWriter | None = None
+        self._channels: dict[str, int] = {}
+        self._part_start_ns: int | None = None
+        self._last_frame: tuple[int, int] | None = None
+        self._last_result: FrameResult | None = None  # for the closing state snapshot
+        if not self.path.parent.is_dir():
+            raise RecorderError(f"cannot record to {self.path}: folder {self.path.parent} does not exist")
+        self._open_part()
+
+    # -- files --------------------------------------------------------------------------------------
+
+    def _open_part(self) -> None:
+        self._part += 1
+        path = part_paths(self.path, self._part, self.splitting)
+        self._file = _UnbufferedFile(path, self.overwrite)
+        self.summary.paths.append(path)
+        self._mcap = McapWriter(
+            self._file,
+            chunk_size=self.config.chunk_size,
+            compression=_COMPRESSION[self.config.compression],
+            index_types=IndexType.ALL,
+        )
+        self._mcap.start(profile=PROFILE, library=f"carpe {__version__}")
+        self._channels = {}
+        self._part_start_ns = None
+        if self._metadata_cache is None:
+            self._metadata_cache = self.info.metadata(0, self.started_at)
+        for name, values in self._metadata_cache.items():
+            values = dict(values, part=str(self._part)) if name == "carpe.session" else values
+            self._mcap.add_metadata(name, values)
+        for name, data in self._attachments():
+            self._mcap.add_attachment(create_time=0, log_time=0, name=name, media_type=_media_type(name), data=data)
+
+    def _attachments(self):
+        """Files a replay needs and the recording machine had: the gallery always, the weights on request."""
+        if self.info.gallery is not None:
+            yield f"gallery/{self.info.gallery.name}", self.info.gallery.read_bytes()
+        if self.info.attach_models:
+            for name, path in sorted(self.info.models.items()):
+                yield f"models/{name}/{path.name}", path.read_bytes()
+
+    def _close_part(self, ended: str) -> None:
+        assert self._mcap is not None and self._file is not None
+        if self._last_result is not None:
+            self._write_state(self._last_result, "final")
+        self._mcap.add_metadata(
+            "carpe.recording",
+            {
+                "frames": str(self.summary.frames),
+                "dropped_frames": str(self.summary.dropped),
+                "backpressure": self.config.backpressure,
+                "queue_frames": str(self.config.queue_frames),
+                "ended": ended,
+                "parts": str(self._part + 1),
+            },
+        )
+        self._mcap.finish()
+        self.summary.bytes += self._file.tell()
+        self._file.close()
+        self._mcap = None
+
+    def _maybe_split(self, stamp_ns: int) -> None:
+        if not self.splitting or self._part_start_ns is None:
+            return
+        assert self._file is not None
+        too_big = self.config.split_size_mb > 0 and self._file.tell() >= self.config.split_size_mb * 1e6
+        too_long = (
+            self.config.split_duration_s > 0 and stamp_ns - self._part_start_ns >= self.config.split_duration_s * 1e9
+        )
+        if too_big or too_long:
+            self._close_part("split")
+            self._open_part()
+
+    # -- messages -----------------------------------------------------------------------------------
+
+    def write_message(self, topic: str, message, stamp_ns: int, sequence: int) -> None:
+        assert self._mcap is not None
+        channel = self._channels.get(topic)
+        if channel is None:
+            schema = register_schema(self._mcap, type(message))
+            channel = self._mcap.register_channel(topic, MessageEncoding.Protobuf, schema)
+            self._channels[topic] = channel
+        self._mcap.add_message(channel, stamp_ns, message.SerializeToString(), stamp_ns, sequence & 0xFFFFFFFF)
+        self.summary.messages += 1
+
+    def _write_state(self, result: FrameResult, reason: str) -> None:
+        frame = result.frame
+        message = codec.state_to_pb(result.state, result.selected, frame.index, frame.stamp_ns, reason)
+        self.write_message(TOPIC_STATE, message, frame.stamp_ns, frame.index)
+
+    def write_dropped(self, frame_index: int, stamp_ns: int) -> None:
+        self._maybe_split(stamp_ns)
+        message = pb.DroppedFrame(frame=frame_index, stamp_ns=stamp_ns, queue_size=self.config.queue_frames)
+        self.write_message(TOPIC_DROPPED, message, stamp_ns, frame_index)
+        self.summary.dropped += 1
+
+    def write_frame(self, result: FrameResult) -> None:
+        """Every message of one frame, all at the frame's source time stamp."""
+        frame = result.frame
+        stamp, index = frame.stamp_ns, frame.index
+        self._maybe_split(stamp)
+        first_of_part = self._part_start_ns is None
+        if first_of_part:
+            self._part_start_ns = stamp
+        if self.config.image_format == "jpeg":
+            self.write_message(TOPIC_IMAGE, foxglove.compressed_image(frame, self.config.jpeg_quality), stamp, index)
+        elif self.config.image_format == "raw":
+            self.write_message(TOPIC_RAW_IMAGE, foxglove.raw_image(frame), stamp, index)
+        faces = result.faces if result.faces_ran else None
+        self.write_message(
+            TOPIC_ANNOTATIONS, foxglove.annotations(frame, result.tracks, result.decision, faces), stamp, index
+        )
+        self.write_message(TOPIC_DETECTIONS, codec.detections_to_pb(result.detections, stamp), stamp, index)
+        self.write_message(TOPIC_TRACKS, codec.tracks_to_pb(result.tracks, stamp), stamp, index)
+        self.write_message(TOPIC_EMBEDDINGS, codec.embeddings_to_pb(result.embeddings, stamp), stamp, index)
+        if faces is not None:
+            self.write_message(TOPIC_FACES, codec.faces_to_pb(faces, stamp), stamp, index)
+        self.write_message(TOPIC_DECISION, codec.decision_to_pb(result.decision, result.event), stamp, index)
+        if result.baseline is not None:
+            self.write_message(TOPIC_BASELINE, codec.decision_to_pb(result.baseline, ""), stamp, index)
+        if result.decision.pose is not None:
+            self.write_message(TOPIC_POSE, codec.pose_to_pb(result.decision), stamp, index)
+        reason = _snapshot_reason(result, first_of_part, self.config.snapshot_every)
+        if reason:
+            self._write_state(result, reason)
+        self._last_result = result
+        self.summary.frames += 1
+
+    def close(self, ended: str) -> RecordingSummary:
+        if self._mcap is not None:
+            self._close_part(ended)
+        self.summary.ended = ended
+        return self.summary
+
+    def abandon(self) -> None:
+        """After a write error: close the file as it is (every finished chunk stays recoverable)."""
+        if self._file is not None:
+            self._file.close()
+        self._mcap = None
+
+
+def _snapshot_reason(result: FrameResult, first_of_part: bool, every: int) -> str:
+    if first_of_part:
+        return "start"
+    if result.event in SNAPSHOT_EVENTS:
+        return "event"
+    if result.frame.index % every == 0:
+        return "periodic"
+    return ""
+
+
+def _media_type(name: str) -> str:
+    return "application/json" if name.endswith(".json") else "application/octet-stream"
+
+
+# -- the frame loop's side ----------------------------------------------------------------------------
+
+_STOP = object()
+
+
+class Recorder:
+    """Takes each frame's FrameResult from the frame loop and writes it on a background thread.
+
+    `record()` costs the frame loop one queue operation. Errors of the writer thread (a full disk) are
+    raised by the next `record()` or by `close()`, as RecorderError.
+    """
+
+    def __init__(self, path: str | Path, info: SessionInfo, overwrite: bool = False) -> None:
+        self.config = info.config.record
+        self.writer = SessionWriter(path, info, overwrite)
+        self._queue: queue.Queue = queue.Queue(maxsize=self.config.queue_frames)
+        self._dropped: list[tuple[int, int]] = []  # frames dropped since the last queued one (frame loop only)
+        self._error: BaseException | None = None
+        self._closed = False
+        self._thread = threading.Thread(target=self._work, name="carpe-recorder", daemon=True)
+        self._thread.start()
+
+    def record(self, result: FrameResult) -> None:
+        self._raise_if_failed()
+        item = (result, tuple(self._dropped))
+        if self.config.backpressure == "block":
+            self._queue.put(item)
+            return
+        try:
+            self._queue.put_nowait(item)
+            self._dropped.clear()
+        except queue.Full:
+            self._dropped.append((result.frame.index, result.frame.stamp_ns))
+
+    def _work(self) -> None:
+        while True:
+            item = self._queue.get()
+            if item is _STOP:
+                return
+            if self._error is not None:
+                continue  # keep draining so that the frame loop never blocks on a dead writer
+            result, dropped = item
+            try:
+                for index, stamp in dropped:
+                    self.writer.write_dropped(index, stamp)
+                self.writer.write_frame(result)
+            except BaseException as error:  # reported to the frame loop by record() / close()
+                self._error = error
+                self.writer.abandon()
+
+    def _raise_if_failed(self) -> None:
+        if self._error is not None:
+            error = self._error
+            paths = ", ".join(str(p) for p in self.writer.summary.paths)
+            reason = error.strerror if isinstance(error, OSError) and error.strerror else str(error)
+            raise RecorderError(
+                f"recording to {paths} failed: {reason}. Every chunk written before the failure can be "
+                f"rebuilt into a valid file with `carpe recover {self.writer.summary.paths[-1]} FIXED.mcap`."
+            ) from error
+
+    def close(self, ended: str = "end of source") -> RecordingSummary:
+        """Write what is queued, the frames dropped since the last written one, the closing metadata and summary."""
+        if self._closed:
+            return self.writer.summary
+        self._closed = True
+        self._queue.put(_STOP)
+        self._thread.join()
+        self._raise_if_failed()
+        try:
+            for index, stamp in self._dropped:
+                self.writer.write_dropped(index, stamp)
+            return self.writer.close(ended)
+        except OSError as error:
+            self._error = error
+            self.writer.abandon()
+            self._raise_if_failed()
+            raise
+
+    def __enter__(self) -> Recorder:
+        return self
+
+    def __exit__(self, kind, error, traceback) -> None:
+        if kind is None:
+            self.close()
+        elif not self._closed:
+            # The run failed: keep what was recorded, and say in the file how it ended.
+            try:
+                self.close(f"error: {kind.__name__}")
+            except RecorderError:
+                if error is None or isinstance(error, RecorderError):
+                    raise
