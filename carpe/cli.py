@@ -28,6 +28,7 @@ def _fail_cleanly(function):
         from carpe.targets import TargetError
         from recorder.recover import RecoverError
         from recorder.writer import RecorderError
+        from replay.session import SessionError
 
         try:
             return function(*args, **kwargs)
@@ -38,6 +39,7 @@ def _fail_cleanly(function):
             TargetError,
             RecorderError,
             RecoverError,
+            SessionError,
             ValueError,
             OSError,
         ) as error:
@@ -196,6 +198,35 @@ def _recorder_factory(path: Path, target_text: str, overwrite: bool, attach_mode
         return Recorder(path, session, overwrite=overwrite)
 
     return build
+
+
+# -- sessions -------------------------------------------------------------------------------------
+
+
+@main.command()
+@click.argument("session", type=click.Path(dir_okay=False))
+@click.option("--json", "as_json", is_flag=True, help="Print machine-readable JSON (with the full config).")
+@_fail_cleanly
+def info(session, as_json):
+    """What a recorded SESSION holds: source, duration, frames, channels, target summary, models, config."""
+    from replay.info import format_info, session_info
+    from replay.session import Session
+
+    summary = session_info(Session(session))
+    click.echo(json.dumps(summary, indent=2) if as_json else format_info(summary))
+
+
+@main.command()
+@click.argument("broken", type=click.Path(dir_okay=False))
+@click.argument("fixed", type=click.Path(dir_okay=False))
+@click.option("--quiet", is_flag=True, help="No progress bar.")
+@_fail_cleanly
+def recover(broken, fixed, quiet):
+    """Rebuild a valid, indexed FIXED session from a BROKEN one (killed recorder, full disk): every complete chunk."""
+    from recorder.recover import recover as rebuild
+
+    report = rebuild(broken, fixed, progress=not quiet)
+    click.echo(report.describe())
 
 
 def _load_ground_truth(gt_path, target_ids, gt_boxes):

@@ -8,7 +8,6 @@
 
 from __future__ import annotations
 
-import io
 import struct
 from collections.abc import Iterable, Iterator
 from contextlib import contextmanager
@@ -27,6 +26,7 @@ from zstandard import ZstdError  # a dependency of mcap, which decompresses zstd
 
 from carpe.sources import SourceError, SourceInfo
 from carpe.types import Frame
+from recorder.mcap_file import file_problem
 
 IMAGE_TYPE = "sensor_msgs/msg/Image"
 COMPRESSED_IMAGE_TYPE = "sensor_msgs/msg/CompressedImage"
@@ -84,8 +84,6 @@ _BAG_ERRORS: tuple[type[Exception], ...] = (
     RuntimeError,
 )
 
-_MAGIC = b"\x89MCAP0\r\n"  # MCAP spec: a complete file starts and ends with these 8 bytes
-
 
 @contextmanager
 def _bag_errors(path: Path) -> Iterator[None]:
@@ -101,17 +99,10 @@ def _bag_errors(path: Path) -> Iterator[None]:
 
 
 def _check_magic(path: Path) -> None:
-    """Name the two common failures plainly before mcap trips on them: not MCAP at all, and a recording cut short."""
-    with open(path, "rb") as stream:
-        if stream.read(len(_MAGIC)) != _MAGIC:
-            raise SourceError(f"{path} is not an MCAP file (it does not start with the MCAP magic bytes)")
-        size = stream.seek(0, io.SEEK_END)
-        stream.seek(max(size - len(_MAGIC), 0))
-        if size < 2 * len(_MAGIC) or stream.read(len(_MAGIC)) != _MAGIC:
-            raise SourceError(
-                f"ROS 2 bag {path} is truncated: it does not end with the MCAP footer (recording cut off?); "
-                "`mcap recover` can rebuild it"
-            )
+    """Name the common failures plainly before mcap trips on them: not MCAP at all, and a recording cut short."""
+    problem = file_problem(path)
+    if problem is not None:
+        raise SourceError(problem)
 
 
 def _stamp_ns(message: Any, log_time: int) -> int:

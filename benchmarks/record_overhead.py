@@ -1,0 +1,122 @@
+"""What `carpe run --record` costs the live pipeline: end-to-end frames/s on PETS09 with and without recording.
+
+    python benchmarks/record_overhead.py [--frames 300] [--runs 3] [--set record.compression=lz4] [--image-format raw]
+
+One process runs the pipeline (`run_pipeline`, default config) over the first --frames frames of PETS09-S2L1,
+once as a warm-up (recording, not counted), then --runs pairs alternating "without" and "with" recording, so
+that both see the same machine noise. A recording run uses the recorder factory of `carpe run --record`
+(`carpe.cli._recorder_factory`) with a fresh file in a temporary folder, deleted afterwards; its wall time
+includes closing the recorder (draining the queue, writing the summary). fps = frames / RunSummary.wall_s.
+
+Prints each run's fps, the recorded size per frame and the dropped frames (0 with the default "block"
+back-pressure), the median fps of each side and the ratio median(with) / median(without).
+Target: ratio >= 0.95 (PASS, else SHORT).
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import statistics
+import sys
+import tempfile
+from pathlib import Path
+
+from tqdm import tqdm
+
+from carpe.cli import _recorder_factory
+from carpe.runner import run_pipeline
+
+DATA = Path(os.environ.get("CARPE_DATA", Path(__file__).resolve().parents[1].parent / "shared" / "data"))
+PETS = DATA / "pets09-s2l1" / "vtest.avi"
+TARGET = "box:633,242,42,81@0"
+TARGET_RATIO = 0.95
+
+
+def _one_run(overrides: list[str], frames: int, record_to: Path | None) -> dict:
+    factory = _recorder_factory(record_to, TARGET, overwrite=False, attach_models=False) if record_to else None
+    summary = run_pipeline(
+        str(PETS), target_text=TARGET, overrides=overrides, max_frames=frames, progress=False, recorder_factory=factory
+    )
+    row = {"frames": summary.frames, "wall_s": summary.wall_s, "fps": summary.frames / summary.wall_s}
+    if record_to is not None:
+        recording = summary.recording
+        row.update(
+            recorded=recording.frames,
+            dropped=recording.dropped,
+            messages=recording.messages,
+            bytes=recording.bytes,
+            on_disk=sum(p.stat().st_size for p in recording.paths),
+        )
+        for path in recording.paths:
+            path.unlink()
+    return row
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--frames", type=int, default=300, help="frames per run (default 300)")
+    parser.add_argument("--runs", type=int, default=3, help="pairs of runs without / with recording (default 3)")
+    parser.add_argument(
+        "--set",
+        dest="overrides",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="config override for both sides, repeatable, e.g. record.compression=lz4",
+    )
+    parser.add_argument(
+        "--image-format", choices=("jpeg", "raw"), default="jpeg", help="record.image_format (default jpeg)"
+    )
+    args = parser.parse_args()
+    if not PETS.exists():
+        print(f"PETS09-S2L1: no data at {PETS} (set CARPE_DATA)", file=sys.stderr)
+        return 2
+    if args.frames < 1 or args.runs < 1:
+        parser.error("--frames and --runs must be >= 1")
+    overrides = [*args.overrides, f"record.image_format={args.image_format}"]
+
+    plan = [("warm-up", True)] + [("without", False), ("with", True)] * args.runs
+    rows: list[tuple[str, dict]] = []
+    with tempfile.TemporaryDirectory(prefix="carpe-record-overhead-") as tmp:
+        for number, (mode, recording) in enumerate(tqdm(plan, desc="runs", unit="run", leave=False)):
+            path = Path(tmp) / f"run{number:02d}.mcap" if recording else None
+            rows.append((mode, _one_run(overrides, args.frames, path)))
+
+    print(
+        f"PETS09-S2L1, {args.frames} frames per run, {args.runs} alternating pairs after a warm-up; "
+        f"overrides: {' '.join(overrides)}"
+    )
+    print(
+        f"  {'run':>7} {'recording':9} {'frames':>6} {'wall s':>7} {'fps':>6} {'KB/frame':>9} {'messages':>8} dropped"
+    )
+    for number, (mode, row) in enumerate(rows):
+        recorded = "recorded" in row
+        size = f"{row['bytes'] / row['recorded'] / 1e3:9.1f}" if recorded else f"{'-':>9}"
+        messages = f"{row['messages']:8d}" if recorded else f"{'-':>8}"
+        dropped = f"{row['dropped']:7d}" if recorded else f"{'-':>7}"
+        label, shown = ("warm-up", "with") if mode == "warm-up" else (str(number), mode)
+        print(
+            f"  {label:>7} {shown:9} {row['frames']:6d} {row['wall_s']:7.2f} {row['fps']:6.2f} {size} {messages} {dropped}"
+        )
+    without = [row["fps"] for mode, row in rows if mode == "without"]
+    with_ = [row["fps"] for mode, row in rows if mode == "with"]
+    recorded = [row for mode, row in rows if mode != "without"]
+    pairs = [w / wo for wo, w in zip(without, with_, strict=True)]
+    median_without, median_with = statistics.median(without), statistics.median(with_)
+    ratio = median_with / median_without
+    kb_per_frame = statistics.median(row["bytes"] / row["recorded"] / 1e3 for row in recorded)
+    dropped = sum(row["dropped"] for row in recorded)
+    mismatched = [row for row in recorded if row["bytes"] != row["on_disk"] or row["recorded"] != row["frames"]]
+    print(f"  median fps: without {median_without:.2f}, with {median_with:.2f}")
+    print(f"  per-pair ratios with/without: {', '.join(f'{r:.3f}' for r in pairs)}")
+    print(f"  recorded: {kb_per_frame:.1f} KB/frame (median), {dropped} dropped frames in {len(recorded)} recordings")
+    if mismatched:
+        print(f"  WARNING: {len(mismatched)} recording(s) whose frame count or byte count disagrees with the file")
+    verdict = "PASS" if ratio >= TARGET_RATIO else "SHORT"
+    print(f"  ratio median(with)/median(without) = {ratio:.3f} (target >= {TARGET_RATIO}): {verdict}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,157 @@
+"""Reading a recorded session: checked on opening, then typed messages per topic.
+
+A session is refused with a message that says what to do when it is not MCAP, is cut short (no
+summary: `carpe recover` it), was not written by carpe, or was written with another schema version.
+Messages are decoded with the project's and Foxglove's generated classes, chosen by schema name.
+"""
+
+from __future__ import annotations
+
+import importlib
+import json
+from collections.abc import Iterable, Iterator
+from dataclasses import dataclass
+from pathlib import Path
+
+from mcap.exceptions import McapError
+from mcap.reader import make_reader
+
+from carpe.config import PipelineConfig, config_from_dict
+from carpe.types import Decision
+from recorder import codec
+from recorder.mcap_file import file_problem
+from recorder.schemas import carpe_v1_pb2
+from recorder.writer import TOPIC_DECISION
+
+
+class SessionError(RuntimeError):
+    """The file is not a session this version of carpe can read."""
+
+
+@dataclass(frozen=True)
+class ChannelInfo:
+    topic: str
+    schema: str
+    encoding: str
+    messages: int
+
+
+@dataclass(frozen=True)
+class AttachmentInfo:
+    name: str
+    media_type: str
+    size: int
+
+
+def message_class(schema_name: str):
+    """The generated protobuf class of a schema name (carpe.v1.* or foxglove.*)."""
+    package, _, name = schema_name.rpartition(".")
+    if package == codec.SCHEMA_PACKAGE:
+        cls = getattr(carpe_v1_pb2, name, None)
+    elif package == "foxglove":
+        try:
+            cls = getattr(importlib.import_module(f"foxglove_schemas_protobuf.{name}_pb2"), name, None)
+        except ImportError:
+            cls = None
+    else:
+        cls = None
+    if cls is None:
+        raise SessionError(f"no message class for schema {schema_name!r}")
+    return cls
+
+
+class Session:
+    """One recorded session file (one part of a split session)."""
+
+    def __init__(self, path: str | Path) -> None:
+        self.path = Path(path)
+        problem = file_problem(self.path)
+        if problem is not None:
+            raise SessionError(problem)
+        try:
+            with open(self.path, "rb") as stream:
+                reader = make_reader(stream)
+                summary = reader.get_summary()
+                self.header = reader.get_header()
+                self.metadata = {record.name: dict(record.metadata) for record in reader.iter_metadata()}
+                self.attachments = tuple(
+                    AttachmentInfo(a.name, a.media_type, len(a.data)) for a in reader.iter_attachments()
+                )
+        except (McapError, ValueError, OSError, EOFError) as error:
+            raise SessionError(f"{self.path} is not a readable MCAP file ({type(error).__name__}: {error})") from None
+        if summary is None or summary.statistics is None:
+            raise SessionError(f"{self.path} has no summary section; `carpe recover` rebuilds one")
+        self.statistics = summary.statistics
+        counts = summary.statistics.channel_message_counts
+        self.channels = tuple(
+            ChannelInfo(c.topic, summary.schemas[c.schema_id].name, c.message_encoding, counts.get(c.id, 0))
+            for c in sorted(summary.channels.values(), key=lambda c: c.topic)
+        )
+        self._check_version()
+
+    def _check_version(self) -> None:
+        session = self.metadata.get("carpe.session")
+        if session is None:
+            raise SessionError(
+                f"{self.path} is an MCAP file but not a carpe session (no carpe.session metadata); "
+                "to run the pipeline on a ROS 2 bag, use `carpe run BAG.mcap --topic TOPIC`"
+            )
+        version = session.get("schema_version", "?")
+        if version != str(codec.SCHEMA_VERSION):
+            raise SessionError(
+                f"{self.path} was recorded with carpe schema version {version} (carpe "
+                f"{session.get('carpe_version', '?')}); this carpe reads version {codec.SCHEMA_VERSION}: "
+                "use the carpe release that recorded it"
+            )
+
+    # -- what the session says about itself ---------------------------------------------------------
+
+    @property
+    def session(self) -> dict[str, str]:
+        return self.metadata["carpe.session"]
+
+    @property
+    def recording(self) -> dict[str, str]:
+        """How the recording ended (absent from a file rebuilt by `carpe recover`)."""
+        return self.metadata.get("carpe.recording", {})
+
+    @property
+    def config(self) -> PipelineConfig:
+        return config_from_dict(json.loads(self.metadata["carpe.config"]["json"]))
+
+    @property
+    def models(self) -> dict[str, str]:
+        """Model name -> sha256 of the weights the session was recorded with."""
+        return {k: v for k, v in self.metadata.get("carpe.models", {}).items() if not k.endswith(".file")}
+
+    @property
+    def fps(self) -> float:
+        return float(self.session["fps"])
+
+    def count(self, topic: str) -> int:
+        return sum(c.messages for c in self.channels if c.topic == topic)
+
+    # -- messages -------------------------------------------------------------------------------
+
+    def messages(self, topics: Iterable[str] | None = None) -> Iterator[tuple[str, int, object]]:
+        """(topic, log time, decoded protobuf message) in log-time order."""
+        wanted = None if topics is None else list(topics)
+        classes: dict[int, type] = {}
+        with open(self.path, "rb") as stream:
+            reader = make_reader(stream)
+            try:
+                for schema, channel, message in reader.iter_messages(topics=wanted, log_time_order=True):
+                    cls = classes.get(channel.id)
+                    if cls is None:
+                        cls = classes[channel.id] = message_class(schema.name)
+                    yield channel.topic, message.log_time, cls.FromString(message.data)
+            except McapError as error:
+                raise SessionError(f"{self.path}: cannot read messages ({error})") from None
+
+    def decisions(self, topic: str = TOPIC_DECISION) -> list[tuple[Decision, str]]:
+        """Every recorded Decision with the re-identifier's event of its frame."""
+        return [codec.decision_from_pb(message) for _, _, message in self.messages([topic])]
+
+    def decision_records(self, topic: str = TOPIC_DECISION) -> list[dict]:
+        """The decisions as the decisions file has them (`Decision.to_json_dict`)."""
+        return [decision.to_json_dict() for decision, _ in self.decisions(topic)]
