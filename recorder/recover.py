@@ -11,8 +11,9 @@ metadata and attachment before the first record that is incomplete or corrupt. A
 decompresses to its recorded size and matches its CRC; a chunk that does not is dropped and reading stops
 there, because a damaged record means the bytes after it cannot be trusted either. What is lost: that last
 record, anything after it, and the messages the writer still held in memory when the process died (they
-never reached the disk). Message and chunk indexes, statistics and the summary are never copied: the writer
-rebuilds them, with offsets that are right for the new file.
+never reached the disk). Message and chunk indexes, statistics and the summary are not copied: the writer
+rebuilds them, with offsets that are right for the new file. (A complete input's summary is still read, for
+the schemas and channels of channels that never got a message: only the summary holds those.)
 
 The new file keeps the header's profile and library, the chunks' compression and roughly their size. The
 writer assigns schema and channel ids itself, so the old ids are mapped to the new ones.
@@ -286,7 +287,13 @@ def _unpack_chunk(chunk: Chunk) -> list[McapRecord]:
 
 @dataclass
 class _Reading:
-    """Walks the input record by record, yielding what is worth keeping, and notes where and why it stopped."""
+    """Walks the input record by record, yielding what is worth keeping, and notes where and why it stopped.
+
+    Not mcap's StreamReader: its ReadDataStream fails only on an empty read, so a record cut short parses as
+    a shorter one, and its errors do not say where the good data ended. Here each record is complete (its
+    length fits in the file) before it is parsed, from an exact buffer, and a chunk is checked before any of
+    its records is yielded, so that what is yielded never has to be taken back.
+    """
 
     source: BinaryIO
     size: int
@@ -298,9 +305,12 @@ class _Reading:
     damage: str = ""
 
     def records(self) -> Iterator[McapRecord]:
-        """Header first (if it survived), then schemas, channels, messages, metadata, attachments in file order."""
+        """Header first (if it survived), then schemas, channels, messages, metadata, attachments in file order.
+
+        The summary is read too: its schemas and channels repeat those of the data section (the copier keeps
+        the first of each id), except those of channels that never got a message, which only it holds.
+        """
         position = len(MAGIC)
-        in_summary = False  # after DataEnd: everything there is rebuilt, so nothing is kept
         while position < self.size:
             try:
                 opcode, body = _read_record(self.source, self.size - position)
@@ -314,7 +324,7 @@ class _Reading:
             try:
                 record = _parse(opcode, body)
                 self._check_order(record, first=position == len(MAGIC))
-                kept = [] if in_summary else self._keep(record)
+                kept = self._keep(record)
             except _Damage as damage:
                 self.chunks_dropped += isinstance(damage, _BadChunk)
                 self.damage = f"{damage} and everything after it" if end < self.size else str(damage)
@@ -325,7 +335,6 @@ class _Reading:
             if isinstance(record, Footer):
                 self._close(position)
                 return
-            in_summary = in_summary or isinstance(record, DataEnd)
 
     @staticmethod
     def _check_order(record: McapRecord | None, first: bool) -> None:

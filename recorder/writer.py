@@ -49,6 +49,8 @@ TOPIC_BASELINE = "/carpe/baseline_decision"
 TOPIC_STATE = "/carpe/reid_state"
 TOPIC_POSE = "/carpe/target_pose"
 TOPIC_DROPPED = "/carpe/dropped_frames"
+# Written for every recorded frame (with the default JPEG images).
+PER_FRAME_TOPICS = (TOPIC_IMAGE, TOPIC_ANNOTATIONS, TOPIC_DETECTIONS, TOPIC_TRACKS, TOPIC_EMBEDDINGS, TOPIC_DECISION)
 
 # Re-identifier events after which the state is snapshotted (besides every record.snapshot_every frames).
 SNAPSHOT_EVENTS = frozenset({"init", "reid", "face-switch", "drop"})

@@ -21,9 +21,9 @@ from carpe.decisions_io import read_decisions
 from carpe.runner import run_pipeline
 from recorder import codec
 from recorder.writer import (
+    PER_FRAME_TOPICS,
     TOPIC_ANNOTATIONS,
     TOPIC_BASELINE,
-    TOPIC_DECISION,
     TOPIC_DETECTIONS,
     TOPIC_DROPPED,
     TOPIC_EMBEDDINGS,
@@ -43,7 +43,6 @@ pytestmark = needs_pets
 
 FRAMES = 120  # includes the target's first re-identifications (frames 60-80)
 TARGET = "box:633,242,42,81@0"
-PER_FRAME_TOPICS = (TOPIC_IMAGE, TOPIC_ANNOTATIONS, TOPIC_DETECTIONS, TOPIC_TRACKS, TOPIC_EMBEDDINGS, TOPIC_DECISION)
 
 
 @pytest.fixture(scope="module")

@@ -350,6 +350,16 @@ def test_a_corrupt_chunk_is_dropped_and_reading_stops_there(session: Session, tm
     assert report.damage == "one corrupt chunk and everything after it"
 
 
+def test_a_corrupt_attachment_stops_reading(session: Session, tmp_path: Path) -> None:
+    attachment = session.full.summary.attachment_indexes[0]
+    damaged = bytearray(session.data)
+    damaged[attachment.offset + attachment.length - 100] ^= 0x01  # in its data: only its CRC can tell
+    report, got = recover_bytes(bytes(damaged), tmp_path, "attachment")
+    assert_recovered(report, got, expected(session, attachment.offset), session, "corrupt attachment")
+    assert report.bytes_read == attachment.offset and report.attachments == 0 and report.metadata == 1
+    assert report.damage == "one corrupt attachment and everything after it"
+
+
 @pytest.mark.parametrize("garbage", ["random", "zeros"])
 def test_garbage_after_a_cut_is_ignored(session: Session, tmp_path: Path, garbage: str) -> None:
     rng = np.random.default_rng(3)
@@ -393,8 +403,25 @@ def test_private_records_repeats_and_orphans(tmp_path: Path) -> None:
     assert got.messages == [("/known", 5, 4, 1, b"{}"), ("/known", 6, 5, 2, b"[]")]
     assert (got.header.profile, got.header.library) == ("p", "hand-made")
     assert [(c.topic, c.metadata) for c in got.summary.channels.values()] == [("/known", {"k": "v"})]
+    assert [s.name for s in got.summary.schemas.values()] == ["S"]
     assert (report.schemas, report.channels, report.messages, report.messages_skipped) == (1, 1, 2, 2)
     assert "2 messages left out" in report.describe()
+
+
+def test_a_channel_that_never_got_a_message_survives_from_the_summary(tmp_path: Path) -> None:
+    path = tmp_path / "idle.mcap"
+    out = UnbufferedFile(path)
+    writer = Writer(out, compression=CompressionType.ZSTD)
+    writer.start(PROFILE, LIBRARY)
+    writer.register_channel("/idle", "json", writer.register_schema("Idle", "jsonschema", b"{}"))
+    writer.finish()  # a chunk with no message is never written: only the summary holds the two records
+    out.close()
+    report = recover(path, tmp_path / "fixed.mcap")
+    got = read_back(tmp_path / "fixed.mcap")
+    assert [(c.topic, got.summary.schemas[c.schema_id].name) for c in got.summary.channels.values()] == [
+        ("/idle", "Idle")
+    ]
+    assert (report.schemas, report.channels, report.messages, report.complete_input) == (1, 1, 0, True)
 
 
 @pytest.mark.parametrize(
