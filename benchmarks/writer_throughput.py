@@ -7,7 +7,7 @@ frame's FrameResult. Each frame's messages are then built once, as `SessionWrite
 (the same `recorder.foxglove` / `recorder.codec` functions and topics, the same periodic / event state
 snapshots, the image JPEG-encoded once up front so that neither side pays for it).
 
-Table 1, message layer: --runs times, alternating which side goes first,
+Table 1, message layer: --runs times after an uncounted warm-up round, alternating which side goes first,
   ours: a fresh SessionWriter (SessionInfo as `carpe run --record` builds it, with no model files), every
         message through `write_message`, then `close()` (unbuffered file, metadata, closing summary);
   bare: `mcap.writer.Writer` on a normal buffered file, same chunk size, compression and index types,
@@ -215,7 +215,7 @@ def main() -> int:
     sizes: dict[str, list[int]] = {name: [] for name in times}
     with tempfile.TemporaryDirectory(prefix="carpe-writer-throughput-") as tmp:
         folder = Path(tmp)
-        for run in tqdm(range(args.runs), desc="runs", unit="run", leave=False):
+        for run in tqdm(range(-1, args.runs), desc="runs", unit="run", leave=False):  # run -1: warm-up
             message_sides = [
                 ("ours", ours_messages, info, messages),
                 ("bare", bare_messages, record, messages),
@@ -229,6 +229,8 @@ def main() -> int:
                 frame_sides.reverse()
             for name, side, setup, data in message_sides + frame_sides:
                 seconds, size = _timed(side, folder / f"{name}.mcap", setup, data)
+                if run < 0:
+                    continue  # first writes of a process (imports, allocator, page cache) are not counted
                 times[name].append(seconds)
                 sizes[name].append(size)
 
@@ -237,7 +239,7 @@ def main() -> int:
     mb_s = {name: statistics.median(payload / t / 1e6 for t in values) for name, values in times.items()}
     print(
         f"PETS09-S2L1, {len(results)} frames, {len(messages)} messages, {payload / 1e6:.1f} MB serialised payload; "
-        f"compression {record.compression}, chunk {record.chunk_size} B; {args.runs} alternating runs"
+        f"compression {record.compression}, chunk {record.chunk_size} B; {args.runs} alternating runs after a warm-up"
     )
     print("message layer (pre-encoded JPEG): SessionWriter.write_message vs bare mcap Writer.add_message")
     print(f"  {'side':6} {'messages/s':>11} {'MB/s':>7} {'file MB':>8}   runs (messages/s)")

@@ -57,7 +57,8 @@ from mcap.stream_reader import get_chunk_data_stream
 from mcap.writer import CompressionType, Writer
 from tqdm import tqdm
 
-MAGIC = b"\x89MCAP0\r\n"
+from recorder.mcap_file import MAGIC
+
 DEFAULT_CHUNK_SIZE = 1024 * 1024
 
 _PREFIX = struct.Struct("<BQ")  # every record starts with its opcode and the length of its body

@@ -31,8 +31,13 @@ COMMANDS = [
 
 def run_pets(frames: int, *args: str):
     """`carpe run` on the first `frames` PETS frames following gt person 1+19, picked at first appearance."""
+    return run_pets_source(str(PETS_VIDEO), frames, *args)
+
+
+def run_pets_source(source: str, frames: int, *args: str):
+    """`carpe run` on SOURCE (PETS frames from a video, a bag, ...), following gt person 1+19."""
     target = ["--target", "box:633,242,42,81@0", "--max-frames", str(frames), "--quiet"]
-    return CliRunner().invoke(main, ["run", str(PETS_VIDEO), *target, *args])
+    return CliRunner().invoke(main, ["run", source, *target, *args])
 
 
 @pytest.mark.parametrize("command", COMMANDS, ids=lambda c: " ".join(c) or "carpe")

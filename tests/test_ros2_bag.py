@@ -264,3 +264,50 @@ def test_bag_without_summary_or_image_topics(tmp_path):
         r"/chatter \(std_msgs/msg/String\)",
     ):
         Ros2BagSource(strings)
+
+
+# -- end to end: `carpe run BAG.mcap --topic ...` -------------------------------------------------
+
+E2E_FRAMES = 150  # the target's first re-identifications happen within these
+
+
+@pytest.fixture(scope="module")
+def video_decisions(tmp_path_factory) -> list[dict]:
+    from carpe.decisions_io import read_decisions
+    from tests.test_cli import run_pets
+
+    path = tmp_path_factory.mktemp("video") / "video.jsonl"
+    result = run_pets(E2E_FRAMES, "--decisions", str(path))
+    assert result.exit_code == 0, result.output
+    return read_decisions(path)
+
+
+@needs_pets
+@pytest.mark.parametrize("compressed", [False, True], ids=["Image", "CompressedImage"])
+def test_carpe_run_on_a_bag_decides_as_on_the_video(video_decisions, tmp_path, compressed):
+    from carpe.decisions_io import read_decisions
+    from tests.test_cli import run_pets_source
+
+    bag, decisions = tmp_path / "pets.mcap", tmp_path / "bag.jsonl"
+    topic = "/camera/image/compressed" if compressed else "/camera/image_raw"
+    write_image_bag(bag, islice(VideoSource(PETS_VIDEO), E2E_FRAMES), topic=topic, compressed=compressed)
+    result = run_pets_source(str(bag), E2E_FRAMES, "--topic", topic, "--decisions", str(decisions))
+    assert result.exit_code == 0, result.output
+    assert f"ros2:pets.mcap:{topic}" in result.output
+    from_bag = read_decisions(decisions)
+    assert len(from_bag) == len(video_decisions) == E2E_FRAMES
+    assert [d["stamp_ns"] for d in from_bag] == [d["stamp_ns"] for d in video_decisions]  # stamps from the bag
+    if not compressed:
+        assert from_bag == video_decisions  # the same pixels: exactly the same decisions
+    else:
+        # Track ids are the tracker's numbering and may differ; agreeing = the same person (box IoU >= 0.5) or none.
+        same = sum(_same_target(a, b) for a, b in zip(from_bag, video_decisions, strict=True))
+        assert same >= 0.95 * E2E_FRAMES, f"JPEG frames agree on {same} of {E2E_FRAMES} frames"
+
+
+def _same_target(a: dict, b: dict) -> bool:
+    from carpe.boxes import box_iou
+
+    if a["box"] is None or b["box"] is None:
+        return a["box"] is None and b["box"] is None
+    return bool(box_iou(np.array(a["box"]), np.array([b["box"]]))[0] >= 0.5)
