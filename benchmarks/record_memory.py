@@ -226,7 +226,7 @@ def main() -> int:
     verdict = "FLAT" if last - first <= allowed else "GROWING"
     print(f"  file: {file_mb:.1f} MB, {summary.bytes / max(1, summary.frames) / 1e3:.1f} KB/frame")
     print(f"  peak RSS, first minute: {first:.1f} MB; last minute: {last:.1f} MB; ratio last/first {last / first:.3f}")
-    print(f"  ru_maxrss (whole process, caching run included): {max_rss:.1f} MB")
+    print(f"  ru_maxrss (whole process, pipeline included): {max_rss:.1f} MB")
     print(f"  growth {last - first:+.1f} MB (allowed {allowed:.1f} MB = max(10 %, 50 MB)): {verdict}")
     return 0
 

@@ -6,9 +6,9 @@ image, builds every message and writes chunks. A full queue either blocks the lo
 (`record.backpressure`); a dropped frame is written as a `carpe.v1.DroppedFrame` message and counted
 in the closing metadata, never silent.
 
-Crash safety: the file is written unbuffered, and the mcap writer emits a chunk with its message
-indexes in one write, so a recorder killed at any moment leaves every finished chunk on disk;
-`carpe recover` rebuilds the indexes and summary from them.
+Crash safety: the file is written unbuffered, and the mcap writer builds each chunk in memory and
+writes it whole (then its message indexes), so a recorder killed at any moment leaves every finished
+chunk on disk; `carpe recover` rebuilds the indexes and summary from them.
 """
 
 from __future__ import annotations
@@ -117,8 +117,9 @@ def _flatten(values: dict, prefix: str = "") -> dict[str, str]:
 class _UnbufferedFile:
     """A write-only file with no user-space buffer: what the mcap writer hands over reaches the OS at once.
 
-    The mcap writer keeps the chunk being built in memory and writes it, with its indexes, in one call,
-    so the file on disk always ends at a record boundary or inside the one record being written.
+    The mcap writer keeps the chunk being built in memory and writes it whole in one call (its message
+    indexes in the next), so the file on disk always ends at a record boundary or inside the one record
+    being written.
     """
 
     def __init__(self, path: Path, overwrite: bool) -> None:
@@ -231,7 +232,7 @@ class SessionWriter:
     def _close_part(self, ended: str) -> None:
         assert self._mcap is not None and self._file is not None
         if self._last_result is not None:
-            self._write_state(self._last_result, "final")
+            self._write_state(self._last_result, "split" if ended == "split" else "final")
         self._mcap.add_metadata(
             "carpe.recording",
             {

@@ -245,7 +245,7 @@ def test_split_by_size_gives_numbered_self_contained_parts(live, tmp_path):
         session = Session(part)  # each part opens on its own: metadata, schemas, summary
         assert session.session["part"] == str(number) and session.config.record.split_size_mb == 3.0
         states = [m for *_, m in _messages_by_topic(part)[TOPIC_STATE]]
-        assert states[0].reason == "start" and states[-1].reason == "final"
+        assert states[0].reason == "start" and states[-1].reason == ("final" if number == len(parts) - 1 else "split")
         frames += [decision.frame for decision, _ in session.decisions()]
         assert part.stat().st_size < 3e6 + 1.5e6  # split once past the limit, at a chunk boundary
     assert frames == list(range(FRAMES))

@@ -290,7 +290,10 @@ def test_carpe_run_on_a_bag_decides_as_on_the_video(video_decisions, tmp_path, c
 
     bag, decisions = tmp_path / "pets.mcap", tmp_path / "bag.jsonl"
     topic = "/camera/image/compressed" if compressed else "/camera/image_raw"
-    write_image_bag(bag, islice(VideoSource(PETS_VIDEO), E2E_FRAMES), topic=topic, compressed=compressed)
+    # JPEG at quality 100: at 95 the re-identifications shift by a few frames and agreement drops to about
+    # 86 % over the whole video (benchmarks/ros2_agreement.py prints the figures; see README).
+    frames = islice(VideoSource(PETS_VIDEO), E2E_FRAMES)
+    write_image_bag(bag, frames, topic=topic, compressed=compressed, jpeg_quality=100)
     result = run_pets_source(str(bag), E2E_FRAMES, "--topic", topic, "--decisions", str(decisions))
     assert result.exit_code == 0, result.output
     assert f"ros2:pets.mcap:{topic}" in result.output
