@@ -1,4 +1,5 @@
-"""ROS 2 camera bags: read sensor_msgs images from a rosbag2 MCAP file as frames, write frames as one.
+"""ROS 2 camera bags: read sensor_msgs images from a rosbag2 MCAP file as frames, write frames as one, and
+export a recorded carpe session as one (`export_session`) for `ros2 bag play` users.
 
 - No ROS install needed: mcap + mcap_ros2 decode CDR with the schemas stored in the bag itself.
 - Stamps come from the bag (header.stamp, else log time), never the wall clock, so a run is a function of its input.
@@ -8,6 +9,8 @@
 
 from __future__ import annotations
 
+import os
+import secrets
 import struct
 from collections.abc import Iterable, Iterator
 from contextlib import contextmanager
@@ -17,16 +20,25 @@ from typing import Any
 
 import cv2
 import numpy as np
+from foxglove_schemas_protobuf.CompressedImage_pb2 import CompressedImage
+from foxglove_schemas_protobuf.ImageAnnotations_pb2 import ImageAnnotations
+from foxglove_schemas_protobuf.RawImage_pb2 import RawImage
+from google.protobuf.message import DecodeError
 from mcap.exceptions import McapError
 from mcap.reader import McapReader, make_reader
 from mcap.summary import Summary
 from mcap_ros2.decoder import DecoderFactory
 from mcap_ros2.writer import Writer
+from tqdm import tqdm
 from zstandard import ZstdError  # a dependency of mcap, which decompresses zstd chunks with it
 
+from carpe.decisions_io import encode_record
 from carpe.sources import SourceError, SourceInfo
 from carpe.types import Frame
+from recorder import codec
 from recorder.mcap_file import file_problem
+from recorder.schemas.carpe_v1_pb2 import Decision
+from recorder.writer import TOPIC_ANNOTATIONS, TOPIC_DECISION, TOPIC_IMAGE, TOPIC_RAW_IMAGE
 
 IMAGE_TYPE = "sensor_msgs/msg/Image"
 COMPRESSED_IMAGE_TYPE = "sensor_msgs/msg/CompressedImage"
@@ -57,6 +69,58 @@ def _concatenated(main: str, dependencies: Iterable[tuple[str, str]]) -> str:
 _HEADER_DEPENDENCIES = (("std_msgs/Header", HEADER_MSGDEF), ("builtin_interfaces/Time", TIME_MSGDEF))
 IMAGE_MSGDEF = _concatenated(_IMAGE_FIELDS, _HEADER_DEPENDENCIES)
 COMPRESSED_IMAGE_MSGDEF = _concatenated(_COMPRESSED_IMAGE_FIELDS, _HEADER_DEPENDENCIES)
+
+# foxglove_msgs (the ROS 2 package generated from the same schemas as foxglove_schemas_protobuf, fields in the same
+# order), so that Foxglove's Image panel overlays the exported annotations as it does the session's.
+IMAGE_ANNOTATIONS_TYPE = "foxglove_msgs/msg/ImageAnnotations"
+STRING_TYPE = "std_msgs/msg/String"
+POINT2_MSGDEF = "float64 x\nfloat64 y\n"
+COLOR_MSGDEF = "float64 r\nfloat64 g\nfloat64 b\nfloat64 a\n"
+CIRCLE_ANNOTATION_MSGDEF = (
+    "builtin_interfaces/Time timestamp\n"
+    "foxglove_msgs/Point2 position\n"
+    "float64 diameter\n"
+    "float64 thickness\n"
+    "foxglove_msgs/Color fill_color\n"
+    "foxglove_msgs/Color outline_color\n"
+)
+POINTS_ANNOTATION_MSGDEF = (
+    "builtin_interfaces/Time timestamp\n"
+    "uint8 UNKNOWN=0\n"
+    "uint8 POINTS=1\n"
+    "uint8 LINE_LOOP=2\n"
+    "uint8 LINE_STRIP=3\n"
+    "uint8 LINE_LIST=4\n"
+    "uint8 type\n"
+    "foxglove_msgs/Point2[] points\n"
+    "foxglove_msgs/Color outline_color\n"
+    "foxglove_msgs/Color[] outline_colors\n"
+    "foxglove_msgs/Color fill_color\n"
+    "float64 thickness\n"
+)
+TEXT_ANNOTATION_MSGDEF = (
+    "builtin_interfaces/Time timestamp\n"
+    "foxglove_msgs/Point2 position\n"
+    "string text\n"
+    "float64 font_size\n"
+    "foxglove_msgs/Color text_color\n"
+    "foxglove_msgs/Color background_color\n"
+)
+_IMAGE_ANNOTATIONS_FIELDS = (
+    "foxglove_msgs/CircleAnnotation[] circles\nfoxglove_msgs/PointsAnnotation[] points\nfoxglove_msgs/TextAnnotation[] texts\n"
+)
+IMAGE_ANNOTATIONS_MSGDEF = _concatenated(
+    _IMAGE_ANNOTATIONS_FIELDS,
+    (
+        ("foxglove_msgs/CircleAnnotation", CIRCLE_ANNOTATION_MSGDEF),
+        ("builtin_interfaces/Time", TIME_MSGDEF),
+        ("foxglove_msgs/Point2", POINT2_MSGDEF),
+        ("foxglove_msgs/Color", COLOR_MSGDEF),
+        ("foxglove_msgs/PointsAnnotation", POINTS_ANNOTATION_MSGDEF),
+        ("foxglove_msgs/TextAnnotation", TEXT_ANNOTATION_MSGDEF),
+    ),
+)
+STRING_MSGDEF = "string data\n"
 
 # encoding -> (channels, cv2 conversion to BGR or None when the bytes already are BGR)
 _ENCODINGS: dict[str, tuple[int, int | None]] = {

@@ -37,7 +37,7 @@ from recorder.writer import (
     SessionWriter,
 )
 from replay.session import Session, SessionError, message_class
-from tests.conftest import PETS_VIDEO, needs_pets
+from tests.conftest import FACES, PETS_VIDEO, needs_faces, needs_pets
 
 pytestmark = needs_pets
 
@@ -309,3 +309,75 @@ def test_a_session_of_another_schema_version_is_refused(live, tmp_path):
         Session(path)
     result = CliRunner().invoke(main, ["info", str(path)])
     assert result.exit_code == 1 and "schema version 9" in result.output
+
+
+def test_split_by_source_duration(live, tmp_path):
+    writer = _write(tmp_path / "timed.mcap", live["results"], RecordConfig(split_duration_s=5.0))
+    parts = writer.summary.paths
+    assert len(parts) == 3  # 12 s of PETS at 10 fps: 0-4.9 s, 5-9.9 s, 10-11.9 s
+    firsts = [Session(part).decisions()[0][0].frame for part in parts]
+    assert firsts == [0, 50, 100]
+
+
+def test_pose_channel_when_the_camera_is_configured(tmp_path):
+    path = tmp_path / "pose.mcap"
+    camera = [
+        "camera.fx=700",
+        "camera.fy=700",
+        "camera.cx=384",
+        "camera.cy=288",
+        "camera.height_m=8",
+        "camera.pitch_rad=0.6",
+    ]
+    run_pipeline(
+        str(PETS_VIDEO),
+        target_text=TARGET,
+        overrides=camera,
+        max_frames=10,
+        progress=False,
+        recorder_factory=_recorder_factory(path, TARGET, overwrite=False, attach_models=False),
+    )
+    session = Session(path)
+    poses = [message for *_, message in _messages_by_topic(path)["/carpe/target_pose"]]
+    decisions = [decision for decision, _ in session.decisions() if decision.pose is not None]
+    assert len(poses) == len(decisions) > 0
+    for pose, decision in zip(poses, decisions, strict=True):
+        assert (pose.frame, pose.target_id, pose.bearing_rad) == (
+            decision.frame,
+            decision.target_id,
+            decision.pose.bearing_rad,
+        )
+        assert pose.HasField("distance_m") == (decision.pose.distance_m is not None)
+
+
+@needs_faces
+def test_faces_and_the_gallery_are_recorded(tmp_path):
+
+    gallery = tmp_path / "gallery.json"
+    for name in ("lin-manuel-miranda", "alex-lacamoire"):
+        result = CliRunner().invoke(
+            main, ["faces", "enroll", name, str(FACES / f"{name}.png"), "--gallery", str(gallery)]
+        )
+        assert result.exit_code == 0, result.output
+    path, results = tmp_path / "faces.mcap", []
+    run_pipeline(
+        str(FACES / "short_hamilton_clip.mp4"),
+        target_text="face:alex-lacamoire",
+        overrides=[f"faces.gallery={gallery}", "faces.every_n_frames=2"],
+        max_frames=8,
+        progress=False,
+        on_frame=results.append,
+        recorder_factory=_recorder_factory(path, "face:alex-lacamoire", overwrite=False, attach_models=False),
+    )
+    recorded = [codec.faces_from_pb(m) for *_, m in _messages_by_topic(path)["/carpe/faces"]]
+    ran = [r for r in results if r.faces_ran]
+    assert [f.frame_index for f in recorded] == [r.frame.index for r in ran] == [0, 2, 4, 6]
+    for mine, result in zip(recorded, ran, strict=True):
+        assert mine.names == result.faces.names and np.array_equal(mine.boxes, result.faces.boxes)
+        assert np.array_equal(mine.distances, result.faces.distances)
+        assert mine.vectors.tobytes() == result.faces.vectors.tobytes()
+    assert "alex-lacamoire" in {name for f in recorded for name in f.names}
+    with open(path, "rb") as stream:
+        (attachment,) = make_reader(stream).iter_attachments()
+    assert attachment.name == "gallery/gallery.json" and attachment.data == gallery.read_bytes()
+    assert "dlib_face_recognition_resnet_v1" in Session(path).models

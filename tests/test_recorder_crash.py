@@ -84,16 +84,17 @@ def test_sigkill_then_recover_keeps_every_complete_chunk(tmp_path):
     assert session.config.record.chunk_size == CHUNK and session.recording == {}  # the closing record never came
 
 
-def test_sigterm_finishes_the_file_cleanly(tmp_path):
+@pytest.mark.parametrize(("stop", "code"), [(signal.SIGTERM, 143), (signal.SIGINT, 130)], ids=["SIGTERM", "SIGINT"])
+def test_sigterm_and_ctrl_c_finish_the_file_cleanly(tmp_path, stop, code):
     path, decisions = tmp_path / "stopped.mcap", tmp_path / "stopped.jsonl"
     process = _start(path, "--decisions", str(decisions))
     _wait_for_size(path, 4 * CHUNK, process)
-    process.send_signal(signal.SIGTERM)
+    process.send_signal(stop)
     out, err = process.communicate(timeout=60)
-    assert process.returncode == 143, err
+    assert process.returncode == code, err
     assert "interrupted" in out
     session = Session(path)  # complete: footer, summary, closing metadata
-    assert session.recording["ended"] == "stopped by SIGTERM"
+    assert session.recording["ended"] == f"stopped by {stop.name}"
     assert session.decision_records() == read_decisions(decisions)
     assert int(session.recording["frames"]) == len(session.decisions()) > 0
 
