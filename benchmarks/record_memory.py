@@ -28,11 +28,11 @@ from pathlib import Path
 
 from tqdm import tqdm
 
-from carpe.cli import _recorder_factory
 from carpe.pipeline import FrameResult
 from carpe.runner import run_pipeline
 from carpe.sources import SourceInfo, VideoSource, stamp_ns
 from carpe.types import Frame
+from recorder.writer import recorder_factory
 
 DATA = Path(os.environ.get("CARPE_DATA", Path(__file__).resolve().parents[1].parent / "shared" / "data"))
 PETS = DATA / "pets09-s2l1" / "vtest.avi"
@@ -152,7 +152,7 @@ def record_cached(args, path: Path, total: int, sampler: Sampler) -> tuple[objec
         recorder_factory=keep,
     )
     # The recorder `carpe run --record` builds, from the same pipeline, source info and config.
-    recorder = _recorder_factory(path, TARGET, overwrite=False, attach_models=False)(
+    recorder = recorder_factory(path, TARGET, overwrite=False, attach_models=False)(
         keep.pipeline, keep.info, keep.config
     )
     del keep
@@ -167,7 +167,7 @@ def record_cached(args, path: Path, total: int, sampler: Sampler) -> tuple[objec
 
 
 def record_pipeline(args, path: Path, total: int, sampler: Sampler) -> tuple[object, str]:
-    build = _recorder_factory(path, TARGET, overwrite=False, attach_models=False)
+    build = recorder_factory(path, TARGET, overwrite=False, attach_models=False)
 
     def factory(pipeline, info, config):
         recorder = build(pipeline, info, config)

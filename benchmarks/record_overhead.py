@@ -5,7 +5,7 @@
 One process runs the pipeline (`run_pipeline`, default config) over the first --frames frames of PETS09-S2L1,
 once as a warm-up (recording, not counted), then --runs pairs alternating "without" and "with" recording, so
 that both see the same machine noise. A recording run uses the recorder factory of `carpe run --record`
-(`carpe.cli._recorder_factory`) with a fresh file in a temporary folder, deleted afterwards; its wall time
+(`recorder.writer.recorder_factory`) with a fresh file in a temporary folder, deleted afterwards; its wall time
 includes closing the recorder (draining the queue, writing the summary). fps = frames / RunSummary.wall_s.
 
 Prints each run's fps, the recorded size per frame and the dropped frames (0 with the default "block"
@@ -24,8 +24,8 @@ from pathlib import Path
 
 from tqdm import tqdm
 
-from carpe.cli import _recorder_factory
 from carpe.runner import run_pipeline
+from recorder.writer import recorder_factory
 
 DATA = Path(os.environ.get("CARPE_DATA", Path(__file__).resolve().parents[1].parent / "shared" / "data"))
 PETS = DATA / "pets09-s2l1" / "vtest.avi"
@@ -34,7 +34,7 @@ TARGET_RATIO = 0.95
 
 
 def _one_run(overrides: list[str], frames: int, record_to: Path | None) -> dict:
-    factory = _recorder_factory(record_to, TARGET, overwrite=False, attach_models=False) if record_to else None
+    factory = recorder_factory(record_to, TARGET, overwrite=False, attach_models=False) if record_to else None
     summary = run_pipeline(
         str(PETS), target_text=TARGET, overrides=overrides, max_frames=frames, progress=False, recorder_factory=factory
     )

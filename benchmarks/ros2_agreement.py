@@ -52,12 +52,12 @@ def main() -> int:
         return run_pipeline(source, target_text=TARGET, max_frames=args.frames, progress=False).decisions
 
     def correct(decisions: list[dict]) -> float:
-        return evaluate(decisions, gt, 10.0, len(decisions)).visible_correct
+        return evaluate(decisions, gt, 10.0, len(decisions)).visible_correct_pct
 
     video = run(str(VIDEO))
     print(f"PETS09-S2L1, {len(video)} frames, target {TARGET}")
     print(f"  {'source':<26} {'agree with video':>17} {'identical':>10} {'gt correct':>11}")
-    print(f"  {'video':<26} {'':>17} {'':>10} {100 * correct(video):>10.1f}%")
+    print(f"  {'video':<26} {'':>17} {'':>10} {correct(video):>10.1f}%")
     variants = [("raw Image", False, 0)] + [(f"JPEG q{q}", True, int(q)) for q in args.qualities.split(",") if q]
     with tempfile.TemporaryDirectory() as folder:
         for name, compressed, quality in variants:
@@ -69,7 +69,7 @@ def main() -> int:
             label = f"{name} bag"
             print(
                 f"  {label:<26} {agree:>5}/{len(video)} {100 * agree / len(video):>6.1f}% "
-                f"{str(decisions == video):>10} {100 * correct(decisions):>10.1f}%"
+                f"{str(decisions == video):>10} {correct(decisions):>10.1f}%"
             )
             bag.unlink()
     return 0

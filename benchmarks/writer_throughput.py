@@ -54,7 +54,7 @@ from recorder.writer import (
     TOPIC_TRACKS,
     SessionInfo,
     SessionWriter,
-    _snapshot_reason,
+    snapshot_reason,
 )
 
 DATA = Path(os.environ.get("CARPE_DATA", Path(__file__).resolve().parents[1].parent / "shared" / "data"))
@@ -87,7 +87,7 @@ def frame_messages(result: FrameResult, config: RecordConfig, first: bool, image
         out.append((TOPIC_BASELINE, codec.decision_to_pb(result.baseline, ""), stamp, index))
     if result.decision.pose is not None:
         out.append((TOPIC_POSE, codec.pose_to_pb(result.decision), stamp, index))
-    reason = _snapshot_reason(result, first, config.snapshot_every)
+    reason = snapshot_reason(result, first, config.snapshot_every)
     if reason:
         out.append((TOPIC_STATE, state_message(result, reason), stamp, index))
     return out

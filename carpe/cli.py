@@ -134,7 +134,9 @@ def run(
     ground_truth = _load_ground_truth(gt_path, target_ids, gt_boxes)
     recorder_factory = None
     if record_path:
-        recorder_factory = _recorder_factory(Path(record_path), target_text, overwrite, attach_models)
+        from recorder.writer import recorder_factory as make_factory
+
+        recorder_factory = make_factory(Path(record_path), target_text, overwrite, attach_models)
     summary = run_pipeline(
         source_spec=_open_source(source, topic, fps),
         target_text=target_text,
@@ -173,33 +175,6 @@ def _open_source(spec: str, topic: str | None, fps: float | None):
     return spec
 
 
-def _recorder_factory(path: Path, target_text: str, overwrite: bool, attach_models: bool):
-    """Checks the path now (before the models load), and builds the recorder once the pipeline exists."""
-    from recorder.writer import Recorder, RecorderError, SessionInfo
-
-    if path.exists() and not overwrite:
-        raise RecorderError(f"{path} exists: pass --overwrite to replace it, or choose another name")
-    if not path.parent.is_dir():
-        raise RecorderError(f"cannot record to {path}: folder {path.parent} does not exist")
-
-    def build(pipeline, info, config):
-        session = SessionInfo(
-            source=info.description,
-            fps=info.fps,
-            width=info.width,
-            height=info.height,
-            num_frames=info.num_frames,
-            target=target_text,
-            config=config,
-            models=pipeline.model_files(),
-            gallery=Path(config.faces.gallery) if pipeline.face_recognizer is not None else None,
-            attach_models=attach_models,
-        )
-        return Recorder(path, session, overwrite=overwrite)
-
-    return build
-
-
 # -- sessions -------------------------------------------------------------------------------------
 
 
@@ -227,6 +202,26 @@ def recover(broken, fixed, quiet):
 
     report = rebuild(broken, fixed, progress=not quiet)
     click.echo(report.describe())
+
+
+@main.group()
+def export() -> None:
+    """Convert a recorded session for other tools."""
+
+
+@export.command("ros2")
+@click.argument("session", type=click.Path(dir_okay=False))
+@click.option("--out", "out_path", type=click.Path(dir_okay=False), required=True, help="ROS 2 bag (.mcap) to write.")
+@click.option("--image-topic", default="/camera/image_raw/compressed", show_default=True)
+@click.option("--quiet", is_flag=True, help="No progress bar.")
+@_fail_cleanly
+def export_ros2(session, out_path, image_topic, quiet):
+    """SESSION's images (sensor_msgs), annotations (foxglove_msgs) and decisions (std_msgs/String JSON) as a
+    ROS 2 bag, for `ros2 bag play`."""
+    from recorder.ros2 import export_session
+
+    counts = export_session(session, out_path, image_topic=image_topic, progress=not quiet)
+    click.echo(f"wrote {out_path}: " + ", ".join(f"{topic} {n}" for topic, n in counts.items()))
 
 
 def _load_ground_truth(gt_path, target_ids, gt_boxes):

@@ -310,7 +310,7 @@ class SessionWriter:
             self.write_message(TOPIC_BASELINE, codec.decision_to_pb(result.baseline, ""), stamp, index)
         if result.decision.pose is not None:
             self.write_message(TOPIC_POSE, codec.pose_to_pb(result.decision), stamp, index)
-        reason = _snapshot_reason(result, first_of_part, self.config.snapshot_every)
+        reason = snapshot_reason(result, first_of_part, self.config.snapshot_every)
         if reason:
             self._write_state(result, reason)
         self._last_result = result
@@ -329,7 +329,7 @@ class SessionWriter:
         self._mcap = None
 
 
-def _snapshot_reason(result: FrameResult, first_of_part: bool, every: int) -> str:
+def snapshot_reason(result: FrameResult, first_of_part: bool, every: int) -> str:
     if first_of_part:
         return "start"
     if result.event in SNAPSHOT_EVENTS:
@@ -434,3 +434,30 @@ class Recorder:
             except RecorderError:
                 if error is None or isinstance(error, RecorderError):
                     raise
+
+
+def recorder_factory(path: str | Path, target_text: str, overwrite: bool = False, attach_models: bool = False):
+    """What `carpe run --record` hands `run_pipeline`: checks the path now (before the models load), and
+    builds the Recorder from the pipeline, its source and config once they exist."""
+    path = Path(path)
+    if path.exists() and not overwrite:
+        raise RecorderError(f"{path} exists: pass --overwrite to replace it, or choose another name")
+    if not path.parent.is_dir():
+        raise RecorderError(f"cannot record to {path}: folder {path.parent} does not exist")
+
+    def build(pipeline, info, config: PipelineConfig) -> Recorder:
+        session = SessionInfo(
+            source=info.description,
+            fps=info.fps,
+            width=info.width,
+            height=info.height,
+            num_frames=info.num_frames,
+            target=target_text,
+            config=config,
+            models=pipeline.model_files(),
+            gallery=Path(config.faces.gallery) if pipeline.face_recognizer is not None else None,
+            attach_models=attach_models,
+        )
+        return Recorder(path, session, overwrite=overwrite)
+
+    return build

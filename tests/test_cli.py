@@ -26,6 +26,10 @@ COMMANDS = [
     ["models", "verify"],
     ["models", "pull"],
     ["config"],
+    ["info"],
+    ["recover"],
+    ["export"],
+    ["export", "ros2"],
 ]
 
 

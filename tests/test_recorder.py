@@ -15,7 +15,7 @@ from mcap.reader import make_reader
 from mcap_protobuf.decoder import DecoderFactory
 
 from carpe import models
-from carpe.cli import _recorder_factory, main
+from carpe.cli import main
 from carpe.config import RecordConfig, load_config
 from carpe.decisions_io import read_decisions
 from carpe.runner import run_pipeline
@@ -35,6 +35,7 @@ from recorder.writer import (
     RecorderError,
     SessionInfo,
     SessionWriter,
+    recorder_factory,
 )
 from replay.session import Session, SessionError, message_class
 from tests.conftest import FACES, PETS_VIDEO, needs_faces, needs_pets
@@ -59,7 +60,7 @@ def live(tmp_path_factory):
         max_frames=FRAMES,
         progress=False,
         on_frame=results.append,
-        recorder_factory=_recorder_factory(session, TARGET, overwrite=False, attach_models=True),
+        recorder_factory=recorder_factory(session, TARGET, overwrite=False, attach_models=True),
     )
     return {"session": session, "decisions": decisions, "results": results, "summary": summary}
 
@@ -335,7 +336,7 @@ def test_pose_channel_when_the_camera_is_configured(tmp_path):
         overrides=camera,
         max_frames=10,
         progress=False,
-        recorder_factory=_recorder_factory(path, TARGET, overwrite=False, attach_models=False),
+        recorder_factory=recorder_factory(path, TARGET, overwrite=False, attach_models=False),
     )
     session = Session(path)
     poses = [message for *_, message in _messages_by_topic(path)["/carpe/target_pose"]]
@@ -367,7 +368,7 @@ def test_faces_and_the_gallery_are_recorded(tmp_path):
         max_frames=8,
         progress=False,
         on_frame=results.append,
-        recorder_factory=_recorder_factory(path, "face:alex-lacamoire", overwrite=False, attach_models=False),
+        recorder_factory=recorder_factory(path, "face:alex-lacamoire", overwrite=False, attach_models=False),
     )
     recorded = [codec.faces_from_pb(m) for *_, m in _messages_by_topic(path)["/carpe/faces"]]
     ran = [r for r in results if r.faces_ran]
