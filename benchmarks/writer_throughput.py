@@ -192,16 +192,7 @@ def main() -> int:
     run_pipeline(str(PETS), target_text=TARGET, max_frames=args.frames, progress=True, on_frame=results.append)
     config = load_config(None, overrides)
     source = VideoSource(PETS).info
-    info = SessionInfo(
-        source=source.description,
-        fps=source.fps,
-        width=source.width,
-        height=source.height,
-        num_frames=source.num_frames,
-        target=TARGET,
-        config=config,
-        models={},
-    )
+    info = SessionInfo.of(source, TARGET, config, models={})
     record = config.record
     images = [foxglove.compressed_image(r.frame, record.jpeg_quality) for r in tqdm(results, desc="JPEG", leave=False)]
     messages = [

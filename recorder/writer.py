@@ -31,6 +31,7 @@ from carpe import __version__
 from carpe.config import PipelineConfig, RecordConfig
 from carpe.models import sha256_of
 from carpe.pipeline import FrameResult
+from carpe.sources import SourceInfo
 from recorder import codec, foxglove
 from recorder.schemas import carpe_v1_pb2 as pb
 
@@ -76,6 +77,21 @@ class SessionInfo:
     models: dict[str, Path]  # model name -> weights file used
     gallery: Path | None = None  # face gallery, attached when present: replaying faces needs it
     attach_models: bool = False
+
+    @staticmethod
+    def of(source: SourceInfo, target: str, config: PipelineConfig, models: dict[str, Path], **extra) -> SessionInfo:
+        """From a source's own description (`carpe.sources.SourceInfo`)."""
+        return SessionInfo(
+            source.description,
+            source.fps,
+            source.width,
+            source.height,
+            source.num_frames,
+            target,
+            config,
+            models,
+            **extra,
+        )
 
     def metadata(self, part: int, started_at: str) -> dict[str, dict[str, str]]:
         session = {
@@ -445,16 +461,12 @@ def recorder_factory(path: str | Path, target_text: str, overwrite: bool = False
     if not path.parent.is_dir():
         raise RecorderError(f"cannot record to {path}: folder {path.parent} does not exist")
 
-    def build(pipeline, info, config: PipelineConfig) -> Recorder:
-        session = SessionInfo(
-            source=info.description,
-            fps=info.fps,
-            width=info.width,
-            height=info.height,
-            num_frames=info.num_frames,
-            target=target_text,
-            config=config,
-            models=pipeline.model_files(),
+    def build(pipeline, info: SourceInfo, config: PipelineConfig) -> Recorder:
+        session = SessionInfo.of(
+            info,
+            target_text,
+            config,
+            pipeline.model_files(),
             gallery=Path(config.faces.gallery) if pipeline.face_recognizer is not None else None,
             attach_models=attach_models,
         )
