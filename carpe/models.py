@@ -16,6 +16,8 @@ import os
 import shutil
 import tempfile
 import urllib.request
+from collections.abc import Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -183,9 +185,23 @@ def cache_dir() -> Path:
     return Path(os.environ.get("CARPE_CACHE", Path.home() / ".cache" / "carpe")) / "models"
 
 
+_PREFERRED: list[Path] = []  # folders searched before all others while `preferring()` is active
+
+
+@contextmanager
+def preferring(folder: str | Path) -> Iterator[None]:
+    """Look for model files in `folder` first (a replay's attachments). Every file is still checked against
+    its registered sha256, so where a file comes from never changes what it computes."""
+    _PREFERRED.insert(0, Path(folder))
+    try:
+        yield
+    finally:
+        _PREFERRED.remove(Path(folder))
+
+
 def search_dirs() -> list[Path]:
     """Folders searched for model files, in order (see module docstring)."""
-    dirs: list[Path] = []
+    dirs: list[Path] = list(_PREFERRED)
     if os.environ.get("CARPE_MODELS"):
         dirs.append(Path(os.environ["CARPE_MODELS"]))
     dirs.append(cache_dir())

@@ -12,6 +12,7 @@ import time
 from collections import defaultdict
 from collections.abc import Iterable, Iterator
 from dataclasses import dataclass, replace
+from functools import cached_property
 from pathlib import Path
 
 import numpy as np
@@ -96,8 +97,15 @@ class Follower:
         )
 
 
+COMPUTE = object()  # Pipeline.process(faces=COMPUTE): run face recognition as the live pipeline does
+
+
 class Pipeline:
-    """Builds the stages from a config and runs them on frames."""
+    """Builds the stages from a config and runs them on frames.
+
+    With `lazy=True` (replays) a model is loaded only when its stage first runs, so a replay that
+    reads detections, tracks and embeddings from a recording never loads the detector or the extractor.
+    """
 
     def __init__(
         self,
@@ -105,31 +113,47 @@ class Pipeline:
         target: TargetSpec,
         frame_rate: float,
         with_baseline: bool = False,
+        lazy: bool = False,
     ) -> None:
         # Imported here so that `carpe --help` and the maths do not pay for onnxruntime / torch / dlib.
-        from carpe.perception.detector import YoloxDetector
-        from carpe.perception.extractor import build_extractor
         from carpe.perception.tracker import ByteTracker
 
         self.config = config
-        self.detector = YoloxDetector(config.detector)
+        self.target = target
         self.tracker = ByteTracker(config.tracker, frame_rate=frame_rate)
-        self.extractor = build_extractor(config.extractor)
-        self.face_recognizer = None
+        self.uses_faces = target.kind == "face" or config.faces.enabled
         self.target_name = target.name if target.kind == "face" else None
-        if target.kind == "face" or config.faces.enabled:
-            self.face_recognizer = _build_face_recognizer(config, target)
         self.follower = Follower(config, target, frame_rate)
         self.baseline = Follower(config, target, frame_rate, reid_enabled=False) if with_baseline else None
         self.timings: dict[str, list[float]] = defaultdict(list)
+        if not lazy:  # the live pipeline fails at start, not at its first frame, on a missing model or gallery
+            _ = self.detector, self.extractor, self.face_recognizer
+
+    @cached_property
+    def detector(self):
+        from carpe.perception.detector import YoloxDetector
+
+        return YoloxDetector(self.config.detector)
+
+    @cached_property
+    def extractor(self):
+        from carpe.perception.extractor import build_extractor
+
+        return build_extractor(self.config.extractor)
+
+    @cached_property
+    def face_recognizer(self):
+        return _build_face_recognizer(self.config, self.target) if self.uses_faces else None
 
     def model_files(self) -> dict[str, Path]:
         """The weights file of each model this pipeline loaded, by model-store name (for a recording's metadata)."""
-        files = {
-            self.config.detector.model: self.detector.model_path,
-            self.config.extractor.model: self.extractor.model_path,
-        }
-        if self.face_recognizer is not None:
+        loaded = self.__dict__  # cached_property keeps what has been built here
+        files = {}
+        if "detector" in loaded:
+            files[self.config.detector.model] = self.detector.model_path
+        if "extractor" in loaded:
+            files[self.config.extractor.model] = self.extractor.model_path
+        if loaded.get("face_recognizer") is not None:
             files.update(self.face_recognizer.detector.model_files)
             files.update(self.face_recognizer.encoder.model_files)
         return files
@@ -148,23 +172,38 @@ class Pipeline:
         self.timings["detector"].append(time.perf_counter() - start)
         return detections
 
-    def process(self, frame: Frame, detections: Detections | None = None) -> FrameResult:
-        """All stages on one frame; `detections` when the detector already ran (see frames_with_detections)."""
+    def process(
+        self,
+        frame: Frame,
+        detections: Detections | None = None,
+        tracks: Tracks | None = None,
+        embeddings: Embeddings | None = None,
+        faces: Faces | None | object = COMPUTE,
+    ) -> FrameResult:
+        """All stages on one frame.
+
+        A stage output passed in is used instead of computing it (the detector's when it ran ahead, see
+        frames_with_detections; a replay's read from a recording), and what follows it is computed.
+        `faces`: COMPUTE runs face recognition as configured; None says it did not run on this frame.
+        """
         clock = time.perf_counter  # timing for the benchmark only; never read by a decision
         t0 = clock()
         if detections is None:
             detections = self._timed_detect(frame)
         t1 = clock()
-        tracks = self.tracker.update(detections)
+        if tracks is None:
+            tracks = self.tracker.update(detections)
         t2 = clock()
-        embeddings = self.extractor.extract(frame, tracks)
+        if embeddings is None:
+            embeddings = self.extractor.extract(frame, tracks)
         t3 = clock()
-        faces = Faces.empty(frame.index)
-        evidence = NO_FACES
-        faces_ran = self.face_recognizer is not None and frame.index % self.config.faces.every_n_frames == 0
-        if faces_ran:
-            faces = self.face_recognizer.recognize(frame)
-            evidence = face_evidence(faces, tracks, self.target_name)
+        if faces is COMPUTE:
+            ran = self.uses_faces and frame.index % self.config.faces.every_n_frames == 0
+            faces = self.face_recognizer.recognize(frame) if ran else None
+        faces_ran = faces is not None
+        evidence = face_evidence(faces, tracks, self.target_name) if faces is not None else NO_FACES
+        if faces is None:
+            faces = Faces.empty(frame.index)
         t4 = clock()
         decision, event = self.follower.step(frame, tracks, embeddings, evidence)
         baseline = None

@@ -22,6 +22,7 @@ import threading
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from foxglove_schemas_protobuf.CompressedImage_pb2 import CompressedImage
 from mcap.well_known import MessageEncoding
 from mcap.writer import CompressionType, IndexType
 from mcap.writer import Writer as McapWriter
@@ -77,6 +78,8 @@ class SessionInfo:
     models: dict[str, Path]  # model name -> weights file used
     gallery: Path | None = None  # face gallery, attached when present: replaying faces needs it
     attach_models: bool = False
+    model_hashes: dict[str, str] = field(default_factory=dict)  # models whose outputs were reused (replays)
+    lineage: dict[str, str] | None = None  # a replay's input session, variant and start stage
 
     @staticmethod
     def of(source: SourceInfo, target: str, config: PipelineConfig, models: dict[str, Path], **extra) -> SessionInfo:
@@ -112,11 +115,14 @@ class SessionInfo:
         }
         config = {"json": self.config.to_json()}
         config.update(_flatten(self.config.to_dict()))
-        models = {}
-        for name, path in sorted(self.models.items()):
+        models = dict(self.model_hashes)
+        for name, path in self.models.items():
             models[name] = sha256_of(path)
             models[f"{name}.file"] = path.name
-        return {"carpe.session": session, "carpe.config": config, "carpe.models": models}
+        records = {"carpe.session": session, "carpe.config": config, "carpe.models": dict(sorted(models.items()))}
+        if self.lineage is not None:
+            records["carpe.lineage"] = self.lineage
+        return records
 
 
 def _flatten(values: dict, prefix: str = "") -> dict[str, str]:
@@ -193,13 +199,19 @@ class RecordingSummary:
 class SessionWriter:
     """Writes frames' stage outputs as MCAP messages, one file or numbered parts. Not thread-safe: one writer thread."""
 
-    def __init__(self, path: str | Path, info: SessionInfo, overwrite: bool = False) -> None:
+    def __init__(
+        self, path: str | Path, info: SessionInfo, overwrite: bool = False, started_at: str | None = None
+    ) -> None:
+        """`started_at`: the wall-clock start to record; a replay passes its input's, so its output is a
+        function of its inputs."""
         self.path = Path(path)
         self.info = info
         self.config: RecordConfig = info.config.record
         self.overwrite = overwrite
         self.splitting = self.config.split_size_mb > 0 or self.config.split_duration_s > 0
-        self.started_at = datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds")
+        if started_at is None:
+            started_at = datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds")
+        self.started_at = started_at
         self.summary = RecordingSummary()
         self._metadata_cache: dict[str, dict[str, str]] | None = None
         self._part = -1
@@ -300,15 +312,20 @@ class SessionWriter:
         self.write_message(TOPIC_DROPPED, message, stamp_ns, frame_index)
         self.summary.dropped += 1
 
-    def write_frame(self, result: FrameResult) -> None:
-        """Every message of one frame, all at the frame's source time stamp."""
+    def write_frame(self, result: FrameResult, image=None) -> None:
+        """Every message of one frame, all at the frame's source time stamp. `image`: a recorded
+        foxglove image message to write as it is (a replay's), instead of encoding `result.frame`."""
         frame = result.frame
         stamp, index = frame.stamp_ns, frame.index
         self._maybe_split(stamp)
         first_of_part = self._part_start_ns is None
         if first_of_part:
             self._part_start_ns = stamp
-        if self.config.image_format == "jpeg":
+        if image is not None:
+            self.write_message(
+                TOPIC_IMAGE if isinstance(image, CompressedImage) else TOPIC_RAW_IMAGE, image, stamp, index
+            )
+        elif self.config.image_format == "jpeg":
             self.write_message(TOPIC_IMAGE, foxglove.compressed_image(frame, self.config.jpeg_quality), stamp, index)
         elif self.config.image_format == "raw":
             self.write_message(TOPIC_RAW_IMAGE, foxglove.raw_image(frame), stamp, index)

@@ -9,10 +9,14 @@ from __future__ import annotations
 
 import importlib
 import json
+import struct
+import zlib
 from collections.abc import Iterable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
 
+import lz4.frame
+import zstandard
 from mcap.exceptions import McapError
 from mcap.reader import make_reader
 
@@ -82,6 +86,9 @@ class Session:
         if summary is None or summary.statistics is None:
             raise SessionError(f"{self.path} has no summary section; `carpe recover` rebuilds one")
         self.statistics = summary.statistics
+        self._channels = tuple(summary.channels.values())
+        self._schema_names = {c.id: summary.schemas[c.schema_id].name for c in self._channels}
+        self._chunk_indexes = sorted(summary.chunk_indexes, key=lambda c: c.chunk_start_offset)
         counts = summary.statistics.channel_message_counts
         self.channels = tuple(
             ChannelInfo(c.topic, summary.schemas[c.schema_id].name, c.message_encoding, counts.get(c.id, 0))
@@ -148,6 +155,26 @@ class Session:
             except McapError as error:
                 raise SessionError(f"{self.path}: cannot read messages ({error})") from None
 
+    def raw_messages(self, topics: Iterable[str]) -> Iterator[tuple[str, int, int, object]]:
+        """(topic, sequence = frame index, log time, decoded message) in file order: the order the recorder
+        wrote them, frame by frame. Chunks are read by the summary's index, checked against their CRC, and
+        only the wanted messages are decoded (see `_chunk_messages`)."""
+        wanted = {
+            c.id: (c.topic, message_class(self._schema_names[c.id])) for c in self._channels if c.topic in set(topics)
+        }
+        with open(self.path, "rb") as stream:
+            for chunk in self._chunk_indexes:
+                stream.seek(chunk.chunk_start_offset)
+                records = _chunk_records(stream.read(chunk.chunk_length), self.path)
+                for channel_id, sequence, log_time, data in _chunk_messages(records, wanted):
+                    topic, cls = wanted[channel_id]
+                    yield topic, sequence, log_time, cls.FromString(data)
+
+    def attachment_data(self) -> dict[str, bytes]:
+        """Every attachment by name (weights under models/NAME/FILE, the face gallery under gallery/)."""
+        with open(self.path, "rb") as stream:
+            return {a.name: a.data for a in make_reader(stream).iter_attachments()}
+
     def decisions(self, topic: str = TOPIC_DECISION) -> list[tuple[Decision, str]]:
         """Every recorded Decision with the re-identifier's event of its frame."""
         return [codec.decision_from_pb(message) for _, _, message in self.messages([topic])]
@@ -155,3 +182,47 @@ class Session:
     def decision_records(self, topic: str = TOPIC_DECISION) -> list[dict]:
         """The decisions as the decisions file has them (`Decision.to_json_dict`)."""
         return [decision.to_json_dict() for decision, _ in self.decisions(topic)]
+
+
+# -- the chunk reader behind raw_messages -------------------------------------------------------------
+# mcap's own reader parses every record of a chunk field by field in Python, images included; a replay
+# wants a few small messages per frame out of chunks that are mostly JPEG. Reading the record headers
+# with struct and slicing out only the wanted messages is about 3x faster (benchmarks/replay_speed.py).
+
+_RECORD = struct.Struct("<BQ")  # opcode, body length
+_CHUNK_HEAD = struct.Struct("<QQQI")  # message start, message end, uncompressed size, uncompressed crc
+_MESSAGE_HEAD = struct.Struct("<HIQQ")  # channel id, sequence, log time, publish time
+_OPCODE_CHUNK, _OPCODE_MESSAGE = 0x06, 0x05
+
+
+def _chunk_records(record: bytes, path: Path) -> memoryview:
+    """The decompressed, CRC-checked records of one chunk record."""
+    opcode, _ = _RECORD.unpack_from(record, 0)
+    if opcode != _OPCODE_CHUNK:
+        raise SessionError(f"{path}: the summary points at a record that is not a chunk (a damaged file?)")
+    _, _, size, crc = _CHUNK_HEAD.unpack_from(record, 9)
+    (name_length,) = struct.unpack_from("<I", record, 37)
+    compression = bytes(record[41 : 41 + name_length]).decode()
+    start = 41 + name_length + 8
+    data = memoryview(record)[start:]
+    if compression == "zstd":
+        data = zstandard.ZstdDecompressor().decompress(data, max_output_size=size)
+    elif compression == "lz4":
+        data = lz4.frame.decompress(data)
+    elif compression:
+        raise SessionError(f"{path}: unsupported chunk compression {compression!r}")
+    if len(data) != size or (crc and zlib.crc32(data) != crc):
+        raise SessionError(f"{path}: a chunk fails its CRC check (a damaged file: `carpe recover` keeps the rest)")
+    return memoryview(data)
+
+
+def _chunk_messages(records: memoryview, wanted: dict) -> Iterator[tuple[int, int, int, memoryview]]:
+    offset, end = 0, len(records)
+    while offset < end:
+        opcode, length = _RECORD.unpack_from(records, offset)
+        body = offset + 9
+        if opcode == _OPCODE_MESSAGE:
+            channel_id, sequence, log_time, _ = _MESSAGE_HEAD.unpack_from(records, body)
+            if channel_id in wanted:
+                yield channel_id, sequence, log_time, records[body + 22 : body + length]
+        offset = body + length

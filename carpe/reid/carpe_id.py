@@ -224,7 +224,8 @@ class CarpeId:
                     target, source, event = tracked, "mot", "kept"
 
         # 3. Re-identification (lines 12-19) when the target is not in view under its ID.
-        blacklisted = self._blocked(state, ids, vectors)  # after 1-2, which may have changed the blacklist
+        units = _Units(vectors)  # each track's unit vector, made when a blacklist check first needs it
+        blacklisted = self._blocked(state, ids, units)  # after 1-2, which may have changed the blacklist
         min_dist: float | None = None
         if target is None and cfg.enabled and state.warm and state.updates >= cfg.warmup_updates:
             chosen, min_dist, state = self._reidentify(state, ids, dists, blacklisted | excluded)
@@ -261,7 +262,7 @@ class CarpeId:
                 threshold_input = own if cfg.target_distance == "own" else min_dist
                 state = self._update(state, x, own, threshold_input)
             if cfg.blacklist and self._trusted(source, distance, threshold_used):
-                state = self._blacklist_others(state, target, ids, boxes, vectors, row)
+                state = self._blacklist_others(state, target, ids, boxes, units, row)
 
         outcome = ReidOutcome(
             target_id=target,
@@ -379,7 +380,13 @@ class CarpeId:
         )
 
     def _blacklist_others(
-        self, state: ReidState, target: int, ids: list[int], boxes: np.ndarray, vectors: np.ndarray, row: dict[int, int]
+        self,
+        state: ReidState,
+        target: int,
+        ids: list[int],
+        boxes: np.ndarray,
+        units: _Units,
+        row: dict[int, int],
     ) -> ReidState:
         """Section III-B: while the target keeps its ID, everyone else in view is a distractor.
 
@@ -400,7 +407,7 @@ class CarpeId:
                 and box_iou(target_box, boxes[row[track_id]][None])[0] > self.config.blacklist_max_iou
             ):
                 continue  # a second track on the target itself, not a distractor
-            seen = _unit(vectors[row[track_id]])
+            seen = units[row[track_id]]
             if track_id in entries:
                 tenure, look = entries[track_id]
                 if float(np.dot(look, seen)) >= self.config.blacklist_min_cos:
@@ -415,7 +422,7 @@ class CarpeId:
             blacklist_looks=tuple(look for _, (_, look) in ordered),
         )
 
-    def _blocked(self, state: ReidState, ids: list[int], vectors: np.ndarray) -> frozenset[int]:
+    def _blocked(self, state: ReidState, ids: list[int], units: _Units) -> frozenset[int]:
         """The blacklisted IDs of this frame that still show the distractor they were blacklisted for.
 
         Documented addition: a tracker can hand a distractor's ID to the target after a crossing. An ID
@@ -428,7 +435,7 @@ class CarpeId:
         blocked = set()
         for index, track_id in enumerate(ids):
             look = looks.get(track_id)
-            if look is not None and float(np.dot(look, _unit(vectors[index]))) >= self.config.blacklist_min_cos:
+            if look is not None and float(np.dot(look, units[index])) >= self.config.blacklist_min_cos:
                 blocked.add(track_id)
         return frozenset(blocked)
 
@@ -469,7 +476,22 @@ class CarpeId:
         )
 
 
+class _Units:
+    """Row i's unit vector (float64), computed once per frame and only for the rows asked for."""
+
+    def __init__(self, vectors: np.ndarray) -> None:
+        self._vectors = vectors
+        self._units: dict[int, np.ndarray] = {}
+
+    def __getitem__(self, row: int) -> np.ndarray:
+        unit = self._units.get(row)
+        if unit is None:
+            unit = self._units[row] = _unit(self._vectors[row])
+        return unit
+
+
 def _unit(vector: np.ndarray) -> np.ndarray:
     vector = np.asarray(vector, dtype=np.float64)
-    norm = float(np.linalg.norm(vector))
+    # sqrt(x . x) is exactly what np.linalg.norm computes for a 1-D vector, without its Python overhead
+    norm = math.sqrt(float(vector.dot(vector)))
     return vector / norm if norm > 0 else vector

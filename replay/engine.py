@@ -1,0 +1,418 @@
+"""Replay a recorded session through a pipeline variant, from the earliest stage the variant changes.
+
+Stages, earliest first: detector (from frames) -> tracker (from detections) -> extractor (from tracks)
+-> decision (re-identifier and face fusion, from embeddings and faces). Everything upstream of the
+start stage is read from the recording, everything from it on is computed, with the same `Pipeline`
+code as a live run. Face recognition is a side branch: a variant that changes how faces are found
+recomputes them from the frames; one that changes only how they are matched (tolerance, gallery)
+re-matches the recorded face vectors.
+
+A replay is a function of (session, variant): it reads no clock and no RNG, and its output session
+(written to a temporary name, renamed at the end) is byte-identical for the same inputs.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import tempfile
+from collections.abc import Iterator
+from contextlib import ExitStack
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+
+from carpe import models
+from carpe.config import PipelineConfig, apply_overrides, load_config
+from carpe.pipeline import COMPUTE, FrameResult, Pipeline
+from carpe.targets import parse_target
+from carpe.types import Decision, Faces, Frame
+from recorder import codec
+from recorder.writer import (
+    TOPIC_BASELINE,
+    TOPIC_DECISION,
+    TOPIC_DETECTIONS,
+    TOPIC_EMBEDDINGS,
+    TOPIC_FACES,
+    TOPIC_IMAGE,
+    TOPIC_RAW_IMAGE,
+    TOPIC_TRACKS,
+    SessionInfo,
+    SessionWriter,
+)
+from replay.session import Session
+
+STAGES = ("detector", "tracker", "extractor", "decision")
+# What each stage reads from the recording when the replay starts there.
+_INPUT_OF = {"detector": "frames", "tracker": "detections", "extractor": "tracks", "decision": "embeddings"}
+# Face settings that change which faces are found (recomputed from frames); the others change only matching.
+_FACE_FINDING = frozenset(
+    {"enabled", "detector_model", "score_threshold", "nms_iou", "min_face_size", "every_n_frames"}
+)
+_FACE_MATCHING = frozenset({"tolerance", "gallery"})
+# Settings that change no output: how the work is scheduled, and how a session is written.
+_NO_STAGE = frozenset({"detector.prefetch"})
+
+
+class ReplayError(RuntimeError):
+    """The replay cannot be done as asked (a stage the recording lacks, a bad variant)."""
+
+
+def config_changes(recorded: PipelineConfig, variant: PipelineConfig) -> dict[str, tuple[Any, Any]]:
+    """Dotted key -> (recorded value, variant value) for every value that differs, sorted by key."""
+    changes: dict[str, tuple[Any, Any]] = {}
+
+    def walk(a: dict, b: dict, prefix: str) -> None:
+        for key in sorted(a):
+            if isinstance(a[key], dict):
+                walk(a[key], b[key], f"{prefix}{key}.")
+            elif a[key] != b[key]:
+                changes[f"{prefix}{key}"] = (a[key], b[key])
+
+    walk(recorded.to_dict(), variant.to_dict(), "")
+    return changes
+
+
+def stage_of(key: str) -> str | None:
+    """The stage whose output a config key changes (None: it changes no output)."""
+    section, _, name = key.partition(".")
+    if section == "record" or key in _NO_STAGE:
+        return None
+    if section in ("detector", "tracker", "extractor"):
+        return section
+    if section == "faces" and name in _FACE_FINDING:
+        return "faces"
+    return "decision"  # reid, camera, face matching and fusion
+
+
+@dataclass(frozen=True)
+class ReplayPlan:
+    """Where a replay starts and why."""
+
+    from_stage: str  # one of STAGES
+    faces: str  # "recorded", "rematch" (new tolerance or gallery on recorded vectors) or "recompute"
+    changes: dict[str, tuple[Any, Any]]
+    forced: bool = False  # --from-stage asked for an earlier start than the changes need
+
+    def describe(self) -> str:
+        changed = ", ".join(f"{k}: {a!r} -> {b!r}" for k, a, b in ((k, *v) for k, v in self.changes.items()))
+        text = f"replaying from {_INPUT_OF[self.from_stage]} (stage {self.from_stage}"
+        text += ", forced)" if self.forced else ")"
+        if self.faces != "recorded":
+            text += f"; faces {'re-matched from the recorded vectors' if self.faces == 'rematch' else 'recomputed from frames'}"
+        return text + (f"; changed: {changed}" if changed else "; no change: the recorded variant")
+
+
+def make_plan(recorded: PipelineConfig, variant: PipelineConfig, from_stage: str | None = None) -> ReplayPlan:
+    changes = config_changes(recorded, variant)
+    stages = {stage_of(key) for key in changes} - {None}
+    earliest = min((STAGES.index(s) for s in stages if s in STAGES), default=len(STAGES) - 1)
+    forced = False
+    if from_stage is not None:
+        if from_stage not in STAGES:
+            raise ReplayError(f"--from-stage {from_stage!r}: expected one of {', '.join(STAGES)}")
+        forced = STAGES.index(from_stage) < earliest
+        earliest = min(earliest, STAGES.index(from_stage))
+    faces = "recorded"
+    if "faces" in stages or (earliest == 0 and (variant.faces.enabled or recorded.faces.enabled)):
+        faces = "recompute"  # from frames, the live pipeline's faces come with the rest
+    elif any(key.removeprefix("faces.") in _FACE_MATCHING for key in changes if key.startswith("faces.")):
+        faces = "rematch"
+    return ReplayPlan(STAGES[earliest], faces, changes, forced)
+
+
+@dataclass
+class ReplaySummary:
+    plan: ReplayPlan
+    frames: int = 0
+    decisions: list[dict] = field(default_factory=list)
+    out: Path | None = None
+    first_difference: dict | None = None  # with verify: the first frame whose decision differs
+    differing_frames: int = 0
+
+    @property
+    def verified(self) -> bool:
+        return self.first_difference is None
+
+
+def _image(message) -> np.ndarray:
+    if hasattr(message, "format"):  # foxglove.CompressedImage
+        image = cv2.imdecode(np.frombuffer(message.data, np.uint8), cv2.IMREAD_COLOR)
+        if image is None:
+            raise ReplayError(f"an image of the recording does not decode ({message.format})")
+        return image
+    if message.encoding != "bgr8":
+        raise ReplayError(f"recorded RawImage encoding {message.encoding!r}: only bgr8 is written by carpe")
+    rows = np.frombuffer(message.data, np.uint8).reshape(message.height, message.step)
+    return rows[:, : message.width * 3].reshape(message.height, message.width, 3)
+
+
+class _Placeholders:
+    """One shared, read-only black image per size: the decision stage reads a frame's index, stamp and size,
+    never its pixels, so a replay from embeddings decodes no image."""
+
+    def __init__(self) -> None:
+        self._images: dict[tuple[int, int], np.ndarray] = {}
+
+    def frame(self, index: int, stamp_ns: int, width: int, height: int) -> Frame:
+        image = self._images.get((width, height))
+        if image is None:
+            image = self._images[(width, height)] = np.zeros((height, width, 3), np.uint8)
+            image.setflags(write=False)
+        return Frame(index, stamp_ns, image)
+
+
+class Replay:
+    """One session through one variant."""
+
+    def __init__(
+        self,
+        session: Session | str | Path,
+        overrides: list[str] | tuple[str, ...] = (),
+        config_path: str | Path | None = None,
+        from_stage: str | None = None,
+    ) -> None:
+        self.session = session if isinstance(session, Session) else Session(session)
+        self.recorded = self.session.config
+        base = load_config(config_path) if config_path is not None else self.recorded
+        self.overrides = list(overrides)
+        self.variant = apply_overrides(base, self.overrides) if self.overrides else base
+        self.plan = make_plan(self.recorded, self.variant, from_stage)
+        self._check_inputs()
+
+    # -- what is read ------------------------------------------------------------------------------
+
+    def _image_topic(self) -> str | None:
+        for topic in (TOPIC_IMAGE, TOPIC_RAW_IMAGE):
+            if self.session.count(topic):
+                return topic
+        return None
+
+    def _needs_images(self) -> bool:
+        return self.plan.from_stage != "decision" or self.plan.faces == "recompute"
+
+    def _topics(self, with_output: bool) -> list[str]:
+        """What this replay reads: the stage outputs upstream of its start, the faces when they are reused,
+        and the images when a stage needs pixels or the output session copies them."""
+        start = STAGES.index(self.plan.from_stage)
+        topics = [TOPIC_DECISION]
+        if start >= 1:
+            topics.append(TOPIC_DETECTIONS)
+        if start >= 2:
+            topics.append(TOPIC_TRACKS)
+        if start >= 3:
+            topics.append(TOPIC_EMBEDDINGS)
+        if self.plan.faces != "recompute" and self.session.count(TOPIC_FACES):
+            topics.append(TOPIC_FACES)
+        image = self._image_topic()
+        if image is not None and (with_output or self._needs_images()):
+            topics.append(image)
+        return topics
+
+    def _check_inputs(self) -> None:
+        needed = {t for t in self._topics(False) if t not in (TOPIC_FACES, TOPIC_IMAGE, TOPIC_RAW_IMAGE)}
+        missing = sorted(topic for topic in needed if not self.session.count(topic))
+        if self._needs_images() and self._image_topic() is None:
+            missing.append("images (/camera/image/compressed or /camera/image)")
+        if missing:
+            stage = self.plan.from_stage
+            raise ReplayError(
+                f"{self.session.path} has no {', '.join(missing)}: it cannot be replayed from "
+                f"{_INPUT_OF[stage]} (stage {stage}, needed by: {', '.join(self.plan.changes) or '--from-stage'}). "
+                "Record with every stage (the default, with record.image_format=jpeg or raw) to replay from frames."
+            )
+
+    def _recorded_frames(self, topics: list[str]) -> Iterator[tuple[int, int, dict[str, Any]]]:
+        """(frame index, stamp, {topic: message}) per recorded frame, in file order."""
+        current, stamp, bundle = None, 0, {}
+        for topic, sequence, log_time, message in self.session.raw_messages(topics):
+            if sequence != current:
+                if bundle:
+                    yield current, stamp, bundle
+                current, stamp, bundle = sequence, log_time, {}
+            bundle[topic] = message
+        if bundle:
+            yield current, stamp, bundle
+
+    # -- running ---------------------------------------------------------------------------------
+
+    def _materialise_attachments(self, stack: ExitStack) -> PipelineConfig:
+        """Attached weights become the first place models are looked for; an attached gallery replaces the
+        recorded path (which belonged to the recording machine)."""
+        attachments = self.session.attachment_data()
+        if not attachments:
+            return self.variant
+        folder = Path(stack.enter_context(tempfile.TemporaryDirectory(prefix="carpe-replay-")))
+        variant = self.variant
+        for name, data in sorted(attachments.items()):
+            path = folder / Path(name).name
+            path.write_bytes(data)
+            if name.startswith("gallery/") and variant.faces.gallery == self.recorded.faces.gallery:
+                variant = dataclasses.replace(variant, faces=dataclasses.replace(variant.faces, gallery=str(path)))
+        stack.enter_context(models.preferring(folder))
+        return variant
+
+    def build_pipeline(self, stack: ExitStack) -> Pipeline:
+        """The variant's pipeline with the models of the stages this replay computes loaded now (so that the
+        output's metadata can name their files), the others never."""
+        variant = self._materialise_attachments(stack)
+        info = self.session.session
+        pipeline = Pipeline(
+            variant,
+            parse_target(info["target"]),
+            frame_rate=self.session.fps,
+            with_baseline=self.session.count(TOPIC_BASELINE) > 0,
+            lazy=True,
+        )
+        start = STAGES.index(self.plan.from_stage)
+        if start == 0:
+            _ = pipeline.detector
+        if start <= 2:
+            _ = pipeline.extractor
+        if self.plan.faces != "recorded":
+            _ = pipeline.face_recognizer
+        return pipeline
+
+    def results(self, pipeline: Pipeline, with_output: bool = False) -> Iterator[tuple[FrameResult, Any]]:
+        """(replayed FrameResult, the recorded image message or None) per recorded frame."""
+        info = self.session.session
+        width, height = int(info["width"]), int(info["height"])
+        start = STAGES.index(self.plan.from_stage)
+        placeholders = _Placeholders()
+        image_topic = self._image_topic()
+        for index, stamp, bundle in self._recorded_frames(self._topics(with_output)):
+            image_message = bundle.get(image_topic) if image_topic else None
+            if self._needs_images():
+                frame = Frame(index, stamp, _image(image_message))
+            else:
+                frame = placeholders.frame(index, stamp, width, height)
+            detections = codec.detections_from_pb(bundle[TOPIC_DETECTIONS]) if start >= 1 else None
+            tracks = codec.tracks_from_pb(bundle[TOPIC_TRACKS]) if start >= 2 else None
+            embeddings = codec.embeddings_from_pb(bundle[TOPIC_EMBEDDINGS]) if start >= 3 else None
+            faces = self._faces(bundle, pipeline)
+            yield pipeline.process(frame, detections, tracks, embeddings, faces), image_message
+
+    def _faces(self, bundle: dict[str, Any], pipeline: Pipeline) -> Faces | None | object:
+        if self.plan.faces == "recompute":
+            return COMPUTE
+        recorded = bundle.get(TOPIC_FACES)
+        if recorded is None:
+            return None  # face recognition did not run on this frame
+        faces = codec.faces_from_pb(recorded)
+        if self.plan.faces == "rematch":
+            if faces.vectors is None:
+                raise ReplayError("the recording's faces have no vectors: a new tolerance or gallery needs them")
+            gallery = pipeline.face_recognizer.gallery
+            names, distances = gallery.match(faces.vectors, self.variant.faces.tolerance)
+            faces = dataclasses.replace(faces, names=tuple(names), distances=distances)
+        return faces
+
+    def run(self, out: str | Path | None = None, verify: bool = False, progress: bool = False) -> ReplaySummary:
+        """Replay every frame; write the output session to `out` (renamed into place at the end), compare
+        with the recorded decisions when `verify`."""
+        from tqdm import tqdm
+
+        summary = ReplaySummary(self.plan)
+        recorded = iter(self.session.decisions()) if verify else None
+        with ExitStack() as stack:
+            pipeline = self.build_pipeline(stack)
+            writer = self._writer(Path(out), stack, pipeline) if out is not None else None
+            total = self.session.count(TOPIC_DECISION)
+            bar = stack.enter_context(tqdm(total=total, unit="frame", disable=not progress, desc="carpe replay"))
+            for result, image_message in self.results(pipeline, with_output=writer is not None):
+                record = result.decision.to_json_dict()
+                summary.decisions.append(record)
+                summary.frames += 1
+                if writer is not None:
+                    writer.write_frame(result, image=image_message)
+                if recorded is not None:
+                    self._compare(summary, next(recorded), result)
+                bar.update(1)
+            if writer is not None:
+                writer.close("end of session")
+                temporary = writer.summary.paths[0]
+                temporary.replace(out)
+                stack.pop_all()  # nothing left to clean up: the output is in place
+                summary.out = Path(out)
+        return summary
+
+    @staticmethod
+    def _compare(summary: ReplaySummary, recorded: tuple[Decision, str], result: FrameResult) -> None:
+        decision, event = recorded
+        if decision == result.decision and event == result.event:
+            return
+        summary.differing_frames += 1
+        if summary.first_difference is None:
+            summary.first_difference = {
+                "frame": decision.frame,
+                "recorded": {**decision.to_json_dict(), "event": event},
+                "replayed": {**result.decision.to_json_dict(), "event": result.event},
+                "recorded_candidates": [dataclasses.asdict(c) for c in decision.candidates],
+                "replayed_candidates": [dataclasses.asdict(c) for c in result.decision.candidates],
+            }
+
+    def lineage(self) -> dict[str, str]:
+        return {
+            "input": self.session.path.name,
+            "input_sha256": models.sha256_of(self.session.path),
+            "overrides": json.dumps(self.overrides),
+            "changes": json.dumps({k: [a, b] for k, (a, b) in self.plan.changes.items()}, sort_keys=True),
+            "replayed_from": self.plan.from_stage,
+            "faces": self.plan.faces,
+        }
+
+    def _writer(self, out: Path, stack: ExitStack, pipeline: Pipeline) -> SessionWriter:
+        if out.exists():
+            raise ReplayError(f"{out} exists: choose another name (a replay never overwrites)")
+        if out.resolve() == self.session.path.resolve():
+            raise ReplayError("--out must not be the input session")
+        if not out.parent.is_dir():
+            raise ReplayError(f"cannot write {out}: folder {out.parent} does not exist")
+        info = self.session.session
+        temporary = out.with_name(f".{out.name}.partial")
+        temporary.unlink(missing_ok=True)
+        session = SessionInfo(
+            source=info["source"],
+            fps=self.session.fps,
+            width=int(info["width"]),
+            height=int(info["height"]),
+            num_frames=int(info["num_frames"]) if info.get("num_frames") else None,
+            target=info["target"],
+            config=dataclasses.replace(
+                self.variant, record=dataclasses.replace(self.variant.record, split_size_mb=0.0, split_duration_s=0.0)
+            ),
+            models=pipeline.model_files(),
+            model_hashes=self._reused_model_hashes(),
+            lineage=self.lineage(),
+        )
+        writer = SessionWriter(temporary, session, started_at=info.get("started_at", ""))
+        stack.callback(temporary.unlink, missing_ok=True)  # a failed replay leaves nothing that looks complete
+        return writer
+
+    def _reused_model_hashes(self) -> dict[str, str]:
+        """The recorded models whose outputs this replay reads from the recording (by name: sha256)."""
+        start = STAGES.index(self.plan.from_stage)
+        reused = set()
+        if start >= 1:
+            reused.add(self.recorded.detector.model)
+        if start >= 3:
+            reused.add(self.recorded.extractor.model)
+        if self.plan.faces != "recompute":
+            stage_models = {self.recorded.detector.model, self.recorded.extractor.model}
+            reused.update(name for name in self.session.models if name not in stage_models)  # the face models
+        return {name: sha for name, sha in sorted(self.session.models.items()) if name in reused}
+
+
+def replay_session(
+    session: str | Path,
+    overrides: list[str] | tuple[str, ...] = (),
+    config_path: str | Path | None = None,
+    from_stage: str | None = None,
+    out: str | Path | None = None,
+    verify: bool = False,
+    progress: bool = False,
+) -> ReplaySummary:
+    return Replay(session, overrides, config_path, from_stage).run(out, verify=verify, progress=progress)
