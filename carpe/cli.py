@@ -28,7 +28,9 @@ def _fail_cleanly(function):
         from carpe.targets import TargetError
         from recorder.recover import RecoverError
         from recorder.writer import RecorderError
+        from replay.engine import ReplayError
         from replay.session import SessionError
+        from replay.sweep import SweepError
 
         try:
             return function(*args, **kwargs)
@@ -40,6 +42,8 @@ def _fail_cleanly(function):
             RecorderError,
             RecoverError,
             SessionError,
+            ReplayError,
+            SweepError,
             ValueError,
             OSError,
         ) as error:
@@ -204,6 +208,107 @@ def recover(broken, fixed, quiet):
     click.echo(report.describe())
 
 
+@main.command()
+@click.argument("session", type=click.Path(dir_okay=False))
+@click.option("--out", "out_path", type=click.Path(dir_okay=False), help="Write the replayed session here.")
+@click.option("--config", "config_path", type=click.Path(dir_okay=False), help="The variant as a full config (TOML).")
+@click.option("--set", "overrides", multiple=True, metavar="KEY=VALUE", help="Change a value of the recorded config.")
+@click.option(
+    "--from-stage",
+    type=click.Choice(["detector", "tracker", "extractor", "decision"]),
+    help="Recompute from this stage even if the variant does not need it.",
+)
+@click.option(
+    "--verify", is_flag=True, help="Compare with the recorded decisions: OK, or the first frame that differs."
+)
+@click.option("--quiet", is_flag=True, help="No progress bar.")
+@_fail_cleanly
+def replay(session, out_path, config_path, overrides, from_stage, verify, quiet):
+    """Replay SESSION through a variant, from the earliest stage the variant changes."""
+    from replay.engine import Replay
+
+    job = Replay(session, list(overrides), config_path, from_stage)
+    click.echo(job.plan.describe())
+    summary = job.run(out_path, verify=verify, progress=not quiet)
+    with_target = sum(record["target_id"] is not None for record in summary.decisions)
+    events = ", ".join(f"{k} {v}" for k, v in sorted(summary.events.items()) if k) or "none"
+    click.echo(f"{summary.frames} frames, target in {with_target}; events: {events}")
+    if summary.out is not None:
+        click.echo(f"wrote {summary.out}")
+    if verify:
+        if summary.verified:
+            click.echo(f"verify: OK ({summary.frames} frames decided exactly as recorded)")
+            return
+        first = summary.first_difference
+        click.echo(
+            f"verify: DIFFERS in {summary.differing_frames} of {summary.frames} frames; first at frame {first['frame']}"
+        )
+        click.echo(f"  recorded: {json.dumps(first['recorded'])}")
+        click.echo(f"  replayed: {json.dumps(first['replayed'])}")
+        sys.exit(1)
+
+
+@main.command()
+@click.argument("a", type=click.Path(dir_okay=False))
+@click.argument("b", type=click.Path(dir_okay=False))
+@click.option("--json", "as_json", is_flag=True, help="Print machine-readable JSON (every differing event).")
+@_fail_cleanly
+def diff(a, b, as_json):
+    """How two sessions of one recording decide differently: agreement, first divergence, identity events."""
+    from replay.diff import diff_sessions
+    from replay.session import Session
+
+    result = diff_sessions(Session(a), Session(b))
+    click.echo(json.dumps(result.to_dict(), indent=2) if as_json else result.describe())
+
+
+@main.command()
+@click.argument("session", type=click.Path(dir_okay=False))
+@click.option("--out", "out_path", type=click.Path(dir_okay=False), required=True, help="The HTML page to write.")
+@click.option("--gt", "gt_path", type=click.Path(exists=True, dir_okay=False), help="MOT gt.txt.")
+@click.option("--target-ids", default=None, help="With --gt: gt ids of the target person.")
+@click.option("--gt-boxes", type=click.Path(exists=True, dir_okay=False), help="One line per frame: frame x y w h.")
+@click.option("--vs", "other", type=click.Path(dir_okay=False), help="A second session to show side by side.")
+@click.option("--quiet", is_flag=True, help="No progress bar.")
+@_fail_cleanly
+def report(session, out_path, gt_path, target_ids, gt_boxes, other, quiet):
+    """One self-contained HTML page: distance and lambda_d over time, target timeline, delays, crops, metrics."""
+    from replay.report import write_report
+
+    ids = [int(v) for v in target_ids.split(",")] if target_ids else None
+    if gt_path and not ids:
+        raise CarpeError("--gt needs --target-ids (the gt ids of the target person)")
+    path = write_report(session, out_path, gt=gt_path, target_ids=ids, gt_boxes=gt_boxes, vs=other, progress=not quiet)
+    click.echo(f"wrote {path}")
+
+
+@main.command()
+@click.argument("sessions", nargs=-1, required=True, type=click.Path(dir_okay=False))
+@click.option("--grid", "grid_path", type=click.Path(exists=True, dir_okay=False), required=True, help="GRID.toml.")
+@click.option("--out", "out_path", type=click.Path(dir_okay=False), required=True, help="results.csv to write.")
+@click.option("--workers", type=int, default=1, show_default=True, help="Worker processes (or Ray CPUs).")
+@click.option(
+    "--ray",
+    "ray_address",
+    is_flag=False,
+    flag_value="local",
+    default=None,
+    help="Run on Ray: --ray starts a local instance, --ray ADDRESS joins a cluster.",
+)
+@click.option("--sort", "sort_by", default="visible_correct_pct", show_default=True, help="Metric to sort by.")
+@click.option("--quiet", is_flag=True, help="No progress bar.")
+@_fail_cleanly
+def sweep(sessions, grid_path, out_path, workers, ray_address, sort_by, quiet):
+    """Every variant of GRID.toml over every SESSION, each replayed from its earliest changed stage."""
+    from replay.sweep import format_results, load_grid, run_sweep, write_csv
+
+    grid = load_grid(grid_path)
+    rows = run_sweep(list(sessions), grid, workers=workers, ray_address=ray_address, progress=not quiet)
+    write_csv(rows, out_path)
+    click.echo(format_results(rows, sort=sort_by))
+    click.echo(f"wrote {out_path} ({len(rows)} rows)")
+
+
 @main.group()
 def export() -> None:
     """Convert a recorded session for other tools."""
@@ -255,9 +360,10 @@ def _load_ground_truth(gt_path, target_ids, gt_boxes):
 @click.option("--json", "as_json", is_flag=True, help="Print machine-readable JSON.")
 @_fail_cleanly
 def eval_(decisions, gt_path, target_ids, gt_boxes, fps, as_json):
-    """Score decision files against ground truth (several files are compared side by side)."""
+    """Score decision files or recorded sessions (.mcap) against ground truth, side by side."""
     from carpe.decisions_io import read_decisions
     from replay.metrics import evaluate, format_table
+    from replay.session import Session
 
     ground_truth = _load_ground_truth(gt_path, target_ids, gt_boxes)
     if ground_truth is None:
@@ -265,8 +371,12 @@ def eval_(decisions, gt_path, target_ids, gt_boxes, fps, as_json):
     gt, others = ground_truth
     results = {}
     for path in decisions:
-        records = read_decisions(path)
-        rate = fps or _fps_from_stamps(records)
+        if path.lower().endswith(".mcap"):
+            session = Session(path)
+            records, rate = session.decision_records(), fps or session.fps
+        else:
+            records = read_decisions(path)
+            rate = fps or _fps_from_stamps(records)
         results[Path(path).name] = evaluate(records, gt, rate, len(records), others=others)
     if as_json:
         click.echo(json.dumps({name: result.to_dict() for name, result in results.items()}, indent=2))

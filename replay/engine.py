@@ -128,7 +128,8 @@ def make_plan(recorded: PipelineConfig, variant: PipelineConfig, from_stage: str
 class ReplaySummary:
     plan: ReplayPlan
     frames: int = 0
-    decisions: list[dict] = field(default_factory=list)
+    decisions: list[dict] = field(default_factory=list)  # decisions-file records
+    events: dict[str, int] = field(default_factory=dict)  # re-identifier events ("reid", "drop", ...) by count
     out: Path | None = None
     first_difference: dict | None = None  # with verify: the first frame whose decision differs
     differing_frames: int = 0
@@ -325,6 +326,7 @@ class Replay:
             for result, image_message in self.results(pipeline, with_output=writer is not None):
                 record = result.decision.to_json_dict()
                 summary.decisions.append(record)
+                summary.events[result.event] = summary.events.get(result.event, 0) + 1
                 summary.frames += 1
                 if writer is not None:
                     writer.write_frame(result, image=image_message)

@@ -30,6 +30,10 @@ COMMANDS = [
     ["recover"],
     ["export"],
     ["export", "ros2"],
+    ["replay"],
+    ["diff"],
+    ["report"],
+    ["sweep"],
 ]
 
 

@@ -1,0 +1,220 @@
+"""Replaying recorded sessions: stage plans, exactness, byte-identical outputs, verify, diff, eval, bad input."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+from click.testing import CliRunner
+
+from carpe import models
+from carpe.cli import main
+from carpe.config import ConfigError, PipelineConfig, apply_overrides
+from replay.diff import diff_sessions
+from replay.engine import Replay, ReplayError, make_plan
+from replay.session import Session
+from replay.testing import assert_reproduces, assert_variant
+from tests.conftest import PETS_GT, PETS_TARGET, PETS_VIDEO, needs_pets, record_session
+
+pytestmark = needs_pets
+
+
+def _plan(*overrides: str, from_stage: str | None = None):
+    base = PipelineConfig()
+    return make_plan(base, apply_overrides(base, list(overrides)), from_stage)
+
+
+@pytest.mark.parametrize(
+    ("overrides", "stage", "faces"),
+    [
+        ((), "decision", "recorded"),
+        (("reid.threshold_k=2.5",), "decision", "recorded"),
+        (("camera.fx=700",), "decision", "recorded"),
+        (("record.compression=lz4", "detector.prefetch=false"), "decision", "recorded"),  # change no output
+        (("extractor.model=osnet_x0_25_msmt17_onnx",), "extractor", "recorded"),
+        (("tracker.match_iou=0.7", "reid.threshold_k=3"), "tracker", "recorded"),
+        (("detector.score_threshold=0.4",), "detector", "recorded"),
+        (("faces.tolerance=0.5",), "decision", "rematch"),
+        (("faces.min_face_size=30",), "decision", "recompute"),
+    ],
+)
+def test_the_earliest_changed_stage_is_where_a_replay_starts(overrides, stage, faces):
+    plan = _plan(*overrides)
+    assert (plan.from_stage, plan.faces) == (stage, faces)
+    assert set(plan.changes) == {o.split("=")[0] for o in overrides}
+
+
+def test_from_stage_forces_an_earlier_start_never_a_later_one():
+    assert _plan(from_stage="extractor").from_stage == "extractor" and _plan(from_stage="extractor").forced
+    assert _plan("tracker.match_iou=0.7", from_stage="decision").from_stage == "tracker"
+    with pytest.raises(ReplayError, match="expected one of"):
+        _plan(from_stage="faces")
+
+
+def test_the_recorded_variant_verifies_ok(pets_session):
+    summary = Replay(pets_session).run(verify=True)
+    assert summary.verified and summary.frames == 200 and summary.plan.from_stage == "decision"
+    assert summary.decisions == Session(pets_session).decision_records()
+    assert_reproduces(pets_session)
+
+
+def test_a_changed_threshold_replays_byte_identically_twice(pets_session, tmp_path):
+    first, second = tmp_path / "a.mcap", tmp_path / "b.mcap"
+    Replay(pets_session, ["reid.threshold_k=2.5"]).run(out=first)
+    Replay(pets_session, ["reid.threshold_k=2.5"]).run(out=second)
+    assert first.read_bytes() == second.read_bytes()
+    replayed = Session(first)
+    assert replayed.config.reid.threshold_k == 2.5
+    lineage = replayed.metadata["carpe.lineage"]
+    assert lineage["input"] == "pets.mcap" and lineage["replayed_from"] == "decision"
+    assert lineage["input_sha256"] == models.sha256_of(pets_session)
+    assert replayed.count("/camera/image/compressed") == 200  # a session like a live one, images copied
+    summary = Replay(pets_session, ["reid.threshold_k=2.5"]).run(verify=True)
+    assert not summary.verified and summary.first_difference["frame"] >= 0
+
+
+def test_thread_counts_do_not_change_a_replay(pets_session, tmp_path):
+    """1 or 2 BLAS/OpenMP threads for the decision stage: the same bytes."""
+    outputs = []
+    for threads in ("1", "2"):
+        out = tmp_path / f"threads{threads}.mcap"
+        env = dict(os.environ, OMP_NUM_THREADS=threads, OPENBLAS_NUM_THREADS=threads, MKL_NUM_THREADS=threads)
+        command = [sys.executable, "-m", "carpe.cli", "replay", str(pets_session), "--set", "reid.threshold_k=2.3"]
+        subprocess.run([*command, "--out", str(out), "--quiet"], check=True, env=env, capture_output=True)
+        outputs.append(out.read_bytes())
+    assert outputs[0] == outputs[1]
+
+
+def test_replays_from_tracks_and_detections_are_deterministic(pets_session, tmp_path):
+    for overrides, stage in ((["tracker.match_iou=0.7"], "tracker"), ([], "extractor")):
+        outs = [tmp_path / f"{stage}{i}.mcap" for i in (1, 2)]
+        for out in outs:
+            summary = Replay(pets_session, overrides, from_stage="extractor" if not overrides else None).run(
+                out=out, progress=False
+            )
+            assert summary.plan.from_stage == stage and summary.frames == 200
+        assert outs[0].read_bytes() == outs[1].read_bytes()
+
+
+def test_a_raw_image_session_replays_from_frames_exactly(tmp_path):
+    """With the pixels the live run saw (raw images), recomputing every stage reproduces it bit for bit."""
+    session = record_session(PETS_VIDEO, PETS_TARGET, tmp_path / "raw.mcap", 12, ["record.image_format=raw"])
+    summary = Replay(session, from_stage="detector").run(verify=True, out=tmp_path / "again.mcap")
+    assert summary.plan.from_stage == "detector" and summary.verified, summary.first_difference
+    live, again = Session(session), Session(tmp_path / "again.mcap")
+    assert list(again.messages(["/carpe/embeddings"])) == list(live.messages(["/carpe/embeddings"]))
+
+
+def test_attached_weights_are_used_when_the_model_store_has_none(tmp_path, monkeypatch):
+    session = tmp_path / "attached.mcap"
+    from carpe.runner import run_pipeline
+    from recorder.writer import recorder_factory
+
+    run_pipeline(
+        str(PETS_VIDEO),
+        PETS_TARGET,
+        max_frames=6,
+        progress=False,
+        recorder_factory=recorder_factory(session, PETS_TARGET, attach_models=True),
+    )
+    monkeypatch.setattr(models, "search_dirs", lambda: list(models._PREFERRED))  # no model store at all
+    summary = Replay(session, from_stage="extractor").run(verify=True)
+    assert summary.frames == 6
+
+
+def test_bad_input_says_what_to_do(pets_session, tmp_path):
+    with pytest.raises(ConfigError, match="unknown key 'threshold_q'"):
+        Replay(pets_session, ["reid.threshold_q=2"])
+    bare = record_session(PETS_VIDEO, PETS_TARGET, tmp_path / "noimages.mcap", 5, ["record.image_format=none"])
+    with pytest.raises(ReplayError, match="cannot be replayed from frames"):
+        Replay(bare, ["detector.score_threshold=0.4"])
+    result = CliRunner().invoke(main, ["replay", str(bare), "--from-stage", "extractor"])
+    assert result.exit_code == 1 and "images" in result.output and "record.image_format" in result.output
+
+
+def test_a_failed_replay_leaves_no_output(pets_session, tmp_path, monkeypatch):
+    from carpe.pipeline import Pipeline
+
+    calls = {"n": 0}
+    process = Pipeline.process
+
+    def failing(self, *args, **kwargs):
+        calls["n"] += 1
+        if calls["n"] == 50:
+            raise RuntimeError("disk on fire")
+        return process(self, *args, **kwargs)
+
+    monkeypatch.setattr(Pipeline, "process", failing)
+    out = tmp_path / "out.mcap"
+    with pytest.raises(RuntimeError, match="disk on fire"):
+        Replay(pets_session, ["reid.threshold_k=3"]).run(out=out)
+    assert list(tmp_path.iterdir()) == []  # neither the output nor its temporary file
+
+
+def test_output_is_never_the_input_or_an_existing_file(pets_session, tmp_path):
+    existing = tmp_path / "kept.mcap"
+    existing.write_bytes(b"keep me")
+    with pytest.raises(ReplayError, match="exists"):
+        Replay(pets_session).run(out=existing)
+    assert existing.read_bytes() == b"keep me"
+
+
+def test_cli_replay_verify_diff_and_eval(pets_session, tmp_path):
+    runner = CliRunner()
+    ok = runner.invoke(main, ["replay", str(pets_session), "--verify", "--quiet"])
+    assert ok.exit_code == 0 and "verify: OK (200 frames" in ok.output and "replaying from embeddings" in ok.output
+    variant = tmp_path / "k3.mcap"
+    changed = runner.invoke(main, ["replay", str(pets_session), "--set", "reid.threshold_k=3", "--out", str(variant)])
+    assert changed.exit_code == 0 and "reid.threshold_k: 2.0 -> 3.0" in changed.output
+    differs = runner.invoke(main, ["replay", str(pets_session), "--set", "reid.threshold_k=3", "--verify", "--quiet"])
+    assert differs.exit_code == 1 and "verify: DIFFERS" in differs.output and "recorded:" in differs.output
+
+    result = diff_sessions(Session(pets_session), Session(variant))
+    assert result.frames == 200 and result.config_changes == {"reid.threshold_k": (2.0, 3.0)}
+    assert result.first_divergence is not None and result.agree < 200 and result.events
+    text = runner.invoke(main, ["diff", str(pets_session), str(variant)]).output
+    assert f"first divergence at frame {result.first_divergence['frame']}" in text
+    assert runner.invoke(main, ["diff", str(pets_session), str(pets_session)]).output.count("no divergence") == 1
+
+    scored = runner.invoke(
+        main, ["eval", str(pets_session), str(variant), "--gt", str(PETS_GT), "--target-ids", "1,19", "--json"]
+    )
+    assert scored.exit_code == 0, scored.output
+    import json
+
+    figures = json.loads(scored.output)
+    assert set(figures) == {"pets.mcap", "k3.mcap"} and figures["pets.mcap"]["frames"] == 200
+
+
+def test_replay_testing_bounds(pets_session):
+    check = assert_variant(
+        pets_session,
+        ["reid.threshold_k=2.1"],
+        min_agreement_pct=50.0,
+        gt=PETS_GT,
+        target_ids=[1, 19],
+        min_metrics={"visible_correct_pct": 10.0},
+    )
+    assert check.metrics is not None and check.recorded_metrics is not None
+    with pytest.raises(AssertionError, match="visible_correct_pct"):
+        assert_variant(
+            pets_session,
+            ["reid.enabled=false"],
+            gt=PETS_GT,
+            target_ids=[1, 19],
+            min_metrics={"visible_correct_pct": 99.0},
+        )
+    with pytest.raises(AssertionError, match="frames differ; first at frame"):
+        assert_reproduces(pets_session, ["reid.threshold_k=3"])
+
+
+def test_sessions_of_other_pipelines_stay_comparable(pets_session, tmp_path):
+    """A tracker variant renumbers the tracks: agreement is by box, not by ID."""
+    out = tmp_path / "tracker.mcap"
+    Replay(pets_session, ["tracker.track_buffer_frames=10"]).run(out=out)
+    result = diff_sessions(Session(pets_session), Session(out))
+    assert result.frames == 200 and 0 < result.agree <= 200
+    assert Path(out).exists()
