@@ -221,15 +221,16 @@ def recover(broken, fixed, quiet):
 @click.option(
     "--verify", is_flag=True, help="Compare with the recorded decisions: OK, or the first frame that differs."
 )
+@click.option("--max-frames", type=int, default=None, help="Stop after this many frames.")
 @click.option("--quiet", is_flag=True, help="No progress bar.")
 @_fail_cleanly
-def replay(session, out_path, config_path, overrides, from_stage, verify, quiet):
+def replay(session, out_path, config_path, overrides, from_stage, verify, max_frames, quiet):
     """Replay SESSION through a variant, from the earliest stage the variant changes."""
     from replay.engine import Replay
 
     job = Replay(session, list(overrides), config_path, from_stage)
     click.echo(job.plan.describe())
-    summary = job.run(out_path, verify=verify, progress=not quiet)
+    summary = job.run(out_path, verify=verify, progress=not quiet, max_frames=max_frames)
     with_target = sum(record["target_id"] is not None for record in summary.decisions)
     events = ", ".join(f"{k} {v}" for k, v in sorted(summary.events.items()) if k) or "none"
     click.echo(f"{summary.frames} frames, target in {with_target}; events: {events}")

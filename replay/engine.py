@@ -14,6 +14,7 @@ A replay is a function of (session, variant): it reads no clock and no RNG, and 
 from __future__ import annotations
 
 import dataclasses
+import itertools
 import json
 import tempfile
 from collections.abc import Iterator
@@ -311,9 +312,15 @@ class Replay:
             faces = dataclasses.replace(faces, names=tuple(names), distances=distances)
         return faces
 
-    def run(self, out: str | Path | None = None, verify: bool = False, progress: bool = False) -> ReplaySummary:
-        """Replay every frame; write the output session to `out` (renamed into place at the end), compare
-        with the recorded decisions when `verify`."""
+    def run(
+        self,
+        out: str | Path | None = None,
+        verify: bool = False,
+        progress: bool = False,
+        max_frames: int | None = None,
+    ) -> ReplaySummary:
+        """Replay every frame (or the first `max_frames`); write the output session to `out` (renamed into
+        place at the end), compare with the recorded decisions when `verify`."""
         from tqdm import tqdm
 
         summary = ReplaySummary(self.plan)
@@ -322,8 +329,11 @@ class Replay:
             pipeline = self.build_pipeline(stack)
             writer = self._writer(Path(out), stack, pipeline) if out is not None else None
             total = self.session.count(TOPIC_DECISION)
+            if max_frames is not None:
+                total = min(total, max_frames)
             bar = stack.enter_context(tqdm(total=total, unit="frame", disable=not progress, desc="carpe replay"))
-            for result, image_message in self.results(pipeline, with_output=writer is not None):
+            results = self.results(pipeline, with_output=writer is not None)
+            for result, image_message in itertools.islice(results, max_frames):
                 record = result.decision.to_json_dict()
                 summary.decisions.append(record)
                 summary.events[result.event] = summary.events.get(result.event, 0) + 1
