@@ -297,16 +297,21 @@ def report(session, out_path, gt_path, target_ids, gt_boxes, other, quiet):
     help="Run on Ray: --ray starts a local instance, --ray ADDRESS joins a cluster.",
 )
 @click.option("--sort", "sort_by", default="visible_correct_pct", show_default=True, help="Metric to sort by.")
+@click.option("--ascending", is_flag=True, help="Smallest first.")
 @click.option("--quiet", is_flag=True, help="No progress bar.")
 @_fail_cleanly
-def sweep(sessions, grid_path, out_path, workers, ray_address, sort_by, quiet):
-    """Every variant of GRID.toml over every SESSION, each replayed from its earliest changed stage."""
-    from replay.sweep import format_results, load_grid, run_sweep, write_csv
+def sweep(sessions, grid_path, out_path, workers, ray_address, sort_by, ascending, quiet):
+    """Every variant of GRID.toml over every SESSION, each replayed from its earliest changed stage.
 
+    GRID.toml: a [grid] table of config keys and value lists (their product), optional [[variant]]
+    tables, optional [gt."SESSION.mcap"] file + target_ids for the ground-truth figures (see README)."""
+    from replay.sweep import check_metric, format_results, load_grid, run_sweep, write_csv
+
+    check_metric(sort_by)
     grid = load_grid(grid_path)
     rows = run_sweep(list(sessions), grid, workers=workers, ray_address=ray_address, progress=not quiet)
     write_csv(rows, out_path)
-    click.echo(format_results(rows, sort=sort_by))
+    click.echo(format_results(rows, sort=sort_by, descending=not ascending), nl=False)
     click.echo(f"wrote {out_path} ({len(rows)} rows)")
 
 
