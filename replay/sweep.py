@@ -1,7 +1,7 @@
 """Sweep a grid of pipeline variants over recorded sessions: one replay per (session, variant), one table.
 
-    python -m replay.sweep SESSION.mcap... --grid GRID.toml --out results.csv [--workers N] [--ray [ADDRESS]]
-        [--sort METRIC]
+    carpe sweep SESSION.mcap... --grid GRID.toml --out results.csv [--workers N] [--ray [ADDRESS]]
+        [--sort METRIC] [--ascending]
 
 The grid file (TOML):
 
