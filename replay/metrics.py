@@ -365,7 +365,7 @@ def evaluate(
 
 # --- report -----------------------------------------------------------------------------------------------
 
-_ROWS: tuple[tuple[str, str, str], ...] = (
+TABLE_ROWS: tuple[tuple[str, str, str], ...] = (
     # (label, EvalResult field, format)
     ("frames", "frames", "d"),
     ("visible frames", "visible_frames", "d"),
@@ -392,7 +392,7 @@ _ROWS: tuple[tuple[str, str, str], ...] = (
 )
 
 
-def _cell(value: Any, fmt: str) -> str:
+def format_cell(value: Any, fmt: str) -> str:
     if fmt == "len":
         return str(len(value))
     return "-" if value is None else format(value, fmt)
@@ -402,7 +402,7 @@ def format_table(results: Mapping[str, EvalResult]) -> str:
     """A plain-text table, one column per named result (e.g. {"CARPE-ID": a, "MOT only": b})."""
     names = list(results)
     header = ["metric", *names]
-    rows = [[label, *(_cell(getattr(results[n], field), fmt) for n in names)] for label, field, fmt in _ROWS]
+    rows = [[label, *(format_cell(getattr(results[n], field), fmt) for n in names)] for label, field, fmt in TABLE_ROWS]
     widths = [max(len(row[i]) for row in [header, *rows]) for i in range(len(header))]
 
     def line(cells: list[str]) -> str:
