@@ -288,15 +288,17 @@ def apply_overrides(config: PipelineConfig, overrides: list[str] | tuple[str, ..
 
 def load_config(path: str | Path | None = None, overrides: list[str] | tuple[str, ...] = ()) -> PipelineConfig:
     """Defaults, then the TOML file (if any), then the overrides."""
-    config = PipelineConfig()
-    if path is not None:
-        path = Path(path)
-        try:
-            with path.open("rb") as handle:
-                values = tomllib.load(handle)
-        except FileNotFoundError:
-            raise ConfigError(f"config file not found: {path}") from None
-        except tomllib.TOMLDecodeError as error:
-            raise ConfigError(f"config file {path} is not valid TOML: {error}") from None
-        config = config_from_dict(values)
+    config = PipelineConfig() if path is None else config_from_dict(read_toml(path))
     return apply_overrides(config, overrides) if overrides else config
+
+
+def read_toml(path: str | Path, kind: str = "config") -> dict[str, Any]:
+    """A TOML file's tables; a missing or malformed file is a ConfigError naming it."""
+    path = Path(path)
+    try:
+        with path.open("rb") as handle:
+            return tomllib.load(handle)
+    except FileNotFoundError:
+        raise ConfigError(f"{kind} file not found: {path}") from None
+    except tomllib.TOMLDecodeError as error:
+        raise ConfigError(f"{kind} file {path} is not valid TOML: {error}") from None

@@ -26,7 +26,6 @@ import csv
 import itertools
 import multiprocessing
 import os
-import tomllib
 from collections.abc import Callable, Iterator, Mapping, Sequence
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from contextlib import contextmanager
@@ -35,7 +34,7 @@ from functools import lru_cache
 from pathlib import Path
 from typing import Any
 
-from carpe.config import ConfigError, PipelineConfig, apply_overrides
+from carpe.config import ConfigError, PipelineConfig, apply_overrides, read_toml
 
 
 class SweepError(ValueError):
@@ -123,12 +122,9 @@ def load_grid(path: str | Path) -> Grid:
     """Read and check a grid file (see the module docstring); raises SweepError."""
     path = Path(path)
     try:
-        with path.open("rb") as handle:
-            data = tomllib.load(handle)
-    except FileNotFoundError:
-        raise SweepError(f"grid file not found: {path}") from None
-    except tomllib.TOMLDecodeError as error:
-        raise SweepError(f"grid file {path} is not valid TOML: {error}") from None
+        data = read_toml(path, "grid")
+    except ConfigError as error:
+        raise SweepError(str(error)) from None
     unknown = sorted(set(data) - _TOP_LEVEL)
     if unknown:
         raise SweepError(f"{path}: unknown table(s) {unknown}; expected [grid], [[variant]], [gt.NAME]")
