@@ -99,7 +99,7 @@ class ReplayPlan:
     forced: bool = False  # --from-stage asked for an earlier start than the changes need
 
     def describe(self) -> str:
-        changed = ", ".join(f"{k}: {a!r} -> {b!r}" for k, a, b in ((k, *v) for k, v in self.changes.items()))
+        changed = ", ".join(f"{key}: {a!r} -> {b!r}" for key, (a, b) in self.changes.items())
         text = f"replaying from {_INPUT_OF[self.from_stage]} (stage {self.from_stage}"
         text += ", forced)" if self.forced else ")"
         if self.faces != "recorded":
@@ -117,9 +117,10 @@ def make_plan(recorded: PipelineConfig, variant: PipelineConfig, from_stage: str
             raise ReplayError(f"--from-stage {from_stage!r}: expected one of {', '.join(STAGES)}")
         forced = STAGES.index(from_stage) < earliest
         earliest = min(earliest, STAGES.index(from_stage))
+    # Faces depend on the frame alone: the recorded ones stand unless how faces are found has changed.
     faces = "recorded"
-    if "faces" in stages or (earliest == 0 and (variant.faces.enabled or recorded.faces.enabled)):
-        faces = "recompute"  # from frames, the live pipeline's faces come with the rest
+    if "faces" in stages:
+        faces = "recompute"
     elif any(key.removeprefix("faces.") in _FACE_MATCHING for key in changes if key.startswith("faces.")):
         faces = "rematch"
     return ReplayPlan(STAGES[earliest], faces, changes, forced)

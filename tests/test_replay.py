@@ -218,3 +218,30 @@ def test_sessions_of_other_pipelines_stay_comparable(pets_session, tmp_path):
     result = diff_sessions(Session(pets_session), Session(out))
     assert result.frames == 200 and 0 < result.agree <= 200
     assert Path(out).exists()
+
+
+def test_a_session_without_a_stage_it_must_read_is_refused(pets_session, tmp_path):
+    """A session lacking the embeddings (written here without them) cannot replay a threshold change."""
+    from mcap.reader import make_reader
+    from mcap.writer import Writer
+
+    path = tmp_path / "no_embeddings.mcap"
+    with open(pets_session, "rb") as source, open(path, "wb") as target:
+        reader, writer = make_reader(source), Writer(target)
+        writer.start("carpe", "test")
+        for record in reader.iter_metadata():
+            writer.add_metadata(record.name, dict(record.metadata))
+        channels = {}
+        for schema, channel, message in reader.iter_messages():
+            if channel.topic == "/carpe/embeddings":
+                continue
+            if channel.id not in channels:
+                schema_id = writer.register_schema(schema.name, schema.encoding, schema.data)
+                channels[channel.id] = writer.register_channel(channel.topic, channel.message_encoding, schema_id)
+            writer.add_message(
+                channels[channel.id], message.log_time, message.data, message.publish_time, message.sequence
+            )
+        writer.finish()
+    with pytest.raises(ReplayError, match="has no /carpe/embeddings: it cannot be replayed from embeddings"):
+        Replay(path, ["reid.threshold_k=2.5"])
+    assert Replay(path, ["reid.threshold_k=2.5"], from_stage="extractor").plan.from_stage == "extractor"
