@@ -12,8 +12,9 @@ Precedence of identity evidence, highest first (see README, "Face and appearance
 
 from __future__ import annotations
 
+import dataclasses
 import math
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
@@ -108,6 +109,21 @@ class ReidState:
         return self.to_dict() == other.to_dict()
 
     __hash__ = None  # type: ignore[assignment]
+
+
+_STATE_FIELDS = frozenset(f.name for f in dataclasses.fields(ReidState))
+
+
+def replace(state: ReidState, **changes: Any) -> ReidState:
+    """`dataclasses.replace` for ReidState, without its per-call field introspection (a replay calls it a
+    few times a frame). ReidState has no __post_init__, so copying the fields is all replace does."""
+    unknown = changes.keys() - _STATE_FIELDS
+    if unknown:
+        raise TypeError(f"ReidState has no field(s) {sorted(unknown)}")
+    new = object.__new__(ReidState)
+    new.__dict__.update(state.__dict__)
+    new.__dict__.update(changes)
+    return new
 
 
 def _readonly(array: np.ndarray) -> np.ndarray:
@@ -394,7 +410,8 @@ class CarpeId:
         time it is seen beside the target, so that `_blocked` can tell when the tracker has handed the ID
         to somebody else.
         """
-        target_box = boxes[row[target]]
+        # IoU of the target box with every box at once (elementwise, so each value is the one-box value)
+        overlaps = box_iou(boxes[row[target]], boxes) if self.config.blacklist_max_iou < 1.0 else None
         entries = {
             track_id: (tenure, look)
             for (track_id, tenure), look in zip(state.blacklist, state.blacklist_looks, strict=True)
@@ -402,16 +419,13 @@ class CarpeId:
         for track_id in ids:
             if track_id == target:
                 continue
-            if (
-                self.config.blacklist_max_iou < 1.0
-                and box_iou(target_box, boxes[row[track_id]][None])[0] > self.config.blacklist_max_iou
-            ):
+            if overlaps is not None and overlaps[row[track_id]] > self.config.blacklist_max_iou:
                 continue  # a second track on the target itself, not a distractor
             seen = units[row[track_id]]
             if track_id in entries:
                 tenure, look = entries[track_id]
                 if float(np.dot(look, seen)) >= self.config.blacklist_min_cos:
-                    seen = _unit(look + self.config.blacklist_look_alpha * (seen - look))
+                    seen = _unit64(look + self.config.blacklist_look_alpha * (seen - look))
                 entries[track_id] = (tenure, _readonly(seen))
             else:
                 entries[track_id] = (state.tenure, _readonly(seen))
@@ -481,17 +495,23 @@ class _Units:
 
     def __init__(self, vectors: np.ndarray) -> None:
         self._vectors = vectors
+        self._as_float64: np.ndarray | None = None
         self._units: dict[int, np.ndarray] = {}
 
     def __getitem__(self, row: int) -> np.ndarray:
         unit = self._units.get(row)
         if unit is None:
-            unit = self._units[row] = _unit(self._vectors[row])
+            if self._as_float64 is None:  # one conversion for all rows; a row is what _unit would convert
+                self._as_float64 = np.asarray(self._vectors, dtype=np.float64)
+            unit = self._units[row] = _unit64(self._as_float64[row])
         return unit
 
 
 def _unit(vector: np.ndarray) -> np.ndarray:
-    vector = np.asarray(vector, dtype=np.float64)
+    return _unit64(np.asarray(vector, dtype=np.float64))
+
+
+def _unit64(vector: np.ndarray) -> np.ndarray:
     # sqrt(x . x) is exactly what np.linalg.norm computes for a 1-D vector, without its Python overhead
     norm = math.sqrt(float(vector.dot(vector)))
     return vector / norm if norm > 0 else vector
