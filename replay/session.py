@@ -159,9 +159,13 @@ class Session:
         """(topic, sequence = frame index, log time, decoded message) in file order: the order the recorder
         wrote them, frame by frame. Chunks are read by the summary's index, checked against their CRC, and
         only the wanted messages are decoded (see `_chunk_messages`)."""
-        wanted = {
-            c.id: (c.topic, message_class(self._schema_names[c.id])) for c in self._channels if c.topic in set(topics)
-        }
+        topics = set(topics)
+        if self.statistics.message_count and not self._chunk_indexes:
+            # not written by carpe's recorder (no chunks): mcap's reader, in file order
+            for topic, log_time, sequence, message in self._unchunked_messages(topics):
+                yield topic, sequence, log_time, message
+            return
+        wanted = {c.id: (c.topic, message_class(self._schema_names[c.id])) for c in self._channels if c.topic in topics}
         with open(self.path, "rb") as stream:
             for chunk in self._chunk_indexes:
                 stream.seek(chunk.chunk_start_offset)
@@ -169,6 +173,17 @@ class Session:
                 for channel_id, sequence, log_time, data in _chunk_messages(records, wanted):
                     topic, cls = wanted[channel_id]
                     yield topic, sequence, log_time, cls.FromString(data)
+
+    def _unchunked_messages(self, topics: set[str]) -> Iterator[tuple[str, int, int, object]]:
+        with open(self.path, "rb") as stream:
+            reader = make_reader(stream)
+            for schema, channel, message in reader.iter_messages(topics=list(topics), log_time_order=False):
+                yield (
+                    channel.topic,
+                    message.log_time,
+                    message.sequence,
+                    message_class(schema.name).FromString(message.data),
+                )
 
     def attachment_data(self) -> dict[str, bytes]:
         """Every attachment by name (weights under models/NAME/FILE, the face gallery under gallery/)."""
