@@ -234,6 +234,8 @@ def replay(session, out_path, config_path, overrides, from_stage, verify, max_fr
     with_target = sum(record["target_id"] is not None for record in summary.decisions)
     events = ", ".join(f"{k} {v}" for k, v in sorted(summary.events.items()) if k) or "none"
     click.echo(f"{summary.frames} frames, target in {with_target}; events: {events}")
+    if summary.incomplete_frames:
+        click.echo(f"skipped {len(summary.incomplete_frames)} incomplete frame(s): {summary.incomplete_frames[:10]}")
     if summary.out is not None:
         click.echo(f"wrote {summary.out}")
     if verify:

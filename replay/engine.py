@@ -135,6 +135,7 @@ class ReplaySummary:
     out: Path | None = None
     first_difference: dict | None = None  # with verify: the first frame whose decision differs
     differing_frames: int = 0
+    incomplete_frames: list[int] = field(default_factory=list)  # lacked a stage output (a recovered file's end)
 
     @property
     def verified(self) -> bool:
@@ -279,14 +280,24 @@ class Replay:
             _ = pipeline.face_recognizer
         return pipeline
 
-    def results(self, pipeline: Pipeline, with_output: bool = False) -> Iterator[tuple[FrameResult, Any]]:
-        """(replayed FrameResult, the recorded image message or None) per recorded frame."""
+    def results(
+        self, pipeline: Pipeline, with_output: bool = False, incomplete: list[int] | None = None
+    ) -> Iterator[tuple[FrameResult, Any]]:
+        """(replayed FrameResult, the recorded image message or None) per recorded frame. A frame that lacks a
+        stage output the replay reads (the last frame of a recovered file, cut mid-frame) is skipped and its
+        index appended to `incomplete`."""
         info = self.session.session
         width, height = int(info["width"]), int(info["height"])
         start = STAGES.index(self.plan.from_stage)
         placeholders = _Placeholders()
         image_topic = self._image_topic()
-        for index, stamp, bundle in self._recorded_frames(self._topics(with_output)):
+        topics = self._topics(with_output)
+        required = {t for t in topics if t != TOPIC_FACES}
+        for index, stamp, bundle in self._recorded_frames(topics):
+            if not required <= bundle.keys():
+                if incomplete is not None:
+                    incomplete.append(index)
+                continue
             image_message = bundle.get(image_topic) if image_topic else None
             if self._needs_images():
                 frame = Frame(index, stamp, _image(image_message))
@@ -325,7 +336,7 @@ class Replay:
         from tqdm import tqdm
 
         summary = ReplaySummary(self.plan)
-        recorded = iter(self.session.decisions()) if verify else None
+        recorded = {d.frame: (d, event) for d, event in self.session.decisions()} if verify else None
         with ExitStack() as stack:
             pipeline = self.build_pipeline(stack)
             writer = self._writer(Path(out), stack, pipeline) if out is not None else None
@@ -333,7 +344,7 @@ class Replay:
             if max_frames is not None:
                 total = min(total, max_frames)
             bar = stack.enter_context(tqdm(total=total, unit="frame", disable=not progress, desc="carpe replay"))
-            results = self.results(pipeline, with_output=writer is not None)
+            results = self.results(pipeline, with_output=writer is not None, incomplete=summary.incomplete_frames)
             for result, image_message in itertools.islice(results, max_frames):
                 record = result.decision.to_json_dict()
                 summary.decisions.append(record)
@@ -342,7 +353,7 @@ class Replay:
                 if writer is not None:
                     writer.write_frame(result, image=image_message)
                 if recorded is not None:
-                    self._compare(summary, next(recorded), result)
+                    self._compare(summary, recorded[result.frame.index], result)
                 bar.update(1)
             if writer is not None:
                 writer.close("end of session")

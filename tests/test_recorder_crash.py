@@ -18,6 +18,7 @@ from carpe.cli import main
 from carpe.decisions_io import read_decisions
 from recorder.recover import recover
 from recorder.writer import PER_FRAME_TOPICS, TOPIC_DECISION, TOPIC_IMAGE
+from replay.engine import Replay
 from replay.session import Session
 from tests.conftest import PETS_VIDEO, needs_pets
 
@@ -82,6 +83,9 @@ def test_sigkill_then_recover_keeps_every_complete_chunk(tmp_path):
     decisions = session.decisions()
     assert [d.frame for d, _ in decisions] == frames[TOPIC_DECISION]
     assert session.config.record.chunk_size == CHUNK and session.recording == {}  # the closing record never came
+    # and the rebuilt file replays: every complete frame decided exactly as recorded
+    summary = Replay(fixed).run(verify=True)
+    assert summary.verified and summary.frames == len(decisions) and len(summary.incomplete_frames) <= 1
 
 
 @pytest.mark.parametrize(("stop", "code"), [(signal.SIGTERM, 143), (signal.SIGINT, 130)], ids=["SIGTERM", "SIGINT"])
