@@ -317,6 +317,27 @@ def sweep(sessions, grid_path, out_path, workers, ray_address, sort_by, ascendin
     click.echo(f"wrote {out_path} ({len(rows)} rows)")
 
 
+@main.command()
+@click.argument("session", type=click.Path(dir_okay=False))
+@click.option("--out", "out_dir", type=click.Path(file_okay=False), required=True, help="Folder to write (new).")
+@click.option("--max-distance-ratio", type=float, default=None, help="Trust a kept ID when d <= this x lambda_d.")
+@click.option("--spacing-frames", type=int, default=None, help="At most one crop per track every N frames.")
+@click.option("--negatives", type=click.Choice(["visible", "blacklisted"]), default=None, help="Which others.")
+@click.option("--quiet", is_flag=True, help="No progress bar.")
+@_fail_cleanly
+def harvest(session, out_dir, max_distance_ratio, spacing_frames, negatives, quiet):
+    """Crops of SESSION where the identity is trustworthy: the target (positives) and the people beside it
+    (distractors), with their provenance, for fine-tuning the extractor."""
+    import dataclasses
+
+    from adapt.harvest import HarvestConfig, harvest_session
+
+    changes = {"max_distance_ratio": max_distance_ratio, "spacing_frames": spacing_frames, "negatives": negatives}
+    config = dataclasses.replace(HarvestConfig(), **{k: v for k, v in changes.items() if v is not None})
+    summary = harvest_session(session, out_dir, config, progress=not quiet)
+    click.echo(summary.describe())
+
+
 @main.group()
 def export() -> None:
     """Convert a recorded session for other tools."""
