@@ -40,8 +40,8 @@ from carpe.perception.extractor import crop_box
 from carpe.targets import TargetError, parse_target
 from carpe.types import Candidate, Decision, Tracks
 from recorder import codec
-from recorder.writer import TOPIC_DECISION, TOPIC_IMAGE, TOPIC_RAW_IMAGE, TOPIC_TRACKS
-from replay.session import Session
+from recorder.writer import TOPIC_DECISION, TOPIC_TRACKS
+from replay.session import Session, decode_image
 
 LABELS = ("target", "distractor")
 NEGATIVE_MODES = ("visible", "blacklisted")
@@ -237,38 +237,13 @@ def _hardness(candidate: Candidate | None, track_id: int) -> tuple[float, int]:
 
 
 def _image_topic(session: Session) -> str:
-    for topic in (TOPIC_IMAGE, TOPIC_RAW_IMAGE):
-        if session.count(topic):
-            return topic
-    raise HarvestError(
-        f"{session.path} has no images (recorded with record.image_format=none?): crops need the frames; "
-        "record with record.image_format=jpeg (the default) or raw"
-    )
-
-
-def _decode(message: Any, frame: int) -> np.ndarray:
-    if hasattr(message, "format"):  # foxglove.CompressedImage
-        image = cv2.imdecode(np.frombuffer(message.data, np.uint8), cv2.IMREAD_COLOR)
-        if image is None:
-            raise HarvestError(f"frame {frame}: the recorded image does not decode ({message.format})")
-        return image
-    if message.encoding != "bgr8":
-        raise HarvestError(f"frame {frame}: RawImage encoding {message.encoding!r}; carpe writes bgr8")
-    rows = np.frombuffer(message.data, np.uint8).reshape(message.height, message.step)
-    return rows[:, : message.width * 3].reshape(message.height, message.width, 3)
-
-
-def _frames(session: Session, topics: list[str]) -> Iterator[tuple[int, dict[str, Any]]]:
-    """(frame index, {topic: message}) in file order, grouped by sequence number as `replay.engine` does."""
-    current, bundle = None, {}
-    for topic, sequence, _, message in session.raw_messages(topics):
-        if sequence != current:
-            if bundle:
-                yield current, bundle
-            current, bundle = sequence, {}
-        bundle[topic] = message
-    if bundle:
-        yield current, bundle
+    topic = session.image_topic()
+    if topic is None:
+        raise HarvestError(
+            f"{session.path} has no images (recorded with record.image_format=none?): crops need the frames; "
+            "record with record.image_format=jpeg (the default) or raw"
+        )
+    return topic
 
 
 def _target_face_name(session: Session) -> str | None:
@@ -375,7 +350,7 @@ def _crops(session: Session, harvester: _Harvester, image_topic: str, progress: 
 
     topics = [TOPIC_DECISION, TOPIC_TRACKS, image_topic]
     with tqdm(total=session.count(TOPIC_DECISION), unit="frame", disable=not progress, desc="carpe harvest") as bar:
-        for index, bundle in _frames(session, topics):
+        for index, _, bundle in session.frames(topics):
             bar.update(1)
             if TOPIC_DECISION not in bundle or TOPIC_TRACKS not in bundle:
                 continue  # a frame cut short (a recovered file's last chunk): no decision to trust
@@ -385,7 +360,7 @@ def _crops(session: Session, harvester: _Harvester, image_topic: str, progress: 
             def image_of(bundle=bundle, index=index) -> np.ndarray:
                 if image_topic not in bundle:
                     raise HarvestError(f"{session.path}: frame {index} is trusted but has no image")
-                return _decode(bundle[image_topic], index)
+                return decode_image(bundle[image_topic])
 
             yield from harvester.frame_crops(decision, event, tracks, image_of)
 

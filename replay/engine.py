@@ -23,7 +23,6 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-import cv2
 import numpy as np
 
 from carpe import models
@@ -44,7 +43,7 @@ from recorder.writer import (
     SessionInfo,
     SessionWriter,
 )
-from replay.session import Session
+from replay.session import Session, decode_image
 
 STAGES = ("detector", "tracker", "extractor", "decision")
 # What each stage reads from the recording when the replay starts there.
@@ -142,18 +141,6 @@ class ReplaySummary:
         return self.first_difference is None
 
 
-def _image(message) -> np.ndarray:
-    if hasattr(message, "format"):  # foxglove.CompressedImage
-        image = cv2.imdecode(np.frombuffer(message.data, np.uint8), cv2.IMREAD_COLOR)
-        if image is None:
-            raise ReplayError(f"an image of the recording does not decode ({message.format})")
-        return image
-    if message.encoding != "bgr8":
-        raise ReplayError(f"recorded RawImage encoding {message.encoding!r}: only bgr8 is written by carpe")
-    rows = np.frombuffer(message.data, np.uint8).reshape(message.height, message.step)
-    return rows[:, : message.width * 3].reshape(message.height, message.width, 3)
-
-
 class _Placeholders:
     """One shared, read-only black image per size: the decision stage reads a frame's index, stamp and size,
     never its pixels, so a replay from embeddings decodes no image."""
@@ -189,12 +176,6 @@ class Replay:
 
     # -- what is read ------------------------------------------------------------------------------
 
-    def _image_topic(self) -> str | None:
-        for topic in (TOPIC_IMAGE, TOPIC_RAW_IMAGE):
-            if self.session.count(topic):
-                return topic
-        return None
-
     def _needs_images(self) -> bool:
         return self.plan.from_stage != "decision" or self.plan.faces == "recompute"
 
@@ -211,7 +192,7 @@ class Replay:
             topics.append(TOPIC_EMBEDDINGS)
         if self.plan.faces != "recompute" and self.session.count(TOPIC_FACES):
             topics.append(TOPIC_FACES)
-        image = self._image_topic()
+        image = self.session.image_topic()
         if image is not None and (with_output or self._needs_images()):
             topics.append(image)
         return topics
@@ -219,7 +200,7 @@ class Replay:
     def _check_inputs(self) -> None:
         needed = {t for t in self._topics(False) if t not in (TOPIC_FACES, TOPIC_IMAGE, TOPIC_RAW_IMAGE)}
         missing = sorted(topic for topic in needed if not self.session.count(topic))
-        if self._needs_images() and self._image_topic() is None:
+        if self._needs_images() and self.session.image_topic() is None:
             missing.append("images (/camera/image/compressed or /camera/image)")
         if missing:
             stage = self.plan.from_stage
@@ -228,18 +209,6 @@ class Replay:
                 f"{_INPUT_OF[stage]} (stage {stage}, needed by: {', '.join(self.plan.changes) or '--from-stage'}). "
                 "Record with every stage (the default, with record.image_format=jpeg or raw) to replay from frames."
             )
-
-    def _recorded_frames(self, topics: list[str]) -> Iterator[tuple[int, int, dict[str, Any]]]:
-        """(frame index, stamp, {topic: message}) per recorded frame, in file order."""
-        current, stamp, bundle = None, 0, {}
-        for topic, sequence, log_time, message in self.session.raw_messages(topics):
-            if sequence != current:
-                if bundle:
-                    yield current, stamp, bundle
-                current, stamp, bundle = sequence, log_time, {}
-            bundle[topic] = message
-        if bundle:
-            yield current, stamp, bundle
 
     # -- running ---------------------------------------------------------------------------------
 
@@ -290,17 +259,17 @@ class Replay:
         width, height = int(info["width"]), int(info["height"])
         start = STAGES.index(self.plan.from_stage)
         placeholders = _Placeholders()
-        image_topic = self._image_topic()
+        image_topic = self.session.image_topic()
         topics = self._topics(with_output)
         required = {t for t in topics if t != TOPIC_FACES}
-        for index, stamp, bundle in self._recorded_frames(topics):
+        for index, stamp, bundle in self.session.frames(topics):
             if not required <= bundle.keys():
                 if incomplete is not None:
                     incomplete.append(index)
                 continue
             image_message = bundle.get(image_topic) if image_topic else None
             if self._needs_images():
-                frame = Frame(index, stamp, _image(image_message))
+                frame = Frame(index, stamp, decode_image(image_message))
             else:
                 frame = placeholders.frame(index, stamp, width, height)
             detections = codec.detections_from_pb(bundle[TOPIC_DETECTIONS]) if start >= 1 else None

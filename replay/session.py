@@ -15,7 +15,9 @@ from collections.abc import Iterable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
 
+import cv2
 import lz4.frame
+import numpy as np
 import zstandard
 from mcap.exceptions import McapError
 from mcap.reader import make_reader
@@ -25,7 +27,7 @@ from carpe.types import Decision
 from recorder import codec
 from recorder.mcap_file import file_problem
 from recorder.schemas import carpe_v1_pb2
-from recorder.writer import TOPIC_DECISION
+from recorder.writer import TOPIC_DECISION, TOPIC_IMAGE, TOPIC_RAW_IMAGE
 
 
 class SessionError(RuntimeError):
@@ -185,6 +187,26 @@ class Session:
                     message_class(schema.name).FromString(message.data),
                 )
 
+    def image_topic(self) -> str | None:
+        """The topic the session's images are on (JPEG or raw), or None when it was recorded without them."""
+        for topic in (TOPIC_IMAGE, TOPIC_RAW_IMAGE):
+            if self.count(topic):
+                return topic
+        return None
+
+    def frames(self, topics: Iterable[str]) -> Iterator[tuple[int, int, dict[str, object]]]:
+        """(frame index, stamp, {topic: decoded message}) per recorded frame, in file order: the recorder
+        writes a frame's messages together, all with the frame index as their sequence number."""
+        current, stamp, bundle = None, 0, {}
+        for topic, sequence, log_time, message in self.raw_messages(topics):
+            if sequence != current:
+                if bundle:
+                    yield current, stamp, bundle
+                current, stamp, bundle = sequence, log_time, {}
+            bundle[topic] = message
+        if bundle:
+            yield current, stamp, bundle
+
     def attachment_data(self) -> dict[str, bytes]:
         """Every attachment by name (weights under models/NAME/FILE, the face gallery under gallery/)."""
         with open(self.path, "rb") as stream:
@@ -241,3 +263,16 @@ def _chunk_messages(records: memoryview, wanted: dict) -> Iterator[tuple[int, in
             if channel_id in wanted:
                 yield channel_id, sequence, log_time, records[body + 22 : body + length]
         offset = body + length
+
+
+def decode_image(message) -> np.ndarray:
+    """A recorded foxglove.CompressedImage (JPEG) or RawImage (bgr8) as a BGR uint8 image."""
+    if hasattr(message, "format"):  # foxglove.CompressedImage
+        image = cv2.imdecode(np.frombuffer(message.data, np.uint8), cv2.IMREAD_COLOR)
+        if image is None:
+            raise SessionError(f"a recorded image does not decode ({message.format})")
+        return image
+    if message.encoding != "bgr8":
+        raise SessionError(f"recorded RawImage encoding {message.encoding!r}: carpe writes bgr8")
+    rows = np.frombuffer(message.data, np.uint8).reshape(message.height, message.step)
+    return rows[:, : message.width * 3].reshape(message.height, message.width, 3)
