@@ -338,6 +338,29 @@ def harvest(session, out_dir, max_distance_ratio, spacing_frames, negatives, qui
     click.echo(summary.describe())
 
 
+@main.command()
+@click.argument("harvests", nargs=-1, required=True, type=click.Path(file_okay=False))
+@click.option("--out", "out_path", type=click.Path(dir_okay=False), required=True, help="Checkpoint to write (.pt).")
+@click.option("--steps", type=int, default=100, show_default=True)
+@click.option("--regulariser", type=click.Choice(["distill", "l2sp", "none"]), default="distill", show_default=True)
+@click.option("--reg-weight", type=float, default=1.0, show_default=True)
+@click.option("--train-blocks", type=click.Choice(["all", "last"]), default="all", show_default=True)
+@click.option("--seed", type=int, default=0, show_default=True)
+@click.option("--resume", type=click.Path(dir_okay=False), help="Continue from this checkpoint (may be --out).")
+@click.option("--quiet", is_flag=True, help="No progress bar.")
+@_fail_cleanly
+def adapt(harvests, out_path, steps, regulariser, reg_weight, train_blocks, seed, resume, quiet):
+    """Fine-tune the OSNet extractor on the crops of HARVEST folders (from `carpe harvest`): a soft-triplet loss
+    on target vs distractor crops, kept near the original by distillation or L2-SP. Seeded and resumable."""
+    from adapt.trainer import TrainConfig, adapt_offline
+
+    config = TrainConfig(
+        steps=steps, regulariser=regulariser, reg_weight=reg_weight, train_blocks=train_blocks, seed=seed
+    )
+    report = adapt_offline(list(harvests), out_path, config, resume=resume, progress=not quiet)
+    click.echo(report.describe())
+
+
 @main.group()
 def export() -> None:
     """Convert a recorded session for other tools."""

@@ -35,6 +35,7 @@ COMMANDS = [
     ["report"],
     ["sweep"],
     ["harvest"],
+    ["adapt"],
 ]
 
 
