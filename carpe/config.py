@@ -50,6 +50,9 @@ class ExtractorConfig:
     # in benchmarks/pipeline_speed.py), and the other core is left to the prefetching detector.
     threads: int = 1
     normalize: bool = True  # L2-normalise vectors (torchreid does this before matching)
+    # A weights file to use instead of the registry's file for `model` (torch backend): an OSNet x0.25
+    # checkpoint, e.g. one written by `carpe adapt`. Read with torch.load(weights_only=True), keys checked.
+    weights: str = ""
 
 
 @dataclass(frozen=True)

@@ -290,3 +290,22 @@ def test_carpe_adapt_command(harvest_dir, run20, tmp_path):
     assert read_checkpoint(out)["weights_sha256"] == read_checkpoint(run20.out)["weights_sha256"]  # the same job
     again = CliRunner().invoke(main, ["adapt", str(harvest_dir), "--out", str(out), "--steps", "20", "--quiet"])
     assert again.exit_code == 1 and again.output.startswith("Error: ")
+
+
+def test_the_extractor_runs_an_adapted_checkpoint_and_a_replay_uses_it(pets_session, run20, tmp_path):
+    """`extractor.weights=CKPT`: embeddings from the adapted weights, replayed from tracks, hash on record."""
+    from carpe import models
+    from replay.engine import Replay
+    from replay.session import Session
+
+    out = tmp_path / "adapted.mcap"
+    summary = Replay(pets_session, [f"extractor.weights={run20.out}"]).run(out=out, max_frames=15)
+    assert summary.plan.from_stage == "extractor" and summary.frames == 15
+    replayed = Session(out)
+    (embeddings, *_) = [m for _, _, m in replayed.messages(["/carpe/embeddings"])]
+    assert embeddings.weights_sha256 == models.sha256_of(run20.out)
+    original = next(m for _, _, m in Session(pets_session).messages(["/carpe/embeddings"]))
+    assert embeddings.vectors != original.vectors and embeddings.dim == original.dim == 512
+    assert replayed.models["osnet_x0_25_msmt17"] == models.sha256_of(run20.out)
+    with pytest.raises(ValueError, match="extractor.weights: no file"):
+        Replay(pets_session, ["extractor.weights=/nonexistent/adapted.pt"]).run(max_frames=1)

@@ -175,13 +175,17 @@ def build_extractor(config: ExtractorConfig) -> TorchReidExtractor | OnnxReidExt
     """
     if config.backend not in ("torch", "onnx"):
         raise ValueError(f"ExtractorConfig.backend must be 'torch' or 'onnx', got {config.backend!r}")
+    if config.weights and not Path(config.weights).is_file():
+        raise ValueError(f"extractor.weights: no file {config.weights}")
+    if config.weights and config.backend != "torch":
+        raise ValueError("extractor.weights is an OSNet checkpoint for the torch backend")
     model = models.entry(config.model)
     if model.filename.endswith(".onnx"):
         return OnnxReidExtractor(config)
     if not model.filename.endswith(".pth"):
         raise ValueError(f"re-ID model {config.model!r} ({model.filename}) is neither .pth nor .onnx")
     if config.backend == "torch":
-        return TorchReidExtractor(config)
+        return TorchReidExtractor(config, Path(config.weights) if config.weights else None)
     onnx_name = f"{config.model}_onnx"
     if onnx_name not in models.REGISTRY:
         raise models.ModelError(f"no ONNX version of {config.model!r} in the registry (looked for {onnx_name!r})")

@@ -1,0 +1,63 @@
+"""End to end: do the recorded sessions follow the target better with the adapted extractor?
+
+    python benchmarks/adapt_end_to_end.py [--steps 100]
+
+Takes out/pets.mcap and out/tud.mcap (recorded by `carpe run --record`; recorded here when missing),
+harvests each (`carpe harvest`), fine-tunes one extractor per session on the crops of its first half
+(`carpe adapt`, defaults), then replays each session from its tracks twice: with the original extractor
+(`carpe replay --from-stage extractor`) and with the adapted one (`--set extractor.weights=...`), so that
+both see the same recorded JPEG frames. Prints the target figures of both against the ground truth
+(F1, visible frames correct, wrong %, re-ID delay). Target (adapt issue): better F1 or re-ID delay on at
+least one sequence, worse on none.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import tempfile
+from pathlib import Path
+
+from adapt.evaluate import split_harvest
+from adapt.harvest import harvest_session, read_harvest, write_harvest
+from adapt.trainer import TrainConfig, adapt_offline
+from replay.engine import Replay
+from replay.metrics import evaluate, format_table, load_mot_gt, load_mot_others
+from replay.session import Session
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from adapt_plasticity import DATA, session  # noqa: E402  (the same sessions and data folder)
+
+GT = {
+    "pets": (DATA / "pets09-s2l1" / "gt" / "gt.txt", [1, 19]),
+    "tud": (DATA / "tud-stadtmitte" / "gt" / "gt.txt", [2]),
+}
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--steps", type=int, default=100)
+    args = parser.parse_args()
+    with tempfile.TemporaryDirectory() as folder:
+        folder = Path(folder)
+        for name, (gt_path, ids) in GT.items():
+            path = session(name)
+            frames = Session(path).count("/carpe/decision")
+            harvest_session(path, folder / f"{name}-all")
+            train, _, _ = split_harvest(read_harvest(folder / f"{name}-all"), frames // 2)
+            write_harvest(train, folder / f"{name}-train")
+            weights = folder / f"{name}.pt"
+            adapt_offline([folder / f"{name}-train"], weights, TrainConfig(steps=args.steps), progress=False)
+            gt, others = load_mot_gt(gt_path, ids), load_mot_others(gt_path, ids)
+            fps = Session(path).fps
+            results = {}
+            for label, overrides in (("original", []), ("adapted", [f"extractor.weights={weights}"])):
+                summary = Replay(path, overrides, from_stage="extractor").run(progress=True)
+                results[label] = evaluate(summary.decisions, gt, fps, summary.frames, others=others)
+            print(f"{name}: {frames} frames, adapted on the crops of frames < {frames // 2}, replayed from tracks")
+            print(format_table(results))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
