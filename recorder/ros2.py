@@ -151,16 +151,21 @@ _BAG_ERRORS: tuple[type[Exception], ...] = (
 
 
 @contextmanager
-def _bag_errors(path: Path) -> Iterator[None]:
-    """Turn an mcap failure into a SourceError naming the file, so callers see one kind of error."""
+def _read_errors(what: str, path: Path, error_type: type[Exception], caught: tuple[type[Exception], ...]):
+    """Turn what mcap and its decoders raise on a broken file into one `error_type` naming the file; errors of
+    our own (already `error_type`) pass through with their plain message."""
     try:
         yield
-    except SourceError:
+    except error_type:
         raise
-    except _BAG_ERRORS as error:
-        raise SourceError(
-            f"cannot read ROS 2 bag {path}: corrupt or unreadable ({type(error).__name__}: {error})"
+    except caught as error:
+        raise error_type(
+            f"cannot read {what} {path}: corrupt or unreadable ({type(error).__name__}: {error})"
         ) from error
+
+
+def _bag_errors(path: Path):
+    return _read_errors("ROS 2 bag", path, SourceError, _BAG_ERRORS)
 
 
 def _check_magic(path: Path) -> None:
@@ -502,16 +507,8 @@ def _plan(image_topic: str) -> dict[str, _Export]:
     }
 
 
-@contextmanager
-def _session_errors(path: Path) -> Iterator[None]:
-    try:
-        yield
-    except ExportError:
-        raise
-    except _SESSION_ERRORS as error:
-        raise ExportError(
-            f"cannot read session {path}: corrupt or unreadable ({type(error).__name__}: {error})"
-        ) from error
+def _session_errors(path: Path):
+    return _read_errors("session", path, ExportError, _SESSION_ERRORS)
 
 
 def _session_topics(path: Path, reader: McapReader, plan: dict[str, _Export]) -> dict[str, int]:

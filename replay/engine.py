@@ -262,13 +262,14 @@ class Replay:
         image_topic = self.session.image_topic()
         topics = self._topics(with_output)
         required = {t for t in topics if t != TOPIC_FACES}
+        needs_images = self._needs_images()
         for index, stamp, bundle in self.session.frames(topics):
             if not required <= bundle.keys():
                 if incomplete is not None:
                     incomplete.append(index)
                 continue
             image_message = bundle.get(image_topic) if image_topic else None
-            if self._needs_images():
+            if needs_images:
                 frame = Frame(index, stamp, decode_image(image_message))
             else:
                 frame = placeholders.frame(index, stamp, width, height)

@@ -80,8 +80,10 @@ class Session:
                 summary = reader.get_summary()
                 self.header = reader.get_header()
                 self.metadata = {record.name: dict(record.metadata) for record in reader.iter_metadata()}
+                # from the summary's index: opening a session does not read attached weights
+                indexes = summary.attachment_indexes if summary is not None else []
                 self.attachments = tuple(
-                    AttachmentInfo(a.name, a.media_type, len(a.data)) for a in reader.iter_attachments()
+                    AttachmentInfo(a.name, a.media_type, a.data_size) for a in sorted(indexes, key=lambda a: a.offset)
                 )
         except (McapError, ValueError, OSError, EOFError) as error:
             raise SessionError(f"{self.path} is not a readable MCAP file ({type(error).__name__}: {error})") from None
