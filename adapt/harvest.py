@@ -254,17 +254,28 @@ def _target_face_name(session: Session) -> str | None:
     return spec.name if spec.kind == "face" else None
 
 
-class _Harvester:
-    """The per-session state of one pass: when the target was selected, when each track last gave a crop."""
+class FrameHarvester:
+    """The per-session state of one pass: when the target was selected, when each track last gave a crop.
 
-    def __init__(self, session: Session, config: HarvestConfig) -> None:
+    `frame_crops` takes one frame's decision and tracks, so it works on a recorded session (`harvest`) and
+    inside a live frame loop (online adaptation) alike. `name` and `sha256` are the provenance the crops get.
+    """
+
+    def __init__(
+        self, config: HarvestConfig, name: str, sha256: str, width: int, height: int, face_name: str | None = None
+    ) -> None:
         self.config = config
-        self.name = session.path.name
-        self.sha256 = sha256_of(session.path)
-        self.face_name = _target_face_name(session)
-        self.width, self.height = int(session.session["width"]), int(session.session["height"])
+        self.name = name
+        self.sha256 = sha256
+        self.face_name = face_name
+        self.width, self.height = int(width), int(height)
         self.selected_at: int | None = None
         self.last_crop: dict[int, int] = {}  # track id -> frame of its last crop (looked up, never iterated)
+
+    @classmethod
+    def for_session(cls, session: Session, config: HarvestConfig) -> FrameHarvester:
+        width, height = int(session.session["width"]), int(session.session["height"])
+        return cls(config, session.path.name, sha256_of(session.path), width, height, _target_face_name(session))
 
     def frame_crops(self, decision: Decision, event: str, tracks: Tracks, image_of) -> list[Crop]:
         """The crops of one frame, by ascending track id; `image_of()` decodes the frame only when one is kept."""
@@ -342,10 +353,10 @@ def harvest(
     for topic in (TOPIC_DECISION, TOPIC_TRACKS):
         if not session.count(topic):
             raise HarvestError(f"{session.path} has no {topic} messages: nothing says who the target is")
-    return _crops(session, _Harvester(session, config), image_topic, progress)
+    return _crops(session, FrameHarvester.for_session(session, config), image_topic, progress)
 
 
-def _crops(session: Session, harvester: _Harvester, image_topic: str, progress: bool) -> Iterator[Crop]:
+def _crops(session: Session, harvester: FrameHarvester, image_topic: str, progress: bool) -> Iterator[Crop]:
     from tqdm import tqdm
 
     topics = [TOPIC_DECISION, TOPIC_TRACKS, image_topic]

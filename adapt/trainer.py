@@ -66,7 +66,8 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from adapt.harvest import CROPS, JSONL, Crop, HarvestError, read_harvest
+from adapt.data import CropRef, PlannedBatch, loaded_batches, plan_batches, read_index
+from adapt.harvest import CROPS, JSONL, Crop, HarvestError
 from adapt.memory import Batch, Memory, generator
 from carpe import models
 from carpe.models import sha256_of
@@ -83,6 +84,9 @@ TRAIN_BLOCKS: dict[str, tuple[str, ...]] = {
     "all": ("conv1.", "conv2.", "conv3.", "conv4.", "conv5.", "fc."),
     "last": ("conv4.1.", "conv5.", "fc."),  # the last OSBlock, the final 1x1 conv, the embedding layer
 }
+
+
+RUNTIME_FIELDS = ("workers",)  # TrainConfig fields that change how a run goes, never its result
 
 
 class AdaptError(ValueError):
@@ -102,8 +106,9 @@ def _check_float(name: str, value: Any, positive: bool) -> None:
 
 @dataclass(frozen=True)
 class TrainConfig:
-    """What a fine-tuning run does. Every field goes into the checkpoint's lineage; a resumed run must have
-    the same values except `steps` (which it may raise)."""
+    """What a fine-tuning run does. Every field but those of `RUNTIME_FIELDS` goes into the checkpoint's lineage;
+    a resumed run must have the same values except `steps` (which it may raise). `workers` says only how the
+    crops are loaded: it is not in the lineage, a resume may change it, and it never changes the weights."""
 
     steps: int = 100  # optimiser steps (one batch each), counted from the start of the first run
     lr: float = 3.5e-4  # Adam, as the CARPE authors' code
@@ -118,6 +123,7 @@ class TrainConfig:
     short_term: int = 32  # Memory sizes (adapt.memory): the last crops of each label,
     long_term: int = 512  # the class-balanced reservoir,
     anchors: int = 8  # the first target crops, in every batch
+    workers: int = 0  # DataLoader processes decoding the crops (adapt.data); 0: in the main process
 
     def __post_init__(self) -> None:
         _check_int("steps", self.steps, 1)
@@ -130,12 +136,17 @@ class TrainConfig:
         _check_int("short_term", self.short_term, 1)
         _check_int("long_term", self.long_term, 2)
         _check_int("anchors", self.anchors, 0)
+        _check_int("workers", self.workers, 0)
         for name, allowed in (("mining", MINING), ("regulariser", REGULARISERS), ("train_blocks", TRAIN_BLOCKS)):
             if getattr(self, name) not in allowed:
                 raise AdaptError(f"TrainConfig.{name} must be one of {tuple(allowed)}, got {getattr(self, name)!r}")
 
     def to_dict(self) -> dict[str, Any]:
-        return dataclasses.asdict(self)
+        """The fields that decide the result (the lineage's config): all but `RUNTIME_FIELDS`."""
+        values = dataclasses.asdict(self)
+        for name in RUNTIME_FIELDS:
+            del values[name]
+        return values
 
     @staticmethod
     def from_dict(values: Mapping[str, Any]) -> TrainConfig:
@@ -428,30 +439,33 @@ class AdaptReport:
         )
 
 
-def _read_harvests(harvest_dirs: Sequence[str | Path]) -> tuple[list[Crop], list[dict[str, Any]]]:
+def _read_harvests(harvest_dirs: Sequence[str | Path]) -> tuple[list[CropRef], list[dict[str, Any]]]:
+    """The crops of all the folders as refs (adapt.data: records read, files checked, nothing decoded), in
+    folder then record order, and each folder's lineage entry."""
     if not harvest_dirs:
         raise AdaptError("no harvest folder given")
-    crops: list[Crop] = []
+    refs: list[CropRef] = []
     lineage = []
     for harvest_dir in map(Path, harvest_dirs):
         try:
-            these = read_harvest(harvest_dir)
+            these = read_index(harvest_dir, start=len(refs))
+            digest = harvest_sha256(harvest_dir)
         except (HarvestError, OSError, ValueError, KeyError) as error:
             raise AdaptError(f"harvest {harvest_dir} cannot be read: {error}") from None
         sessions: dict[tuple[str, str], None] = {}
-        for crop in these:
-            sessions.setdefault((crop.session, crop.session_sha256), None)
+        for ref in these:
+            sessions.setdefault((ref.record["session"], ref.record["session_sha256"]), None)
         lineage.append(
             {
                 "path": str(harvest_dir.resolve()),
-                "harvest_sha256": harvest_sha256(harvest_dir),
+                "harvest_sha256": digest,
                 "sessions": [{"name": name, "sha256": sha} for name, sha in sessions],
                 "crops": len(these),
-                "targets": sum(crop.label == "target" for crop in these),
+                "targets": sum(ref.label == "target" for ref in these),
             }
         )
-        crops.extend(these)
-    return crops, lineage
+        refs.extend(these)
+    return refs, lineage
 
 
 def _check_training_set(crops: list[Crop], harvest_dirs: Sequence[str | Path], config: TrainConfig) -> None:
@@ -500,9 +514,14 @@ def adapt_offline(
 
     The crops go, in folder then record order, into a `Memory` (sizes from the config, reservoir seeded with
     `config.seed`); each step draws `sample_batch(n_target, n_distractor, rng=generator(config.seed))`.
-    `resume`: a checkpoint of the same harvests, base weights and config (bar `steps`) to go on from; the
-    result equals an uninterrupted run. `out` must not exist unless `resume == out` (resuming in place).
-    Everything is checked before the first step; a refused run writes nothing.
+    Only the harvests' records are read up front: the Memory holds references, and each step's crops are
+    decoded when it comes, by `config.workers` DataLoader processes (0: this one; adapt.data), ahead of
+    training; the weights are the same for any worker count.
+    `resume`: a checkpoint of the same harvests, base weights and config (bar `steps` and `workers`) to go on
+    from; the result equals an uninterrupted run. `out` must not exist unless `resume == out` (resuming in
+    place). Everything is checked before the first step (records, and that every crop file is there and
+    whole), and a refused run writes nothing; a crop file that is there but does not decode stops the run
+    with an AdaptError naming it when a batch first draws it.
     """
     out = Path(out)
     _check_int("checkpoint_every", checkpoint_every, 1)
@@ -513,8 +532,8 @@ def adapt_offline(
         raise AdaptError(f"{out} exists: choose another name, or resume in place with resume={out}")
     if not out.parent.is_dir():
         raise AdaptError(f"cannot write {out}: folder {out.parent} does not exist")
-    crops, harvests = _read_harvests(harvest_dirs)
-    _check_training_set(crops, harvest_dirs, config)
+    refs, harvests = _read_harvests(harvest_dirs)
+    _check_training_set(refs, harvest_dirs, config)
     weights_path = Path(weights) if weights is not None else models.resolve(BASE_MODEL)
     trainer = Trainer(weights_path, config)
     lineage = {
@@ -528,7 +547,7 @@ def adapt_offline(
         "torch": str(torch.__version__),  # TorchVersion is a str subclass weights_only refuses
     }
     memory = Memory(config.short_term, config.long_term, config.anchors, seed=config.seed)
-    memory.extend(crops)
+    memory.extend(refs)  # references: the draws look only at labels and keys
     rng = generator(config.seed)
     losses: list[float] = []
     if resume is not None:
@@ -542,6 +561,9 @@ def adapt_offline(
         except (KeyError, ValueError, TypeError, RuntimeError) as error:
             raise AdaptError(f"resume {resume}: the checkpoint's training state does not load ({error})") from None
     start = trainer.steps_done
+    # Batches are drawn ahead of training (prefetch), so `rng` runs ahead: a checkpoint saves the state that
+    # came with the last batch trained.
+    trained_rng_state = copy.deepcopy(rng.bit_generator.state)
 
     def save() -> None:
         checkpoint = {
@@ -550,7 +572,7 @@ def adapt_offline(
             "architecture": ARCHITECTURE,
             **trainer.state_dict(),
             "weights_sha256": weights_sha256(trainer.model),
-            "rng": copy.deepcopy(rng.bit_generator.state),
+            "rng": copy.deepcopy(trained_rng_state),
             "losses": list(losses),
             "lineage": lineage,
         }
@@ -559,15 +581,29 @@ def adapt_offline(
     from tqdm import tqdm
 
     seconds: list[float] = []
-    with tqdm(total=config.steps, initial=start, unit="step", disable=not progress, desc="carpe adapt") as bar:
-        for step in range(start, config.steps):
-            begin = time.perf_counter()
-            loss = trainer.step(memory.sample_batch(config.n_target, config.n_distractor, rng=rng))
+    plans = plan_batches(memory, rng, range(start, config.steps), config.n_target, config.n_distractor)
+    with contextlib.ExitStack() as stack:
+        bar = stack.enter_context(
+            tqdm(total=config.steps, initial=start, unit="step", disable=not progress, desc="carpe adapt")
+        )
+        batches: Iterator[tuple[PlannedBatch, Batch]] = iter(())
+        if start < config.steps:  # a finished run resumed: nothing to load, no worker to start
+            batches = stack.enter_context(loaded_batches(refs, plans, config.workers, seed=config.seed))
+        while True:
+            begin = time.perf_counter()  # a step's time includes waiting for its batch
+            try:
+                plan, batch = next(batches)
+            except StopIteration:
+                break
+            except HarvestError as error:  # a crop file that does not decode, from a worker or this process
+                raise AdaptError(str(error)) from None
+            loss = trainer.step(batch)
+            trained_rng_state = plan.rng_state
             seconds.append(time.perf_counter() - begin)
             losses.append(loss)
             bar.update(1)
             bar.set_postfix(loss=f"{loss:.4f}")
-            if (step + 1) % checkpoint_every == 0 and step + 1 < config.steps:
+            if (plan.step + 1) % checkpoint_every == 0 and plan.step + 1 < config.steps:
                 save()
     save()
     return AdaptReport(

@@ -110,6 +110,18 @@ def main() -> None:
 @click.option("--overwrite", is_flag=True, help="With --record: replace an existing file.")
 @click.option("--attach-models", is_flag=True, help="With --record: attach the weights files used to the session.")
 @click.option("--topic", default=None, help="For a ROS 2 bag SOURCE: the image topic (default: its only one).")
+@click.option(
+    "--camera-key", default=None, help="For a LeRobot dataset SOURCE: the image feature (default: its only one)."
+)
+@click.option(
+    "--episode", type=int, default=None, help="For a LeRobot dataset SOURCE: the episode (default: its only one)."
+)
+@click.option("--adapt", "adapt_online", is_flag=True, help="Fine-tune the extractor online on harvested crops.")
+@click.option("--adapt-every", type=int, default=100, show_default=True, help="With --adapt: frames between rounds.")
+@click.option("--adapt-steps", type=int, default=20, show_default=True, help="With --adapt: trainer steps per round.")
+@click.option(
+    "--adapt-rounds", type=int, default=0, show_default=True, help="With --adapt: at most this many (0: no limit)."
+)
 @click.option("--quiet", is_flag=True, help="No progress bar.")
 @_fail_cleanly
 def run(
@@ -130,9 +142,16 @@ def run(
     overwrite,
     attach_models,
     topic,
+    camera_key,
+    episode,
+    adapt_online,
+    adapt_every,
+    adapt_steps,
+    adapt_rounds,
     quiet,
 ):
-    """Run the live pipeline on SOURCE: a video file, an image-sequence folder, a camera index or a ROS 2 bag (.mcap)."""
+    """Run the live pipeline on SOURCE: a video file, an image-sequence folder, a camera index, a ROS 2 bag (.mcap)
+    or a LeRobot dataset folder (one holding meta/info.json)."""
     from carpe.runner import run_pipeline
 
     ground_truth = _load_ground_truth(gt_path, target_ids, gt_boxes)
@@ -142,7 +161,7 @@ def run(
 
         recorder_factory = make_factory(Path(record_path), target_text, overwrite, attach_models)
     summary = run_pipeline(
-        source_spec=_open_source(source, topic, fps),
+        source_spec=_open_source(source, topic, fps, camera_key, episode),
         target_text=target_text,
         config_path=config_path,
         overrides=list(overrides) + ([f"faces.gallery={gallery}"] if gallery else []),
@@ -154,6 +173,9 @@ def run(
         progress=not quiet,
         with_baseline=bool(baseline_path or ground_truth is not None),
         recorder_factory=recorder_factory,
+        adapter_factory=_adapter_factory("background", adapt_every, adapt_steps, adapt_rounds)
+        if adapt_online
+        else None,
     )
     click.echo(summary.describe())
     if summary.interrupted:
@@ -168,14 +190,33 @@ def run(
         click.echo(format_table(results))
 
 
-def _open_source(spec: str, topic: str | None, fps: float | None):
-    """A ROS 2 bag for a .mcap path, else whatever `carpe.sources.open_source` makes of the spec."""
+def _adapter_factory(kind: str, every: int, steps: int, rounds: int):
+    """pipeline -> the online adapter of `carpe run --adapt` ("background") or `carpe replay --adapt` ("sync")."""
+    from adapt.online import BackgroundAdapter, OnlineConfig, SyncAdapter
+
+    config = OnlineConfig(every_frames=every, steps=steps, max_rounds=rounds)  # checked now, before any model loads
+    adapter = BackgroundAdapter if kind == "background" else SyncAdapter
+    return lambda pipeline: adapter(config, pipeline)
+
+
+def _open_source(
+    spec: str, topic: str | None, fps: float | None, camera_key: str | None = None, episode: int | None = None
+):
+    """A ROS 2 bag for a .mcap path, a LeRobot dataset for a folder holding meta/info.json, else whatever
+    `carpe.sources.open_source` makes of the spec."""
+    lerobot = Path(spec, "meta", "info.json").is_file()
+    if (camera_key is not None or episode is not None) and not lerobot:
+        raise CarpeError("--camera-key and --episode are for LeRobot dataset sources (a folder with meta/info.json)")
     if spec.lower().endswith(".mcap"):
         from recorder.ros2 import Ros2BagSource
 
         return Ros2BagSource(spec, topic=topic, fps=fps)
     if topic is not None:
         raise CarpeError("--topic is for ROS 2 bag sources (.mcap)")
+    if lerobot:
+        from recorder.lerobot import LeRobotSource
+
+        return LeRobotSource(spec, camera_key=camera_key, episode=episode, fps=fps)
     return spec
 
 
@@ -222,18 +263,50 @@ def recover(broken, fixed, quiet):
     "--verify", is_flag=True, help="Compare with the recorded decisions: OK, or the first frame that differs."
 )
 @click.option("--max-frames", type=int, default=None, help="Stop after this many frames.")
+@click.option(
+    "--adapt",
+    "adapt_online",
+    is_flag=True,
+    help="Re-run online adaptation in the loop (deterministic) instead of applying the recorded weight swaps.",
+)
+@click.option("--adapt-every", type=int, default=100, show_default=True, help="With --adapt: frames between rounds.")
+@click.option("--adapt-steps", type=int, default=20, show_default=True, help="With --adapt: trainer steps per round.")
+@click.option(
+    "--adapt-rounds", type=int, default=0, show_default=True, help="With --adapt: at most this many (0: no limit)."
+)
 @click.option("--quiet", is_flag=True, help="No progress bar.")
 @_fail_cleanly
-def replay(session, out_path, config_path, overrides, from_stage, verify, max_frames, quiet):
-    """Replay SESSION through a variant, from the earliest stage the variant changes."""
+def replay(
+    session,
+    out_path,
+    config_path,
+    overrides,
+    from_stage,
+    verify,
+    max_frames,
+    adapt_online,
+    adapt_every,
+    adapt_steps,
+    adapt_rounds,
+    quiet,
+):
+    """Replay SESSION through a variant, from the earliest stage the variant changes.
+
+    A session recorded with `carpe run --adapt` replays with its recorded weight swaps; --adapt trains anew."""
     from replay.engine import Replay
 
-    job = Replay(session, list(overrides), config_path, from_stage)
+    adapter_factory = _adapter_factory("sync", adapt_every, adapt_steps, adapt_rounds) if adapt_online else None
+    job = Replay(session, list(overrides), config_path, from_stage, adapter_factory=adapter_factory)
     click.echo(job.plan.describe())
     summary = job.run(out_path, verify=verify, progress=not quiet, max_frames=max_frames)
     with_target = sum(record["target_id"] is not None for record in summary.decisions)
     events = ", ".join(f"{k} {v}" for k, v in sorted(summary.events.items()) if k) or "none"
     click.echo(f"{summary.frames} frames, target in {with_target}; events: {events}")
+    if summary.swaps:
+        applied = ", ".join(f"frame {frame} ({sha[:12]})" for frame, sha in summary.swaps)
+        click.echo(f"adaptation: {len(summary.swaps)} weight swap(s) applied at {applied}")
+    elif adapt_online:
+        click.echo("adaptation: no weight swap (too few trusted crops for a round)")
     if summary.incomplete_frames:
         click.echo(f"skipped {len(summary.incomplete_frames)} incomplete frame(s): {summary.incomplete_frames[:10]}")
     if summary.out is not None:
@@ -347,15 +420,27 @@ def harvest(session, out_dir, max_distance_ratio, spacing_frames, negatives, qui
 @click.option("--train-blocks", type=click.Choice(["all", "last"]), default="all", show_default=True)
 @click.option("--seed", type=int, default=0, show_default=True)
 @click.option("--resume", type=click.Path(dir_okay=False), help="Continue from this checkpoint (may be --out).")
+@click.option(
+    "--workers",
+    type=click.IntRange(min=0),
+    default=0,
+    show_default=True,
+    help="DataLoader processes decoding the crops (0: the main process); the weights do not depend on it.",
+)
 @click.option("--quiet", is_flag=True, help="No progress bar.")
 @_fail_cleanly
-def adapt(harvests, out_path, steps, regulariser, reg_weight, train_blocks, seed, resume, quiet):
+def adapt(harvests, out_path, steps, regulariser, reg_weight, train_blocks, seed, resume, workers, quiet):
     """Fine-tune the OSNet extractor on the crops of HARVEST folders (from `carpe harvest`): a soft-triplet loss
     on target vs distractor crops, kept near the original by distillation or L2-SP. Seeded and resumable."""
     from adapt.trainer import TrainConfig, adapt_offline
 
     config = TrainConfig(
-        steps=steps, regulariser=regulariser, reg_weight=reg_weight, train_blocks=train_blocks, seed=seed
+        steps=steps,
+        regulariser=regulariser,
+        reg_weight=reg_weight,
+        train_blocks=train_blocks,
+        seed=seed,
+        workers=workers,
     )
     report = adapt_offline(list(harvests), out_path, config, resume=resume, progress=not quiet)
     click.echo(report.describe())
@@ -379,6 +464,27 @@ def export_ros2(session, out_path, image_topic, quiet):
 
     counts = export_session(session, out_path, image_topic=image_topic, progress=not quiet)
     click.echo(f"wrote {out_path}: " + ", ".join(f"{topic} {n}" for topic, n in counts.items()))
+
+
+@export.command("lerobot")
+@click.argument("session", type=click.Path(dir_okay=False))
+@click.option(
+    "--out", "out_dir", type=click.Path(file_okay=False), required=True, help="Dataset folder to write (new)."
+)
+@click.option("--repo-id", default=None, help="The dataset's repo id (default: carpe/<SESSION file stem>).")
+@click.option("--quiet", is_flag=True, help="No progress bar.")
+@_fail_cleanly
+def export_lerobot(session, out_dir, repo_id, quiet):
+    """SESSION as a LeRobot dataset (one episode): the camera frames as an image feature, with the target's box,
+    presence, id, distance, lambda_d and decision source per frame. `carpe run OUT` reads it back."""
+    from recorder.lerobot import export_session
+
+    result = export_session(session, out_dir, repo_id=repo_id, progress=not quiet)
+    skipped = f", {result['skipped_frames']} skipped (no image or decision)" if result["skipped_frames"] else ""
+    click.echo(
+        f"wrote {out_dir}: {result['repo_id']}, episode {result['episode_index']}, "
+        f"{result['frames']} frames at {result['fps']} fps{skipped}"
+    )
 
 
 def _load_ground_truth(gt_path, target_ids, gt_boxes):

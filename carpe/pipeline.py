@@ -21,6 +21,7 @@ from carpe import geometry
 from carpe.config import PipelineConfig
 from carpe.fusion import face_evidence
 from carpe.reid.carpe_id import NO_FACES, CarpeId, FaceEvidence, ReidOutcome, ReidState
+from carpe.swap import WeightSwap
 from carpe.targets import TargetResolver, TargetSpec
 from carpe.types import Decision, Detections, Embeddings, Faces, Frame, Tracks
 
@@ -40,6 +41,7 @@ class FrameResult:
     selected: bool  # the target has been picked (part of the follower's state, with `state`)
     faces_ran: bool  # face recognition ran on this frame (faces.every_n_frames); else `faces` is empty
     baseline: Decision | None = None  # the "MOT only" decision of the same frame, when asked for
+    swap: WeightSwap | None = None  # new extractor weights applied before this frame (online adaptation)
 
 
 class Follower:
@@ -179,13 +181,17 @@ class Pipeline:
         tracks: Tracks | None = None,
         embeddings: Embeddings | None = None,
         faces: Faces | None | object = COMPUTE,
+        swap: WeightSwap | None = None,
     ) -> FrameResult:
         """All stages on one frame.
 
         A stage output passed in is used instead of computing it (the detector's when it ran ahead, see
         frames_with_detections; a replay's read from a recording), and what follows it is computed.
         `faces`: COMPUTE runs face recognition as configured; None says it did not run on this frame.
+        `swap`: new extractor weights and the re-calibration that goes with them, applied first.
         """
+        if swap is not None:
+            self.apply_swap(swap)
         clock = time.perf_counter  # timing for the benchmark only; never read by a decision
         t0 = clock()
         if detections is None:
@@ -230,7 +236,20 @@ class Pipeline:
             selected=self.follower.selected,
             faces_ran=faces_ran,
             baseline=baseline,
+            swap=swap,
         )
+
+    def apply_swap(self, swap: WeightSwap) -> None:
+        """New extractor weights from now on, and both followers re-calibrated to them. A replay that reads
+        the embeddings from its recording never loads the extractor: only the re-calibration applies."""
+        if "extractor" in self.__dict__:  # loaded (cached_property): it computes this run's embeddings
+            extractor = self.extractor
+            if not hasattr(extractor, "swap_weights"):
+                raise ValueError(f"extractor {self.config.extractor.model}: only the torch backend takes new weights")
+            extractor.swap_weights(swap.checkpoint, swap.weights_sha256)
+        for follower in (self.follower, self.baseline):
+            if follower is not None:
+                follower.state = CarpeId.recalibrate(follower.state, swap.recalibration)
 
     def latency_summary(self) -> dict[str, float]:
         """Median milliseconds per frame of each stage."""

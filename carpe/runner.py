@@ -34,6 +34,9 @@ class RunSummary:
     stopped_by: str = ""  # "SIGINT" or "SIGTERM" when interrupted
     track_count: int = 0
     recording: Any = None  # what the recorder reports on closing, when recording (has describe())
+    swaps: list[tuple[int, str]] = field(default_factory=list)  # online adaptation: (frame, weights sha256)
+    # the frame loop's time per frame (adaptation's poll and harvest included; the prefetching detector's hidden)
+    frame_seconds: list[float] = field(default_factory=list)
 
     @property
     def tracks_per_frame(self) -> float:
@@ -52,6 +55,9 @@ class RunSummary:
         ]
         if self.wall_s > 0:
             lines.append(f"  end-to-end: {self.frames / self.wall_s:.1f} frames/s over {self.wall_s:.1f} s")
+        if self.swaps:
+            applied = ", ".join(f"frame {frame} ({sha[:12]})" for frame, sha in self.swaps)
+            lines.append(f"  adaptation: {len(self.swaps)} weight swap(s) at {applied}")
         if self.recording is not None:
             lines.append(f"  {self.recording.describe()}")
         return "\n".join(lines)
@@ -96,8 +102,13 @@ def run_pipeline(
     with_baseline: bool = False,
     on_frame=None,
     recorder_factory: RecorderFactory | None = None,
+    adapter_factory: Callable[[Pipeline], Any] | None = None,
 ) -> RunSummary:
-    """`source_spec` is a source spec (see `open_source`) or an opened source (e.g. a ROS 2 bag)."""
+    """`source_spec` is a source spec (see `open_source`) or an opened source (e.g. a ROS 2 bag).
+
+    `adapter_factory(pipeline)`: online adaptation (`carpe run --adapt`), a context manager
+    with `poll(frame) -> WeightSwap | None` (called before each frame) and `observe(result)` (after it),
+    e.g. `adapt.online.BackgroundAdapter`."""
     config = load_config(config_path, overrides or [])
     target = parse_target(target_text)
     source = open_source(source_spec, fps) if isinstance(source_spec, str) else source_spec
@@ -115,12 +126,20 @@ def run_pipeline(
             from carpe.annotate import AnnotatedVideoWriter
 
             video_out = stack.enter_context(AnnotatedVideoWriter(video_path, info.fps, info.width, info.height))
+        adapter = stack.enter_context(adapter_factory(pipeline)) if adapter_factory else None
         bar = stack.enter_context(tqdm(total=total, unit="frame", disable=not progress, desc="carpe run"))
         frames = source if max_frames is None else itertools.islice(source, max_frames)
         started = time.perf_counter()  # throughput report only
         try:
             for frame, detections in pipeline.frames_with_detections(frames):
-                result: FrameResult = pipeline.process(frame, detections)
+                begin = time.perf_counter()  # latency report only
+                swap = adapter.poll(frame.index) if adapter is not None else None
+                result: FrameResult = pipeline.process(frame, detections, swap=swap)
+                if adapter is not None:
+                    adapter.observe(result)
+                summary.frame_seconds.append(time.perf_counter() - begin)
+                if swap is not None:
+                    summary.swaps.append((frame.index, swap.weights_sha256))
                 summary.frames += 1
                 summary.track_count += len(result.tracks)
                 record = result.decision.to_json_dict()

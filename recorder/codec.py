@@ -10,6 +10,7 @@ from __future__ import annotations
 import numpy as np
 
 from carpe.reid.carpe_id import ReidState
+from carpe.swap import Recalibration, WeightSwap
 from carpe.types import Candidate, Decision, Detections, Embeddings, Faces, TargetPose, Tracks
 from recorder.schemas import carpe_v1_pb2 as pb
 
@@ -240,3 +241,53 @@ def state_from_pb(msg: pb.ReidState) -> tuple[ReidState, bool]:
         strikes=msg.strikes,
     )
     return state, msg.selected
+
+
+def swap_to_pb(swap: WeightSwap, stamp_ns: int) -> pb.WeightSwap:
+    calibration = swap.recalibration
+    return pb.WeightSwap(
+        frame=swap.frame,
+        stamp_ns=stamp_ns,
+        weights_sha256=swap.weights_sha256,
+        attachment=swap.attachment_name,
+        round=swap.round,
+        steps=swap.steps,
+        loss=swap.loss,
+        targets=swap.targets,
+        distractors=swap.distractors,
+        trained_until=swap.trained_until,
+        mu=_f64_bytes(calibration.mu),
+        var=_f64_bytes(calibration.var),
+        mu_d=calibration.mu_d,
+        var_d=calibration.var_d,
+        lambda_d=calibration.lambda_d,
+        looks=[pb.DistractorLook(track_id=track_id, look=_f64_bytes(look)) for track_id, look in calibration.looks],
+    )
+
+
+def swap_from_pb(msg: pb.WeightSwap, checkpoint: bytes) -> WeightSwap:
+    """The swap of `msg` with its weights (the bytes of its attachment, checked against the recorded hash)."""
+    swap = WeightSwap(
+        frame=msg.frame,
+        checkpoint=checkpoint,
+        recalibration=Recalibration(
+            mu=_f64_array(msg.mu),
+            var=_f64_array(msg.var),
+            mu_d=msg.mu_d,
+            var_d=msg.var_d,
+            lambda_d=msg.lambda_d,
+            looks=tuple((entry.track_id, _f64_array(entry.look)) for entry in msg.looks),
+        ),
+        round=msg.round,
+        steps=msg.steps,
+        loss=msg.loss,
+        targets=msg.targets,
+        distractors=msg.distractors,
+        trained_until=msg.trained_until,
+    )
+    if swap.weights_sha256 != msg.weights_sha256:
+        raise ValueError(
+            f"weight swap at frame {msg.frame}: attachment {msg.attachment} has sha256 {swap.weights_sha256[:12]}, "
+            f"the swap names {msg.weights_sha256[:12]} (a damaged or substituted attachment)"
+        )
+    return swap

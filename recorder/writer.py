@@ -33,6 +33,7 @@ from carpe.config import PipelineConfig, RecordConfig
 from carpe.models import sha256_of
 from carpe.pipeline import FrameResult
 from carpe.sources import SourceInfo
+from carpe.swap import WeightSwap
 from recorder import codec, foxglove
 from recorder.schemas import carpe_v1_pb2 as pb
 
@@ -51,6 +52,7 @@ TOPIC_BASELINE = "/carpe/baseline_decision"
 TOPIC_STATE = "/carpe/reid_state"
 TOPIC_POSE = "/carpe/target_pose"
 TOPIC_DROPPED = "/carpe/dropped_frames"
+TOPIC_SWAP = "/carpe/adapt/swap"
 # Written for every recorded frame (with the default JPEG images).
 PER_FRAME_TOPICS = (TOPIC_IMAGE, TOPIC_ANNOTATIONS, TOPIC_DETECTIONS, TOPIC_TRACKS, TOPIC_EMBEDDINGS, TOPIC_DECISION)
 
@@ -220,6 +222,8 @@ class SessionWriter:
         self._channels: dict[str, int] = {}
         self._part_start_ns: int | None = None
         self._last_frame: tuple[int, int] | None = None
+        self._last_swap: WeightSwap | None = None
+        self._swap_attachments: set[str] = set()
         self._last_result: FrameResult | None = None  # for the closing state snapshot
         if not self.path.parent.is_dir():
             raise RecorderError(f"cannot record to {self.path}: folder {self.path.parent} does not exist")
@@ -248,6 +252,9 @@ class SessionWriter:
             self._mcap.add_metadata(name, values)
         for name, data in self._attachments():
             self._mcap.add_attachment(create_time=0, log_time=0, name=name, media_type=_media_type(name), data=data)
+        self._swap_attachments: set[str] = set()
+        if self._last_swap is not None:  # a later part holds the weights in force too
+            self._add_swap_attachment(self._last_swap, 0)
 
     def _attachments(self):
         """Files a replay needs and the recording machine had: the gallery always, the weights on request."""
@@ -306,6 +313,21 @@ class SessionWriter:
         message = codec.state_to_pb(result.state, result.selected, frame.index, frame.stamp_ns, reason)
         self.write_message(TOPIC_STATE, message, frame.stamp_ns, frame.index)
 
+    def write_swap(self, swap: WeightSwap, stamp_ns: int) -> None:
+        """A weight swap: its weights as an attachment (once per file part) and the swap message."""
+        self._add_swap_attachment(swap, stamp_ns)
+        self._last_swap = swap
+        self.write_message(TOPIC_SWAP, codec.swap_to_pb(swap, stamp_ns), stamp_ns, swap.frame)
+
+    def _add_swap_attachment(self, swap: WeightSwap, stamp_ns: int) -> None:
+        assert self._mcap is not None
+        name = swap.attachment_name
+        if name not in self._swap_attachments:
+            self._mcap.add_attachment(
+                create_time=0, log_time=stamp_ns, name=name, media_type="application/octet-stream", data=swap.checkpoint
+            )
+            self._swap_attachments.add(name)
+
     def write_dropped(self, frame_index: int, stamp_ns: int) -> None:
         self._maybe_split(stamp_ns)
         message = pb.DroppedFrame(frame=frame_index, stamp_ns=stamp_ns, queue_size=self.config.queue_frames)
@@ -329,6 +351,8 @@ class SessionWriter:
             self.write_message(TOPIC_IMAGE, foxglove.compressed_image(frame, self.config.jpeg_quality), stamp, index)
         elif self.config.image_format == "raw":
             self.write_message(TOPIC_RAW_IMAGE, foxglove.raw_image(frame), stamp, index)
+        if result.swap is not None:
+            self.write_swap(result.swap, stamp)
         faces = result.faces if result.faces_ran else None
         self.write_message(
             TOPIC_ANNOTATIONS, foxglove.annotations(frame, result.tracks, result.decision, faces), stamp, index
@@ -367,6 +391,8 @@ def snapshot_reason(result: FrameResult, first_of_part: bool, every: int) -> str
         return "start"
     if result.event in SNAPSHOT_EVENTS:
         return "event"
+    if result.swap is not None:
+        return "swap"  # the re-identifier was re-calibrated to new weights
     if result.frame.index % every == 0:
         return "periodic"
     return ""

@@ -17,17 +17,18 @@ import dataclasses
 import itertools
 import json
 import tempfile
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from contextlib import ExitStack
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Protocol
 
 import numpy as np
 
 from carpe import models
 from carpe.config import PipelineConfig, apply_overrides, load_config
 from carpe.pipeline import COMPUTE, FrameResult, Pipeline
+from carpe.swap import WeightSwap
 from carpe.targets import parse_target
 from carpe.types import Decision, Faces, Frame
 from recorder import codec
@@ -44,6 +45,16 @@ from recorder.writer import (
     SessionWriter,
 )
 from replay.session import Session, decode_image
+
+
+class Adapter(Protocol):
+    """Online adaptation inside a frame loop: `poll(frame)` before a frame (a swap to apply, or None),
+    `observe(result)` after it (harvest its crops, start training rounds)."""
+
+    def poll(self, frame: int) -> WeightSwap | None: ...
+
+    def observe(self, result: FrameResult) -> None: ...
+
 
 STAGES = ("detector", "tracker", "extractor", "decision")
 # What each stage reads from the recording when the replay starts there.
@@ -135,6 +146,7 @@ class ReplaySummary:
     first_difference: dict | None = None  # with verify: the first frame whose decision differs
     differing_frames: int = 0
     incomplete_frames: list[int] = field(default_factory=list)  # lacked a stage output (a recovered file's end)
+    swaps: list[tuple[int, str]] = field(default_factory=list)  # weight swaps applied: (frame, weights sha256)
 
     @property
     def verified(self) -> bool:
@@ -165,13 +177,26 @@ class Replay:
         overrides: list[str] | tuple[str, ...] = (),
         config_path: str | Path | None = None,
         from_stage: str | None = None,
+        adapter_factory: Callable[[Pipeline], Adapter] | None = None,
     ) -> None:
+        """`adapter_factory(pipeline)`: re-run online adaptation during the replay (`carpe replay --adapt`,
+        e.g. `adapt.online.SyncAdapter`) instead of applying the recorded weight swaps. Without one, the recorded
+        swaps are applied at their frames, unless the variant changes the extractor (they were trained from
+        the recorded extractor's weights)."""
         self.session = session if isinstance(session, Session) else Session(session)
         self.recorded = self.session.config
         base = load_config(config_path) if config_path is not None else self.recorded
         self.overrides = list(overrides)
         self.variant = apply_overrides(base, self.overrides) if self.overrides else base
+        if adapter_factory is not None and from_stage in (None, "decision"):
+            from_stage = from_stage or "extractor"  # adapting changes the embeddings: they are recomputed
         self.plan = make_plan(self.recorded, self.variant, from_stage)
+        self.adapter_factory = adapter_factory
+        if adapter_factory is not None and STAGES.index(self.plan.from_stage) > STAGES.index("extractor"):
+            raise ReplayError("--adapt recomputes the embeddings: replay from the extractor stage or earlier")
+        self.applies_recorded_swaps = adapter_factory is None and not any(
+            key.startswith("extractor.") for key in self.plan.changes
+        )
         self._check_inputs()
 
     # -- what is read ------------------------------------------------------------------------------
@@ -221,6 +246,8 @@ class Replay:
         folder = Path(stack.enter_context(tempfile.TemporaryDirectory(prefix="carpe-replay-")))
         variant = self.variant
         for name, data in sorted(attachments.items()):
+            if name.startswith("adapt/"):
+                continue  # weight swaps: applied from memory at their frames (Session.swaps)
             path = folder / Path(name).name
             path.write_bytes(data)
             if name.startswith("gallery/") and variant.faces.gallery == self.recorded.faces.gallery:
@@ -250,7 +277,11 @@ class Replay:
         return pipeline
 
     def results(
-        self, pipeline: Pipeline, with_output: bool = False, incomplete: list[int] | None = None
+        self,
+        pipeline: Pipeline,
+        with_output: bool = False,
+        incomplete: list[int] | None = None,
+        adapter: Adapter | None = None,
     ) -> Iterator[tuple[FrameResult, Any]]:
         """(replayed FrameResult, the recorded image message or None) per recorded frame. A frame that lacks a
         stage output the replay reads (the last frame of a recovered file, cut mid-frame) is skipped and its
@@ -263,6 +294,7 @@ class Replay:
         topics = self._topics(with_output)
         required = {t for t in topics if t != TOPIC_FACES}
         needs_images = self._needs_images()
+        swaps = self.session.swaps() if self.applies_recorded_swaps and adapter is None else {}
         for index, stamp, bundle in self.session.frames(topics):
             if not required <= bundle.keys():
                 if incomplete is not None:
@@ -277,7 +309,11 @@ class Replay:
             tracks = codec.tracks_from_pb(bundle[TOPIC_TRACKS]) if start >= 2 else None
             embeddings = codec.embeddings_from_pb(bundle[TOPIC_EMBEDDINGS]) if start >= 3 else None
             faces = self._faces(bundle, pipeline)
-            yield pipeline.process(frame, detections, tracks, embeddings, faces), image_message
+            swap = adapter.poll(index) if adapter is not None else swaps.get(index)
+            result = pipeline.process(frame, detections, tracks, embeddings, faces, swap=swap)
+            if adapter is not None:
+                adapter.observe(result)
+            yield result, image_message
 
     def _faces(self, bundle: dict[str, Any], pipeline: Pipeline) -> Faces | None | object:
         if self.plan.faces == "recompute":
@@ -314,12 +350,17 @@ class Replay:
             if max_frames is not None:
                 total = min(total, max_frames)
             bar = stack.enter_context(tqdm(total=total, unit="frame", disable=not progress, desc="carpe replay"))
-            results = self.results(pipeline, with_output=writer is not None, incomplete=summary.incomplete_frames)
+            adapter = stack.enter_context(self.adapter_factory(pipeline)) if self.adapter_factory else None
+            results = self.results(
+                pipeline, with_output=writer is not None, incomplete=summary.incomplete_frames, adapter=adapter
+            )
             for result, image_message in itertools.islice(results, max_frames):
                 record = result.decision.to_json_dict()
                 summary.decisions.append(record)
                 summary.events[result.event] = summary.events.get(result.event, 0) + 1
                 summary.frames += 1
+                if result.swap is not None:
+                    summary.swaps.append((result.frame.index, result.swap.weights_sha256))
                 if writer is not None:
                     writer.write_frame(result, image=image_message)
                 if recorded is not None:

@@ -23,11 +23,12 @@ from mcap.exceptions import McapError
 from mcap.reader import make_reader
 
 from carpe.config import PipelineConfig, config_from_dict
+from carpe.swap import WeightSwap
 from carpe.types import Decision
 from recorder import codec
 from recorder.mcap_file import file_problem
 from recorder.schemas import carpe_v1_pb2
-from recorder.writer import TOPIC_DECISION, TOPIC_IMAGE, TOPIC_RAW_IMAGE
+from recorder.writer import TOPIC_DECISION, TOPIC_IMAGE, TOPIC_RAW_IMAGE, TOPIC_SWAP
 
 
 class SessionError(RuntimeError):
@@ -213,6 +214,25 @@ class Session:
         """Every attachment by name (weights under models/NAME/FILE, the face gallery under gallery/)."""
         with open(self.path, "rb") as stream:
             return {a.name: a.data for a in make_reader(stream).iter_attachments()}
+
+    def swaps(self) -> dict[int, WeightSwap]:
+        """The online adaptation's weight swaps by the frame they apply to, with their weights (attachments)."""
+        if not self.count(TOPIC_SWAP):
+            return {}
+        attachments = self.attachment_data()
+        swaps = {}
+        for _, _, message in self.messages([TOPIC_SWAP]):
+            data = attachments.get(message.attachment)
+            if data is None:
+                raise SessionError(
+                    f"{self.path}: the weight swap at frame {message.frame} names attachment {message.attachment}, "
+                    "which the file does not hold"
+                )
+            try:
+                swaps[message.frame] = codec.swap_from_pb(message, data)
+            except ValueError as error:
+                raise SessionError(f"{self.path}: {error}") from None
+        return swaps
 
     def decisions(self, topic: str = TOPIC_DECISION) -> list[tuple[Decision, str]]:
         """Every recorded Decision with the re-identifier's event of its frame."""

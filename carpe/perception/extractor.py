@@ -114,6 +114,11 @@ class TorchReidExtractor(_Extractor):
         self.model = load_osnet_x0_25(self.model_path).eval()
         self.dim = self.model.feature_dim
 
+    def swap_weights(self, checkpoint: bytes, weights_hash: str) -> None:
+        """Run new OSNet x0.25 weights from now on (an online adaptation swap); `weights_hash` names them."""
+        self.model = load_osnet_x0_25(checkpoint).eval()
+        self.weights_hash = weights_hash
+
     def _embed(self, crops: list[np.ndarray]) -> np.ndarray:
         if self.model.training:
             # Train-mode BatchNorm would use (and update) batch statistics: embeddings would depend on the batch.

@@ -10,6 +10,7 @@ in eval mode and the classifier logits in train mode, so the module can be fine-
 
 from __future__ import annotations
 
+import io
 from collections.abc import Mapping
 from pathlib import Path
 
@@ -175,15 +176,18 @@ def unwrap_state_dict(checkpoint: Mapping[str, object]) -> dict[str, torch.Tenso
     return out
 
 
-def load_osnet_x0_25(path: str | Path) -> OSNet:
-    """OSNet x0.25 with the weights of a torchreid checkpoint, loaded strictly, in eval mode.
+def load_osnet_x0_25(path: str | Path | bytes) -> OSNet:
+    """OSNet x0.25 with the weights of a torchreid checkpoint (a file, or its bytes), loaded strictly, in eval mode.
 
     The classifier is sized from the checkpoint's `classifier.weight` (1041 classes for MSMT17, 751 for
     Market-1501), so every key, the classifier included, is checked strictly. A features-only checkpoint
     (no classifier keys) is accepted too: the backbone and fc are still loaded strictly and the classifier
     keeps its random initialisation (1000 classes), since inference never uses it.
     """
-    checkpoint = torch.load(Path(path), map_location="cpu", weights_only=True)
+    source = io.BytesIO(path) if isinstance(path, bytes) else Path(path)
+    if isinstance(path, bytes):
+        path = "checkpoint bytes"
+    checkpoint = torch.load(source, map_location="cpu", weights_only=True)
     if not isinstance(checkpoint, Mapping):
         raise ValueError(f"{path}: expected a state_dict, got {type(checkpoint).__name__}")
     state = unwrap_state_dict(checkpoint)

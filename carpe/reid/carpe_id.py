@@ -22,6 +22,7 @@ import numpy as np
 from carpe.boxes import box_iou
 from carpe.config import ReidConfig
 from carpe.reid import maths
+from carpe.swap import Recalibration
 from carpe.types import Candidate, DecisionSource
 
 
@@ -175,6 +176,34 @@ class CarpeId:
     def select(state: ReidState, track_id: int) -> ReidState:
         """The user picks a MOT ID to follow (Algorithm 1's input `tracking_id`)."""
         return replace(state, tracked_id=int(track_id), pending_id=None, pending_count=0, strikes=0)
+
+    @staticmethod
+    def recalibrate(state: ReidState, recalibration: Recalibration) -> ReidState:
+        """The state under new extractor weights (a `WeightSwap`): the target model, the threshold statistics
+        and the looks of the blacklisted IDs the trainer saw are replaced by their re-estimates in the new
+        embedding space. Who is followed, the blacklist itself and the update counters are kept. Before the
+        target model exists there is nothing to re-calibrate."""
+        if state.mu is None:
+            return state
+        if recalibration.mu.shape != state.mu.shape:
+            raise ValueError(f"recalibration: dimension {recalibration.mu.shape} != the model's {state.mu.shape}")
+        new_looks = dict(recalibration.looks)
+        looks = tuple(
+            _readonly(np.array(new_looks[track_id])) if track_id in new_looks else look
+            for (track_id, _), look in zip(state.blacklist, state.blacklist_looks, strict=True)
+        )
+        return replace(
+            state,
+            mu=_readonly(np.array(recalibration.mu)),
+            var=_readonly(np.array(recalibration.var)),
+            mu_d=float(recalibration.mu_d),
+            var_d=float(recalibration.var_d),
+            lambda_d=float(recalibration.lambda_d),
+            blacklist_looks=looks,
+            strikes=0,
+            pending_id=None,
+            pending_count=0,
+        )
 
     def distances(self, state: ReidState, vectors: np.ndarray) -> np.ndarray:
         """Eq. (1) distance of each row of `vectors` to the target model (inf before the model exists)."""

@@ -183,3 +183,47 @@ class DroppedFrame(_message.Message):
     stamp_ns: int
     queue_size: int
     def __init__(self, frame: _Optional[int] = ..., stamp_ns: _Optional[int] = ..., queue_size: _Optional[int] = ...) -> None: ...
+
+class WeightSwap(_message.Message):
+    __slots__ = ("frame", "stamp_ns", "weights_sha256", "attachment", "round", "steps", "loss", "targets", "distractors", "trained_until", "mu", "var", "mu_d", "var_d", "lambda_d", "looks")
+    FRAME_FIELD_NUMBER: _ClassVar[int]
+    STAMP_NS_FIELD_NUMBER: _ClassVar[int]
+    WEIGHTS_SHA256_FIELD_NUMBER: _ClassVar[int]
+    ATTACHMENT_FIELD_NUMBER: _ClassVar[int]
+    ROUND_FIELD_NUMBER: _ClassVar[int]
+    STEPS_FIELD_NUMBER: _ClassVar[int]
+    LOSS_FIELD_NUMBER: _ClassVar[int]
+    TARGETS_FIELD_NUMBER: _ClassVar[int]
+    DISTRACTORS_FIELD_NUMBER: _ClassVar[int]
+    TRAINED_UNTIL_FIELD_NUMBER: _ClassVar[int]
+    MU_FIELD_NUMBER: _ClassVar[int]
+    VAR_FIELD_NUMBER: _ClassVar[int]
+    MU_D_FIELD_NUMBER: _ClassVar[int]
+    VAR_D_FIELD_NUMBER: _ClassVar[int]
+    LAMBDA_D_FIELD_NUMBER: _ClassVar[int]
+    LOOKS_FIELD_NUMBER: _ClassVar[int]
+    frame: int
+    stamp_ns: int
+    weights_sha256: str
+    attachment: str
+    round: int
+    steps: int
+    loss: float
+    targets: int
+    distractors: int
+    trained_until: int
+    mu: bytes
+    var: bytes
+    mu_d: float
+    var_d: float
+    lambda_d: float
+    looks: _containers.RepeatedCompositeFieldContainer[DistractorLook]
+    def __init__(self, frame: _Optional[int] = ..., stamp_ns: _Optional[int] = ..., weights_sha256: _Optional[str] = ..., attachment: _Optional[str] = ..., round: _Optional[int] = ..., steps: _Optional[int] = ..., loss: _Optional[float] = ..., targets: _Optional[int] = ..., distractors: _Optional[int] = ..., trained_until: _Optional[int] = ..., mu: _Optional[bytes] = ..., var: _Optional[bytes] = ..., mu_d: _Optional[float] = ..., var_d: _Optional[float] = ..., lambda_d: _Optional[float] = ..., looks: _Optional[_Iterable[_Union[DistractorLook, _Mapping]]] = ...) -> None: ...
+
+class DistractorLook(_message.Message):
+    __slots__ = ("track_id", "look")
+    TRACK_ID_FIELD_NUMBER: _ClassVar[int]
+    LOOK_FIELD_NUMBER: _ClassVar[int]
+    track_id: int
+    look: bytes
+    def __init__(self, track_id: _Optional[int] = ..., look: _Optional[bytes] = ...) -> None: ...

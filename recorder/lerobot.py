@@ -1,0 +1,394 @@
+"""LeRobot datasets: export a recorded carpe session as one (`export_session`), and read one's camera frames as a
+`carpe run` source (`LeRobotSource`).
+
+- Written and read through lerobot's own API (`LeRobotDataset.create`, `add_frame`, `save_episode`, `finalize`;
+  `LeRobotDataset(repo_id, root=...)`), in its v3.0 format: meta/info.json, parquet data, no hub access.
+- The camera is an `image` feature (PNG frames inside the parquet files), not a video one: no torchcodec or FFmpeg.
+- One session is one episode, one frame per recorded frame with both an image and a decision. Per frame, besides
+  the image: the target's box, presence, MOT id, re-ID distance and lambda_d, the decision source as an integer code
+  (DECISION_SOURCE_CODES, also in meta/info.json under "carpe"), the session's frame index and source stamp.
+  An absent box, distance or lambda_d is NaN (0 is a real value for each), an absent target id is -1.
+- LeRobot's own clock is `timestamp` = frame_index / fps with an integer fps (the session's, rounded): lerobot 0.4.4's
+  add_frame refuses given timestamps. The exact source stamps are kept in `carpe.stamp_ns`.
+- An export refuses a bad session and an existing non-empty output with an ExportError (a ValueError), and never
+  leaves a half-written dataset: it writes a hidden folder beside `out` and gives it its name once complete.
+- A source refuses what is not a readable local LeRobot dataset with a SourceError saying what was found.
+"""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+import os
+import re
+import secrets
+import shutil
+import warnings
+from collections.abc import Iterator
+from contextlib import contextmanager
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+from tqdm import tqdm
+
+from carpe import __version__
+from carpe.sources import SourceError, SourceInfo
+from carpe.types import DECISION_SOURCES, Frame
+from recorder import codec
+from recorder.ros2 import ExportError
+from recorder.writer import TOPIC_DECISION
+from replay.session import Session, SessionError, decode_image
+
+CAMERA_KEY = "observation.images.camera"
+BOX_KEY = "carpe.target.box"  # float32 x1 y1 x2 y2, pixels; NaN when there is no target
+PRESENT_KEY = "carpe.target.present"  # bool
+TARGET_ID_KEY = "carpe.target.id"  # int64 MOT track id; -1 when there is no target
+DISTANCE_KEY = "carpe.reid.distance"  # float64 statistical distance (eq. 1); NaN when not compared
+THRESHOLD_KEY = "carpe.reid.lambda_d"  # float64 threshold lambda_d; NaN before the re-identifier has one
+SOURCE_KEY = "carpe.decision.source"  # int64 code, see DECISION_SOURCE_CODES
+FRAME_KEY = "carpe.frame"  # int64 frame index in the session
+STAMP_KEY = "carpe.stamp_ns"  # int64 source stamp, nanoseconds
+DECISION_SOURCE_CODES: dict[str, int] = {name: code for code, name in enumerate(DECISION_SOURCES)}
+TASK = "follow the target"
+
+_SCALARS = {
+    PRESENT_KEY: "bool",
+    TARGET_ID_KEY: "int64",
+    DISTANCE_KEY: "float64",
+    THRESHOLD_KEY: "float64",
+    SOURCE_KEY: "int64",
+    FRAME_KEY: "int64",
+    STAMP_KEY: "int64",
+}
+_CAMERA_DTYPES = ("image", "video")
+_WRITER_THREADS = max(1, min(4, os.cpu_count() or 1))
+_WRITER_BACKLOG = 16  # frames decoded ahead of the PNG writer threads
+
+
+def default_repo_id(session: str | Path) -> str:
+    """carpe/<session file stem>, with what a hub repository name cannot hold replaced by '-'."""
+    name = re.sub(r"[^A-Za-z0-9._-]+", "-", Path(session).stem).strip("-.") or "session"
+    return f"carpe/{name}"
+
+
+def _features(height: int, width: int) -> dict[str, dict[str, Any]]:
+    features: dict[str, dict[str, Any]] = {
+        CAMERA_KEY: {"dtype": "image", "shape": (height, width, 3), "names": ["height", "width", "channels"]},
+        BOX_KEY: {"dtype": "float32", "shape": (4,), "names": ["x1", "y1", "x2", "y2"]},
+    }
+    features.update({key: {"dtype": dtype, "shape": (1,), "names": None} for key, dtype in _SCALARS.items()})
+    return features
+
+
+def _frame_values(decision: Any) -> dict[str, np.ndarray]:
+    """A Decision as add_frame values: arrays of the declared dtype and shape."""
+    present = decision.box is not None
+    box = decision.box if present else (np.nan,) * 4
+    values = {
+        PRESENT_KEY: present,
+        TARGET_ID_KEY: -1 if decision.target_id is None else decision.target_id,
+        DISTANCE_KEY: np.nan if decision.distance is None else decision.distance,
+        THRESHOLD_KEY: np.nan if decision.threshold is None else decision.threshold,
+        SOURCE_KEY: DECISION_SOURCE_CODES[decision.source],
+        FRAME_KEY: decision.frame,
+        STAMP_KEY: decision.stamp_ns,
+    }
+    frame = {key: np.array([value], dtype=_SCALARS[key]) for key, value in values.items()}
+    frame[BOX_KEY] = np.asarray(box, dtype=np.float32)
+    return frame
+
+
+def _unwrap_scalars(dataset: Any) -> None:
+    """Work around lerobot 0.4.4 with numpy >= 2.4: add_frame wants a shape-(1,) feature as a 1-element array, and
+    save_episode hands each one to `datasets`' Value encoder, whose float()/int() numpy 2.4 refuses on an array
+    (TypeError). Unwrapped to numpy scalars in the episode buffer, they are stored as lerobot stores its own
+    scalar columns (timestamp, frame_index)."""
+    buffer = dataset.episode_buffer
+    for key in _SCALARS:
+        buffer[key] = [value[0] for value in buffer[key]]
+
+
+def _remove_empty_folders(folder: Path) -> None:
+    if folder.is_dir() and not any(path.is_file() for path in folder.rglob("*")):
+        shutil.rmtree(folder)
+
+
+def _check_out(out: Path) -> None:
+    if out.is_symlink() or (out.exists() and not out.is_dir()):
+        raise ExportError(f"{out} exists and is not a folder: choose another name (export never overwrites)")
+    if out.is_dir() and any(out.iterdir()):
+        raise ExportError(f"{out} exists and is not empty: remove it or choose another name (export never overwrites)")
+    if not out.parent.is_dir():
+        raise ExportError(f"cannot write {out}: folder {out.parent} does not exist")
+
+
+def _publish(partial: Path, out: Path) -> None:
+    """Give the finished folder its name: rename() replaces an empty folder and refuses a non-empty one."""
+    try:
+        os.rename(partial, out)
+    except OSError as error:
+        raise ExportError(
+            f"cannot write {out}: {error.strerror} (created during the export?); not overwritten"
+        ) from None
+
+
+def export_session(
+    session_path: str | Path,
+    out_dir: str | Path,
+    repo_id: str | None = None,
+    progress: bool = True,
+    max_frames: int | None = None,
+) -> dict[str, Any]:
+    """Write a recorded carpe session as a new LeRobot dataset (one episode) in `out_dir`; see the module docstring
+    for what each frame holds. `repo_id` defaults to `default_repo_id(session_path)`; `max_frames` stops early.
+
+    Returns {"frames": frames written, "episode_index": 0, "skipped_frames": recorded frames without an image or a
+    decision, "repo_id", "fps": the dataset's (integer) fps}. Raises ExportError (a ValueError) for a missing or
+    unreadable session, one recorded without images or decisions, and an existing `out_dir` that is not empty.
+    """
+    session_path, out = Path(session_path), Path(out_dir)
+    try:
+        session = Session(session_path)
+    except SessionError as error:
+        raise ExportError(str(error)) from None
+    _check_out(out)
+    image_topic = session.image_topic()
+    if image_topic is None:
+        raise ExportError(
+            f"{session_path} was recorded without images (record.image_format = none): a LeRobot dataset needs them"
+        )
+    if not session.count(TOPIC_DECISION):
+        raise ExportError(f"{session_path} has no {TOPIC_DECISION} messages: nothing to label the frames with")
+    if max_frames is not None and max_frames < 1:
+        raise ExportError(f"max_frames must be >= 1, got {max_frames}")
+    fps = round(session.fps)
+    if fps < 1:
+        raise ExportError(f"{session_path}: {session.fps} fps; a LeRobot dataset needs an integer rate >= 1")
+    repo_id = repo_id or default_repo_id(session_path)
+    total = session.count(image_topic) if max_frames is None else min(max_frames, session.count(image_topic))
+
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+    from lerobot.utils.utils import SuppressProgressBars
+
+    partial = out.with_name(f".{out.name}.{secrets.token_hex(6)}.partial")
+    dataset = None
+    frames = skipped = 0
+    try:
+        bar = tqdm(total=total, unit="frame", desc=f"exporting {session_path.name}", disable=not progress)
+        with bar:
+            for _, _, bundle in session.frames([image_topic, TOPIC_DECISION]):
+                if image_topic not in bundle or TOPIC_DECISION not in bundle:
+                    skipped += 1
+                    continue
+                rgb = cv2.cvtColor(decode_image(bundle[image_topic]), cv2.COLOR_BGR2RGB)
+                if dataset is None:
+                    dataset = LeRobotDataset.create(
+                        repo_id,
+                        fps,
+                        features=_features(*rgb.shape[:2]),
+                        root=partial,
+                        use_videos=False,
+                        video_backend="pyav",  # no video feature; names it so lerobot does not look for torchcodec
+                        image_writer_threads=_WRITER_THREADS,  # PNG encoding (zlib) is most of the time
+                    )
+                    dataset.meta.info["carpe"] = {  # written to meta/info.json by save_episode
+                        "carpe_version": __version__,
+                        "session": session_path.name,
+                        "source": session.session.get("source", ""),
+                        "target": session.session.get("target", ""),
+                        "fps": session.fps,
+                        "image_topic": image_topic,
+                        "decision_sources": DECISION_SOURCE_CODES,
+                        "absent": "box, distance and lambda_d are NaN, target id is -1",
+                    }
+                decision, _ = codec.decision_from_pb(bundle[TOPIC_DECISION])
+                dataset.add_frame({CAMERA_KEY: rgb, **_frame_values(decision), "task": TASK})
+                frames += 1
+                bar.update()
+                if frames % _WRITER_BACKLOG == 0:  # the writer's queue is unbounded: a few frames in memory at most
+                    dataset.image_writer.wait_until_done()
+                if frames == total:
+                    break
+        if dataset is None:
+            raise ExportError(f"{session_path}: no frame has both an image and a decision")
+        _unwrap_scalars(dataset)
+        with warnings.catch_warnings(), SuppressProgressBars():
+            # lerobot's statistics of a bool feature: numpy says it casts it to uint8
+            warnings.filterwarnings("ignore", "Converting input from bool", RuntimeWarning)
+            dataset.save_episode()
+        dataset.finalize()
+        dataset.stop_image_writer()
+        _remove_empty_folders(partial / "images")  # the frames' PNG files are in the parquet data now
+        _publish(partial, out)
+    except BaseException:
+        if dataset is not None:
+            dataset.stop_image_writer()
+        shutil.rmtree(partial, ignore_errors=True)
+        raise
+    return {"frames": frames, "episode_index": 0, "skipped_frames": skipped, "repo_id": repo_id, "fps": fps}
+
+
+# -- a LeRobot dataset as a source ----------------------------------------------------------------------
+
+
+def _to_bgr(value: Any, where: str) -> np.ndarray:
+    """A camera value as H x W x 3 uint8 BGR: lerobot gives C x H x W floats in [0, 1] (torch)."""
+    array = value.numpy() if hasattr(value, "numpy") else np.asarray(value)
+    if array.ndim == 3 and array.shape[0] in (1, 3, 4) and array.shape[2] not in (1, 3, 4):
+        array = array.transpose(1, 2, 0)
+    if array.ndim != 3 or array.shape[2] not in (1, 3, 4):
+        raise SourceError(f"{where}: expected a C x H x W image, got shape {array.shape}")
+    if np.issubdtype(array.dtype, np.floating):
+        array = np.clip(np.rint(array * 255.0), 0, 255)
+    array = np.ascontiguousarray(array, dtype=np.uint8)
+    conversion = {1: cv2.COLOR_GRAY2BGR, 3: cv2.COLOR_RGB2BGR, 4: cv2.COLOR_RGBA2BGR}[array.shape[2]]
+    return cv2.cvtColor(array, conversion)
+
+
+def _item_int(value: Any) -> int:
+    return int(value.item() if hasattr(value, "item") else value)
+
+
+class LeRobotSource:
+    """The frames of one camera feature of a local LeRobot (v3.0) dataset, in dataset order.
+
+    - camera_key: the image or video feature to read; default the dataset's only one (the error lists them).
+    - episode: which episode; default the only one (a dataset with several needs one named).
+    - stamps: carpe.stamp_ns where the dataset has it (a carpe export: the session's own stamps), else the
+      dataset's `timestamp` in nanoseconds; fps: the one given, else the session's exact rate for a carpe export,
+      else the dataset's.
+    Video features decode with torchcodec (not installed with carpe); image features need nothing more.
+    """
+
+    def __init__(
+        self,
+        root: str | Path,
+        repo_id: str | None = None,
+        camera_key: str | None = None,
+        episode: int | None = None,
+        fps: float | None = None,
+    ) -> None:
+        self.root = Path(root)
+        if fps is not None and fps <= 0:
+            raise SourceError(f"fps must be > 0, got {fps}")
+        info = _read_info(self.root)
+        features = info["features"]
+        self.camera_key = _choose_camera(self.root, features, camera_key)
+        if features[self.camera_key].get("dtype") == "video" and importlib.util.find_spec("torchcodec") is None:
+            raise SourceError(
+                f"LeRobot dataset {self.root}: {self.camera_key} is a video feature, and decoding it needs torchcodec "
+                "(with FFmpeg), which is not installed; carpe's own exports use image features"
+            )
+        self.episode = _choose_episode(self.root, info, episode)
+        self._stamp_key = STAMP_KEY if STAMP_KEY in features else None
+        carpe = info.get("carpe") if isinstance(info.get("carpe"), dict) else {}
+        self.fps = float(fps or carpe.get("fps") or info.get("fps") or 0)
+        if self.fps <= 0:
+            raise SourceError(f"LeRobot dataset {self.root}: meta/info.json declares no frame rate; pass fps")
+        repo_id = repo_id or f"local/{self.root.resolve().name}"
+        try:
+            from lerobot.datasets.lerobot_dataset import LeRobotDataset
+        except ImportError as error:
+            raise SourceError(f"cannot read LeRobot datasets: {error} (scripts/setup installs lerobot)") from None
+        with _dataset_errors(self.root):
+            self._dataset = LeRobotDataset(
+                repo_id,
+                root=self.root,
+                episodes=None if self.episode is None else [self.episode],
+                video_backend="torchcodec" if importlib.util.find_spec("torchcodec") else "pyav",
+            )
+            num_frames = len(self._dataset)
+            if num_frames == 0:
+                raise SourceError(f"LeRobot dataset {self.root}: no frames")
+            first = _to_bgr(self._dataset[0][self.camera_key], f"{self.root.name} frame 0")
+        description = f"lerobot:{self.root.resolve().name}:{self.camera_key}"
+        if self.episode is not None:
+            description += f":episode {self.episode}"
+        self.info = SourceInfo(description, self.fps, int(first.shape[1]), int(first.shape[0]), num_frames)
+
+    def __iter__(self) -> Iterator[Frame]:
+        with _dataset_errors(self.root):
+            for index in range(len(self._dataset)):
+                item = self._dataset[index]
+                image = _to_bgr(item[self.camera_key], f"{self.root.name} frame {index}")
+                if self._stamp_key is not None:
+                    stamp = _item_int(item[self._stamp_key])
+                else:  # float32 seconds from the episode start
+                    stamp = int(round(float(item["timestamp"]) * 1e9))
+                yield Frame(index=index, stamp_ns=stamp, image=image)
+
+
+@contextmanager
+def _dataset_errors(root: Path):
+    """What lerobot, datasets and pyarrow raise on a broken dataset, as one SourceError naming the folder."""
+    try:
+        yield
+    except SourceError:
+        raise
+    except Exception as error:
+        raise SourceError(
+            f"cannot read LeRobot dataset {root}: corrupt or unreadable ({type(error).__name__}: {error})"
+        ) from error
+
+
+def _read_info(root: Path) -> dict[str, Any]:
+    """meta/info.json, checked for what lerobot needs to load the dataset from disk: it would otherwise try to
+    download what is missing from the hub."""
+    if not root.is_dir():
+        raise SourceError(f"LeRobot dataset not found: {root}")
+    path = root / "meta" / "info.json"
+    if not path.is_file():
+        raise SourceError(f"{root} is not a LeRobot dataset: no meta/info.json")
+    try:
+        info = json.loads(path.read_text())
+    except (OSError, UnicodeDecodeError, ValueError) as error:
+        raise SourceError(f"{path}: not readable JSON ({error})") from None
+    if not isinstance(info, dict) or not isinstance(info.get("features"), dict):
+        raise SourceError(f"{path}: no 'features' table; not a LeRobot dataset's info.json")
+    version = str(info.get("codebase_version", "?"))
+    if not version.startswith("v3."):
+        raise SourceError(
+            f"LeRobot dataset {root} is format {version}; this lerobot reads v3.0 "
+            "(convert it with lerobot.datasets.v30.convert_dataset_v21_to_v30)"
+        )
+    missing = [
+        name
+        for name, present in (
+            ("meta/tasks.parquet", (root / "meta" / "tasks.parquet").is_file()),
+            ("meta/episodes/*/*.parquet", any((root / "meta" / "episodes").glob("*/*.parquet"))),
+            ("data/*/*.parquet", any((root / "data").glob("*/*.parquet"))),
+        )
+        if not present
+    ]
+    if missing or not info.get("total_frames"):
+        what = f"missing {', '.join(missing)}" if missing else "total_frames is 0"
+        raise SourceError(f"LeRobot dataset {root} is incomplete ({what}): not finalized, or copied in part?")
+    return info
+
+
+def _choose_camera(root: Path, features: dict[str, Any], camera_key: str | None) -> str:
+    cameras = [key for key, ft in features.items() if isinstance(ft, dict) and ft.get("dtype") in _CAMERA_DTYPES]
+    listed = ", ".join(f"{key} ({features[key]['dtype']})" for key in cameras) or "none"
+    if not cameras:
+        raise SourceError(f"LeRobot dataset {root}: no image or video feature; features: {', '.join(features)}")
+    if camera_key is None and len(cameras) == 1:
+        return cameras[0]
+    if camera_key is None:
+        raise SourceError(f"LeRobot dataset {root}: {len(cameras)} camera features, pass one; found: {listed}")
+    if camera_key not in cameras:
+        raise SourceError(f"LeRobot dataset {root}: no camera feature {camera_key!r}; found: {listed}")
+    return camera_key
+
+
+def _choose_episode(root: Path, info: dict[str, Any], episode: int | None) -> int | None:
+    """None (all, when there is one episode) or a checked episode index."""
+    total = int(info.get("total_episodes") or 0)
+    if episode is None:
+        if total > 1:
+            raise SourceError(f"LeRobot dataset {root}: {total} episodes, pass one (0..{total - 1})")
+        return None
+    if not 0 <= episode < total:
+        raise SourceError(f"LeRobot dataset {root}: no episode {episode}; it has {total} (0..{total - 1})")
+    return episode

@@ -1,0 +1,157 @@
+"""Online adaptation: weight swaps in a live run (background trainer) and in a replay (in the loop), recorded
+and replayed exactly; the re-identifier re-calibrated to each swap."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from click.testing import CliRunner
+
+from adapt.online import BackgroundAdapter, OnlineConfig, SyncAdapter
+from adapt.trainer import AdaptError
+from carpe.cli import main
+from carpe.config import ReidConfig
+from carpe.perception.osnet import load_osnet_x0_25
+from carpe.reid.carpe_id import CarpeId, ReidState
+from carpe.runner import run_pipeline
+from carpe.swap import Recalibration, WeightSwap
+from recorder import codec
+from recorder.writer import TOPIC_EMBEDDINGS, TOPIC_SWAP, recorder_factory
+from replay.engine import Replay
+from replay.session import Session, SessionError
+from tests.conftest import PETS_TARGET, PETS_VIDEO, needs_pets, needs_tud
+
+QUICK = OnlineConfig(every_frames=40, steps=3, min_targets=4, min_distractors=4)
+
+
+def test_recalibrate_replaces_the_statistics_and_keeps_who_is_followed():
+    state = ReidState(
+        tracked_id=7,
+        mu=np.array([1.0, 0.0]),
+        var=np.array([0.5, 0.5]),
+        mu_d=3.0,
+        var_d=2.0,
+        lambda_d=5.0,
+        n_f=12,
+        n_d=11,
+        updates=12,
+        tenure=1,
+        blacklist=((2, 0), (5, 1)),
+        blacklist_looks=(np.array([0.0, 1.0]), np.array([1.0, 0.0])),
+        strikes=2,
+        pending_id=9,
+        pending_count=1,
+    )
+    calibration = Recalibration(
+        mu=[0.6, 0.8], var=[0.01, 0.04], mu_d=0.9, var_d=0.04, lambda_d=1.3, looks=((5, [0.0, -1.0]), (8, [1, 0]))
+    )
+    new = CarpeId.recalibrate(state, calibration)
+    assert new.mu.tolist() == [0.6, 0.8] and new.var.tolist() == [0.01, 0.04]
+    assert (new.mu_d, new.var_d, new.lambda_d) == (0.9, 0.04, 1.3)
+    # ID 5's look is re-embedded, ID 2 was not in the trainer's crops and keeps its look; 8 is not blacklisted
+    assert new.blacklist == ((2, 0), (5, 1))
+    assert [look.tolist() for look in new.blacklist_looks] == [[0.0, 1.0], [0.0, -1.0]]
+    assert (new.tracked_id, new.n_f, new.n_d, new.updates, new.tenure) == (7, 12, 11, 12, 1)
+    assert (new.strikes, new.pending_id, new.pending_count) == (0, None, 0)
+    # the eq. (1) distance now uses the new model: (x - mu) / sqrt(var), mean over dims, sqrt
+    distance = CarpeId(ReidConfig()).distances(new, np.array([[0.7, 0.8]]))
+    assert distance[0] == pytest.approx(np.sqrt((((0.7 - 0.6) / 0.1) ** 2 + 0.0) / 2))
+    assert CarpeId.recalibrate(ReidState(), calibration) == ReidState()  # no model yet: nothing to re-calibrate
+
+
+def test_swap_round_trips_through_its_message_and_refuses_other_bytes():
+    swap = WeightSwap(
+        frame=40,
+        checkpoint=b"weights",
+        recalibration=Recalibration(
+            mu=[0.5, 0.5], var=[0.1, 0.2], mu_d=1.0, var_d=0.5, lambda_d=2.4, looks=((3, [1, 0]),)
+        ),
+        round=1,
+        steps=3,
+        loss=0.5,
+        targets=4,
+        distractors=6,
+        trained_until=39,
+    )
+    message = codec.swap_to_pb(swap, 1_600_000_000)
+    assert codec.swap_from_pb(message, b"weights") == swap
+    with pytest.raises(ValueError, match="damaged or substituted"):
+        codec.swap_from_pb(message, b"other weights")
+
+
+@needs_tud
+def test_replay_adapt_is_deterministic_and_its_output_replays_exactly(tud_session, tmp_path):
+    def adapted(out):
+        return Replay(tud_session, adapter_factory=lambda pipeline: SyncAdapter(QUICK, pipeline)).run(
+            out, max_frames=100
+        )
+
+    first, second = adapted(tmp_path / "a.mcap"), adapted(tmp_path / "b.mcap")
+    assert [frame for frame, _ in first.swaps] == [40, 80]  # a round after every 40 frames, applied to the next
+    assert first.swaps == second.swaps  # same weights hashes
+    assert first.decisions == second.decisions
+    session = Session(tmp_path / "a.mcap")
+    swaps = session.swaps()
+    assert sorted(swaps) == [40, 80]
+    # the attachment is a `carpe adapt` checkpoint the extractor loads; its sha256 is what the embeddings carry
+    model = load_osnet_x0_25(swaps[40].checkpoint)
+    assert model.feature_dim == 512
+    hashes = {m.frame: m.weights_sha256 for _, _, m in session.messages([TOPIC_EMBEDDINGS])}
+    assert hashes[39] != swaps[40].weights_sha256 == hashes[40] == hashes[79] != hashes[80]
+    # the recorded swaps make a replay reproduce the adapted run from its embeddings, and from its tracks
+    assert Replay(tmp_path / "a.mcap").run(verify=True).verified
+    from_tracks = Replay(tmp_path / "a.mcap", from_stage="extractor").run(verify=True)
+    assert from_tracks.swaps == first.swaps
+    # ... while the plain session replays without any swap
+    assert Replay(tud_session).run(max_frames=100).swaps == []
+
+
+@needs_pets
+def test_live_run_with_background_adaptation_records_swaps_that_replay_verifies(tmp_path):
+    path = tmp_path / "live.mcap"
+    summary = run_pipeline(
+        str(PETS_VIDEO),
+        target_text=PETS_TARGET,
+        max_frames=200,
+        progress=False,
+        recorder_factory=recorder_factory(path, PETS_TARGET),
+        adapter_factory=lambda pipeline: BackgroundAdapter(QUICK, pipeline),
+    )
+    # the trainer runs in another process: how many rounds finish within 200 frames depends on the machine
+    assert summary.swaps, "no round finished during the run"
+    session = Session(path)
+    assert session.count(TOPIC_SWAP) == len(summary.swaps)
+    assert [(f, s.weights_sha256) for f, s in sorted(session.swaps().items())] == summary.swaps
+    replayed = Replay(path).run(verify=True)
+    assert replayed.verified, replayed.first_difference
+    assert replayed.swaps == summary.swaps
+
+
+@needs_tud
+def test_a_damaged_swap_attachment_is_refused(tud_session, tmp_path):
+    out = tmp_path / "a.mcap"
+    Replay(tud_session, adapter_factory=lambda pipeline: SyncAdapter(QUICK, pipeline)).run(out, max_frames=45)
+    data = bytearray(out.read_bytes())
+    swap = Session(out).swaps()[40]
+    at = bytes(data).index(swap.checkpoint[-4096:])
+    data[at + 100] ^= 0xFF  # one byte of the weights, inside the attachment
+    broken = tmp_path / "broken.mcap"
+    broken.write_bytes(bytes(data))
+    with pytest.raises(SessionError, match="damaged or substituted|CRC|crc"):
+        Replay(broken).run()
+
+
+def test_adapt_options_are_checked_before_any_model_loads():
+    with pytest.raises(AdaptError, match="every_frames"):
+        OnlineConfig(every_frames=0)
+    result = CliRunner().invoke(main, ["run", str(PETS_VIDEO), "--adapt", "--adapt-steps", "0", "--max-frames", "1"])
+    assert result.exit_code != 0 and "steps" in result.output
+
+
+@needs_pets
+def test_adapt_needs_the_torch_extractor(tmp_path):
+    result = CliRunner().invoke(
+        main,
+        ["run", str(PETS_VIDEO), "--adapt", "--max-frames", "2", "--quiet", "--set", "extractor.backend=onnx"],
+    )
+    assert result.exit_code != 0 and "cannot take new weights" in result.output
