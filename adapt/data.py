@@ -17,8 +17,9 @@ crop's pixels in memory for the whole run. Instead:
   `loaded_batches` turns them, in plan order, into the `Batch` of `Crop`s that `Trainer.step` takes.
 
 Decoding is deterministic and workers run one torch / OpenCV thread, so the worker count never changes a
-result. A crop that does not decode comes back as a failure (not a worker traceback) and is raised in the
-main process as a `HarvestError` naming the file.
+result. Workers come from a fork server (`_worker_context`), so a script that starts them must guard its
+entry point with `if __name__ == "__main__":`. A crop that does not decode comes back as a failure (not a
+worker traceback) and is raised in the main process as a `HarvestError` naming the file.
 """
 
 from __future__ import annotations
@@ -158,9 +159,10 @@ def _init_worker(_worker_id: int) -> None:
 
 def _worker_context() -> multiprocessing.context.BaseContext:
     """Workers are forked from a fork server that imported this module and started no thread, not from the
-    trainer: a fork of a process whose OpenMP / OpenCV thread pools ran can hang in the child (OpenCV's
-    pool does, tested). The server starts once per process (about the time of importing torch), then each
-    worker is a cheap fork. Where there is no fork server (Windows), workers are spawned."""
+    trainer: a fork of a process whose OpenMP / OpenCV thread pools ran can hang in the child (here
+    `cv2.setNumThreads` did, in a worker forked from a pytest process). The server starts once per process
+    (about the time of importing torch), then each worker is a cheap fork. Where there is no fork server
+    (Windows), workers are spawned. Either way a script starting workers needs `if __name__ == "__main__":`."""
     if "forkserver" not in multiprocessing.get_all_start_methods():
         return multiprocessing.get_context("spawn")
     context = multiprocessing.get_context("forkserver")

@@ -168,8 +168,9 @@ class Rounds:
         vectors = self._embed(targets)
         mu = vectors.mean(axis=0)
         var = vectors.var(axis=0)
-        scale = np.sqrt(var) if self.reid.distance_scale == "std" else var
-        distances = maths.statistical_distances(vectors, mu, scale, self.reid.sigma_floor)
+        # Each crop's distance to the model of the *other* crops (leave-one-out): a crop's distance to a model
+        # fitted on it is biased low, and lambda_d must hold for crops the model has not seen.
+        distances = np.array([self._distance(np.delete(vectors, i, axis=0), vectors[i]) for i in range(len(vectors))])
         mu_d, var_d = float(distances.mean()), float(distances.var())
         spread = float(np.sqrt(var_d)) if self.reid.threshold_scale == "std" else var_d
         newest: dict[int, Crop] = {}
@@ -185,6 +186,11 @@ class Rounds:
             lambda_d=maths.threshold(mu_d, spread, self.reid.threshold_k),
             looks=looks,
         )
+
+    def _distance(self, others: np.ndarray, x: np.ndarray) -> float:
+        var = others.var(axis=0)
+        scale = np.sqrt(var) if self.reid.distance_scale == "std" else var
+        return float(maths.statistical_distances(x[None, :], others.mean(axis=0), scale, self.reid.sigma_floor)[0])
 
     def _checkpoint_bytes(self) -> bytes:
         """The weights as a `carpe adapt` checkpoint (tensors and plain values: loads with weights_only=True)."""

@@ -1,14 +1,15 @@
 """End to end: do the recorded sessions follow the target better with the adapted extractor?
 
-    python benchmarks/adapt_end_to_end.py [--steps 100]
+    python benchmarks/adapt_end_to_end.py [--steps 100] [--every 100 --round-steps 20]
 
 Takes out/pets.mcap and out/tud.mcap (recorded by `carpe run --record`; recorded here when missing),
 harvests each (`carpe harvest`), fine-tunes one extractor per session on the crops of its first half
 (`carpe adapt`, defaults), then replays each session from its tracks twice: with the original extractor
 (`carpe replay --from-stage extractor`) and with the adapted one (`--set extractor.weights=...`), so that
 both see the same recorded JPEG frames. Prints the target figures of both against the ground truth
-(F1, visible frames correct, wrong %, re-ID delay). Target (adapt issue): better F1 or re-ID delay on at
-least one sequence, worse on none.
+(F1, visible frames correct, wrong %, re-ID delay). Then a third replay adapts online, in the loop
+(`carpe replay --adapt`: a round of `--round-steps` steps after every `--every` frames, each swap re-calibrating
+the re-identifier). Target (adapt issue): better F1 or re-ID delay on at least one sequence, worse on none.
 """
 
 from __future__ import annotations
@@ -20,6 +21,7 @@ from pathlib import Path
 
 from adapt.evaluate import split_harvest
 from adapt.harvest import harvest_session, read_harvest, write_harvest
+from adapt.online import OnlineConfig, SyncAdapter
 from adapt.trainer import TrainConfig, adapt_offline
 from replay.engine import Replay
 from replay.metrics import evaluate, format_table, load_mot_gt, load_mot_others
@@ -37,7 +39,10 @@ GT = {
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--steps", type=int, default=100)
+    parser.add_argument("--every", type=int, default=100)
+    parser.add_argument("--round-steps", type=int, default=20)
     args = parser.parse_args()
+    online = OnlineConfig(every_frames=args.every, steps=args.round_steps)
     with tempfile.TemporaryDirectory() as folder:
         folder = Path(folder)
         for name, (gt_path, ids) in GT.items():
@@ -54,6 +59,9 @@ def main() -> int:
             for label, overrides in (("original", []), ("adapted", [f"extractor.weights={weights}"])):
                 summary = Replay(path, overrides, from_stage="extractor").run(progress=True)
                 results[label] = evaluate(summary.decisions, gt, fps, summary.frames, others=others)
+            summary = Replay(path, adapter_factory=lambda pipeline: SyncAdapter(online, pipeline)).run(progress=True)
+            results["online"] = evaluate(summary.decisions, gt, fps, summary.frames, others=others)
+            print(f"{name}: online swaps at frames {[frame for frame, _ in summary.swaps]}")
             print(f"{name}: {frames} frames, adapted on the crops of frames < {frames // 2}, replayed from tracks")
             print(format_table(results))
     return 0
