@@ -64,7 +64,10 @@ class OnlineConfig:
     min_distractors: int = 8
     calibration_crops: int = 16  # newest target crops re-embedded to re-calibrate the re-identifier
     max_rounds: int = 0  # 0: no limit
-    train: TrainConfig = field(default_factory=lambda: TrainConfig(steps=1))  # lr, regulariser, seed, threads
+    recalibrate: bool = True  # re-estimate the re-identifier's statistics under each new weights (False: ablation)
+    # Online rounds train only the last OSNet block and the head (`train_blocks="last"`): each swap moves the
+    # embedding space less, and the re-identifier's gates, tuned on the original, fit better (README, measured).
+    train: TrainConfig = field(default_factory=lambda: TrainConfig(steps=1, train_blocks="last"))
     harvest: HarvestConfig = field(default_factory=HarvestConfig)
 
     def __post_init__(self) -> None:
@@ -89,7 +92,7 @@ class RoundResult:
     """What a round hands back: a WeightSwap without the frame it will apply to."""
 
     checkpoint: bytes
-    recalibration: Recalibration
+    recalibration: Recalibration | None
     round: int
     steps: int
     loss: float
@@ -144,7 +147,7 @@ class Rounds:
         self.rounds += 1
         return RoundResult(
             checkpoint=self._checkpoint_bytes(),
-            recalibration=self.recalibration(),
+            recalibration=self.recalibration() if config.recalibrate else None,
             round=self.rounds,
             steps=self.trainer.steps_done,
             loss=float(np.mean(losses)),

@@ -1,6 +1,6 @@
 """End to end: do the recorded sessions follow the target better with the adapted extractor?
 
-    python benchmarks/adapt_end_to_end.py [--steps 100] [--every 100 --round-steps 20]
+    python benchmarks/adapt_end_to_end.py [--steps 100] [--every 100 --round-steps 20 --online-train-blocks last --no-recalibrate]
 
 Takes out/pets.mcap and out/tud.mcap (recorded by `carpe run --record`; recorded here when missing),
 harvests each (`carpe harvest`), fine-tunes one extractor per session on the crops of its first half
@@ -15,6 +15,7 @@ the re-identifier). Target (adapt issue): better F1 or re-ID delay on at least o
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import sys
 import tempfile
 from pathlib import Path
@@ -41,8 +42,13 @@ def main() -> int:
     parser.add_argument("--steps", type=int, default=100)
     parser.add_argument("--every", type=int, default=100)
     parser.add_argument("--round-steps", type=int, default=20)
+    parser.add_argument("--online-train-blocks", choices=("all", "last"), default="last")
+    parser.add_argument("--no-recalibrate", action="store_true", help="Online swaps leave the re-identifier as is.")
     args = parser.parse_args()
-    online = OnlineConfig(every_frames=args.every, steps=args.round_steps)
+    train = dataclasses.replace(OnlineConfig().train, train_blocks=args.online_train_blocks)
+    online = OnlineConfig(
+        every_frames=args.every, steps=args.round_steps, train=train, recalibrate=not args.no_recalibrate
+    )
     with tempfile.TemporaryDirectory() as folder:
         folder = Path(folder)
         for name, (gt_path, ids) in GT.items():

@@ -248,7 +248,7 @@ class Pipeline:
                 raise ValueError(f"extractor {self.config.extractor.model}: only the torch backend takes new weights")
             extractor.swap_weights(swap.checkpoint, swap.weights_sha256)
         for follower in (self.follower, self.baseline):
-            if follower is not None:
+            if follower is not None and swap.recalibration is not None:
                 follower.state = CarpeId.recalibrate(follower.state, swap.recalibration)
 
     def latency_summary(self) -> dict[str, float]:

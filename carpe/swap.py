@@ -63,7 +63,7 @@ class WeightSwap:
 
     frame: int
     checkpoint: bytes
-    recalibration: Recalibration
+    recalibration: Recalibration | None  # None: the swap leaves the re-identifier as it is (an ablation)
     round: int  # 1 for the first swap of a run
     steps: int  # training steps behind these weights, all rounds together
     loss: float  # mean loss of the round's steps

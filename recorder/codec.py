@@ -244,8 +244,7 @@ def state_from_pb(msg: pb.ReidState) -> tuple[ReidState, bool]:
 
 
 def swap_to_pb(swap: WeightSwap, stamp_ns: int) -> pb.WeightSwap:
-    calibration = swap.recalibration
-    return pb.WeightSwap(
+    msg = pb.WeightSwap(
         frame=swap.frame,
         stamp_ns=stamp_ns,
         weights_sha256=swap.weights_sha256,
@@ -256,13 +255,13 @@ def swap_to_pb(swap: WeightSwap, stamp_ns: int) -> pb.WeightSwap:
         targets=swap.targets,
         distractors=swap.distractors,
         trained_until=swap.trained_until,
-        mu=_f64_bytes(calibration.mu),
-        var=_f64_bytes(calibration.var),
-        mu_d=calibration.mu_d,
-        var_d=calibration.var_d,
-        lambda_d=calibration.lambda_d,
-        looks=[pb.DistractorLook(track_id=track_id, look=_f64_bytes(look)) for track_id, look in calibration.looks],
     )
+    calibration = swap.recalibration
+    if calibration is not None:  # else mu stays empty: the swap does not re-calibrate
+        msg.mu, msg.var = _f64_bytes(calibration.mu), _f64_bytes(calibration.var)
+        msg.mu_d, msg.var_d, msg.lambda_d = calibration.mu_d, calibration.var_d, calibration.lambda_d
+        msg.looks.extend(pb.DistractorLook(track_id=i, look=_f64_bytes(look)) for i, look in calibration.looks)
+    return msg
 
 
 def swap_from_pb(msg: pb.WeightSwap, checkpoint: bytes) -> WeightSwap:
@@ -277,7 +276,9 @@ def swap_from_pb(msg: pb.WeightSwap, checkpoint: bytes) -> WeightSwap:
             var_d=msg.var_d,
             lambda_d=msg.lambda_d,
             looks=tuple((entry.track_id, _f64_array(entry.look)) for entry in msg.looks),
-        ),
+        )
+        if msg.mu
+        else None,
         round=msg.round,
         steps=msg.steps,
         loss=msg.loss,

@@ -5,7 +5,7 @@ from __future__ import annotations
 from collections import Counter
 
 from carpe.config import PipelineConfig
-from recorder.writer import TOPIC_DROPPED
+from recorder.writer import TOPIC_DROPPED, TOPIC_SWAP
 from replay.session import Session
 
 
@@ -61,6 +61,11 @@ def session_info(session: Session) -> dict:
             name: {"sha256": sha, "attached": any(a.startswith(f"models/{name}/") for a in attached)}
             for name, sha in sorted(session.models.items())
         },
+        # online adaptation (`carpe run --adapt`): the weight swaps, without reading their weights
+        "swaps": [
+            {"frame": m.frame, "weights_sha256": m.weights_sha256, "round": m.round, "steps": m.steps, "loss": m.loss}
+            for _, _, m in session.messages([TOPIC_SWAP])
+        ],
         "attachments": [{"name": a.name, "media_type": a.media_type, "bytes": a.size} for a in session.attachments],
         "config": config.to_dict(),
         "config_changes": _non_default(config.to_dict(), PipelineConfig().to_dict()),
@@ -82,8 +87,13 @@ def format_info(info: dict) -> str:
         + ", ".join(f"{k} {v}" for k, v in target["by_source"].items())
         + f"; {target['reidentifications']} re-identifications",
         "  events      " + (", ".join(f"{k} {v}" for k, v in target["events"].items()) or "none"),
-        "  channels",
     ]
+    if info["swaps"]:
+        lines.append(
+            f"  adaptation  {len(info['swaps'])} weight swap(s): "
+            + ", ".join(f"frame {s['frame']} ({s['weights_sha256'][:12]}, {s['steps']} steps)" for s in info["swaps"])
+        )
+    lines.append("  channels")
     width = max((len(c["topic"]) for c in info["channels"]), default=10)
     for channel in info["channels"]:
         lines.append(f"    {channel['topic']:<{width}}  {channel['messages']:>7}  {channel['schema']}")

@@ -3,6 +3,9 @@ and replayed exactly; the re-identifier re-calibrated to each swap."""
 
 from __future__ import annotations
 
+import dataclasses
+import time
+
 import numpy as np
 import pytest
 from click.testing import CliRunner
@@ -77,6 +80,8 @@ def test_swap_round_trips_through_its_message_and_refuses_other_bytes():
     assert codec.swap_from_pb(message, b"weights") == swap
     with pytest.raises(ValueError, match="damaged or substituted"):
         codec.swap_from_pb(message, b"other weights")
+    plain = dataclasses.replace(swap, recalibration=None)  # the no-re-calibration ablation
+    assert codec.swap_from_pb(codec.swap_to_pb(plain, 0), b"weights") == plain
 
 
 @needs_tud
@@ -102,6 +107,8 @@ def test_replay_adapt_is_deterministic_and_its_output_replays_exactly(tud_sessio
     assert Replay(tmp_path / "a.mcap").run(verify=True).verified
     from_tracks = Replay(tmp_path / "a.mcap", from_stage="extractor").run(verify=True)
     assert from_tracks.swaps == first.swaps
+    info = CliRunner().invoke(main, ["info", str(tmp_path / "a.mcap")]).output
+    assert f"adaptation  2 weight swap(s): frame 40 ({swaps[40].weights_sha256[:12]}, 3 steps)" in info
     # ... while the plain session replays without any swap
     assert Replay(tud_session).run(max_frames=100).swaps == []
 
@@ -109,16 +116,28 @@ def test_replay_adapt_is_deterministic_and_its_output_replays_exactly(tud_sessio
 @needs_pets
 def test_live_run_with_background_adaptation_records_swaps_that_replay_verifies(tmp_path):
     path = tmp_path / "live.mcap"
+    first_swap: list[int] = []
+
+    def paced(result):
+        # A camera delivers frames at its rate and the loop idles in between; a video file does not. Pace the
+        # loop a little, as a camera would, so that the lowest-priority trainer gets some CPU on a busy machine.
+        time.sleep(0.02)
+        if result.swap is not None and not first_swap:
+            first_swap.append(result.frame.index)
+        if first_swap and result.frame.index >= first_swap[0] + 10:
+            raise KeyboardInterrupt  # stop as Ctrl-C does: the recording is closed properly
+
     summary = run_pipeline(
         str(PETS_VIDEO),
         target_text=PETS_TARGET,
-        max_frames=200,
         progress=False,
         recorder_factory=recorder_factory(path, PETS_TARGET),
         adapter_factory=lambda pipeline: BackgroundAdapter(QUICK, pipeline),
+        on_frame=paced,
     )
-    # the trainer runs in another process: how many rounds finish within 200 frames depends on the machine
-    assert summary.swaps, "no round finished during the run"
+    # the trainer runs in another process: which frame its first swap lands on depends on the machine
+    assert summary.swaps, "no round finished during the whole video"
+    assert summary.interrupted and summary.frames == first_swap[0] + 11
     session = Session(path)
     assert session.count(TOPIC_SWAP) == len(summary.swaps)
     assert [(f, s.weights_sha256) for f, s in sorted(session.swaps().items())] == summary.swaps
