@@ -93,7 +93,8 @@ class ReidConfig:
     # lambda_d (0 = the paper: always update).
     update_gate: float = 1.5
     # Drop the kept MOT ID (treat the target as lost) after this many consecutive frames in which its
-    # distance exceeds drop_gate * lambda_d (0 = the paper: trust the MOT ID unconditionally).
+    # distance exceeds drop_gate * lambda_d (0 = the paper: trust the MOT ID unconditionally). Armed after
+    # warmup_updates model updates, as re-identification is.
     drop_gate: float = 1.2
     drop_frames: int = 3
     # Adopt only if the best candidate's distance is at most this fraction of the second best's

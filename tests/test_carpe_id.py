@@ -118,6 +118,23 @@ def test_drop_gate_releases_a_wrong_identity(warm):
     assert state.blacklisted_ids == {2}
 
 
+def test_drop_gate_waits_for_the_warm_up():
+    """A lambda_d from the first few distances is no ground to drop on: before warmup_updates model updates the
+    kept ID stays kept however far it is; from then on the gate is armed."""
+    reid = CarpeId(paper_reid(sigma_floor=0.01, warmup_updates=5, drop_gate=1.2, drop_frames=1, update_gate=0.0))
+    rng = np.random.default_rng(3)
+    target, stranger = person(10), person(40)
+    state = CarpeId.select(ReidState(), 1)
+    state, outcomes = run(reid, state, [[(1, noisy(target, rng), 0)] for _ in range(3)])
+    assert state.warm and state.updates == 3  # lambda_d exists, the warm-up is not over
+    state, outcomes = run(reid, state, [[(1, noisy(stranger, rng), 0)]])
+    assert outcomes[0].event == "kept" and outcomes[0].distance > 1.2 * outcomes[0].threshold
+    state, _ = run(reid, state, [[(1, noisy(target, rng), 0)] for _ in range(20)])
+    assert state.updates == 24
+    state, outcomes = run(reid, state, [[(1, noisy(stranger, rng), 0)]])
+    assert outcomes[0].event == "drop"
+
+
 def test_without_the_update_gate_the_paper_absorbs_a_stranger(warm):
     """Why update_gate exists: the paper updates the model with whatever the kept ID shows, and one
     stranger frame inflates sigma so much that the stranger's distance falls under lambda_d in 3 frames."""

@@ -259,7 +259,10 @@ class CarpeId:
                 target, source, event = tracked, "mot", "init"
             else:
                 strikes = state.strikes
-                gate = cfg.drop_gate * state.lambda_d if (cfg.drop_gate > 0 and state.warm) else math.inf
+                # like re-identification, the gate waits for the warm-up: a lambda_d from a few distances is too
+                # tight to drop on (adapted extractors, whose first distances are alike, tripped it at frame 3)
+                armed = cfg.drop_gate > 0 and state.warm and state.updates >= cfg.warmup_updates
+                gate = cfg.drop_gate * state.lambda_d if armed else math.inf
                 strikes = strikes + 1 if dists[row[tracked]] > gate else 0
                 if strikes >= cfg.drop_frames:
                     state = self._drop(state)
