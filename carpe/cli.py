@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import functools
 import json
 import os
 import sys
@@ -51,6 +52,46 @@ def _fail_cleanly(function):
                 raise  # the full traceback, for bug reports
             raise CarpeError(str(error)) from error
 
+    return wrapper
+
+
+def _adapt_options(command):
+    """The options of an online adaptation (`carpe run --adapt`, `carpe replay --adapt`), as one `adapt` dict."""
+    options = [
+        click.option(
+            "--adapt-every", type=int, default=100, show_default=True, help="With --adapt: frames between rounds."
+        ),
+        click.option("--adapt-steps", type=int, default=20, show_default=True, help="With --adapt: steps per round."),
+        click.option(
+            "--adapt-rounds",
+            type=int,
+            default=0,
+            show_default=True,
+            help="With --adapt: at most this many rounds (0: no limit).",
+        ),
+        click.option(
+            "--adapt-train-blocks",
+            type=click.Choice(["last", "all"]),
+            default="last",
+            show_default=True,
+            help="With --adapt: the OSNet blocks trained.",
+        ),
+        click.option(
+            "--adapt-recalibrate/--adapt-no-recalibrate",
+            default=True,
+            show_default=True,
+            help="With --adapt: re-estimate the re-identifier's statistics at each swap.",
+        ),
+    ]
+    names = ("adapt_every", "adapt_steps", "adapt_rounds", "adapt_train_blocks", "adapt_recalibrate")
+
+    @functools.wraps(command)
+    def wrapper(*args, **kwargs):
+        kwargs["adapt"] = {name.removeprefix("adapt_"): kwargs.pop(name) for name in names}
+        return command(*args, **kwargs)
+
+    for option in reversed(options):
+        wrapper = option(wrapper)
     return wrapper
 
 
@@ -116,12 +157,8 @@ def main() -> None:
 @click.option(
     "--episode", type=int, default=None, help="For a LeRobot dataset SOURCE: the episode (default: its only one)."
 )
-@click.option("--adapt", "adapt_online", is_flag=True, help="Fine-tune the extractor online on harvested crops.")
-@click.option("--adapt-every", type=int, default=100, show_default=True, help="With --adapt: frames between rounds.")
-@click.option("--adapt-steps", type=int, default=20, show_default=True, help="With --adapt: trainer steps per round.")
-@click.option(
-    "--adapt-rounds", type=int, default=0, show_default=True, help="With --adapt: at most this many (0: no limit)."
-)
+@click.option("--adapt", "adapt_online", is_flag=True, help="Fine-tune the extractor online, in a background process.")
+@_adapt_options
 @click.option("--quiet", is_flag=True, help="No progress bar.")
 @_fail_cleanly
 def run(
@@ -145,9 +182,7 @@ def run(
     camera_key,
     episode,
     adapt_online,
-    adapt_every,
-    adapt_steps,
-    adapt_rounds,
+    adapt,
     quiet,
 ):
     """Run the live pipeline on SOURCE: a video file, an image-sequence folder, a camera index, a ROS 2 bag (.mcap)
@@ -173,9 +208,7 @@ def run(
         progress=not quiet,
         with_baseline=bool(baseline_path or ground_truth is not None),
         recorder_factory=recorder_factory,
-        adapter_factory=_adapter_factory("background", adapt_every, adapt_steps, adapt_rounds)
-        if adapt_online
-        else None,
+        adapter_factory=_adapter_factory("background", adapt) if adapt_online else None,
     )
     click.echo(summary.describe())
     if summary.interrupted:
@@ -190,11 +223,20 @@ def run(
         click.echo(format_table(results))
 
 
-def _adapter_factory(kind: str, every: int, steps: int, rounds: int):
+def _adapter_factory(kind: str, adapt: dict):
     """pipeline -> the online adapter of `carpe run --adapt` ("background") or `carpe replay --adapt` ("sync")."""
+    import dataclasses
+
     from adapt.online import BackgroundAdapter, OnlineConfig, SyncAdapter
 
-    config = OnlineConfig(every_frames=every, steps=steps, max_rounds=rounds)  # checked now, before any model loads
+    train = dataclasses.replace(OnlineConfig().train, train_blocks=adapt["train_blocks"])
+    config = OnlineConfig(  # checked now, before any model loads
+        every_frames=adapt["every"],
+        steps=adapt["steps"],
+        max_rounds=adapt["rounds"],
+        train=train,
+        recalibrate=adapt["recalibrate"],
+    )
     adapter = BackgroundAdapter if kind == "background" else SyncAdapter
     return lambda pipeline: adapter(config, pipeline)
 
@@ -269,11 +311,7 @@ def recover(broken, fixed, quiet):
     is_flag=True,
     help="Re-run online adaptation in the loop (deterministic) instead of applying the recorded weight swaps.",
 )
-@click.option("--adapt-every", type=int, default=100, show_default=True, help="With --adapt: frames between rounds.")
-@click.option("--adapt-steps", type=int, default=20, show_default=True, help="With --adapt: trainer steps per round.")
-@click.option(
-    "--adapt-rounds", type=int, default=0, show_default=True, help="With --adapt: at most this many (0: no limit)."
-)
+@_adapt_options
 @click.option("--quiet", is_flag=True, help="No progress bar.")
 @_fail_cleanly
 def replay(
@@ -285,9 +323,7 @@ def replay(
     verify,
     max_frames,
     adapt_online,
-    adapt_every,
-    adapt_steps,
-    adapt_rounds,
+    adapt,
     quiet,
 ):
     """Replay SESSION through a variant, from the earliest stage the variant changes.
@@ -295,7 +331,7 @@ def replay(
     A session recorded with `carpe run --adapt` replays with its recorded weight swaps; --adapt trains anew."""
     from replay.engine import Replay
 
-    adapter_factory = _adapter_factory("sync", adapt_every, adapt_steps, adapt_rounds) if adapt_online else None
+    adapter_factory = _adapter_factory("sync", adapt) if adapt_online else None
     job = Replay(session, list(overrides), config_path, from_stage, adapter_factory=adapter_factory)
     click.echo(job.plan.describe())
     summary = job.run(out_path, verify=verify, progress=not quiet, max_frames=max_frames)

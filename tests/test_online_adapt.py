@@ -174,3 +174,18 @@ def test_adapt_needs_the_torch_extractor(tmp_path):
         ["run", str(PETS_VIDEO), "--adapt", "--max-frames", "2", "--quiet", "--set", "extractor.backend=onnx"],
     )
     assert result.exit_code != 0 and "cannot take new weights" in result.output
+
+
+@needs_tud
+def test_replay_adapt_options_from_the_command_line(tud_session, tmp_path):
+    out = tmp_path / "plain.mcap"
+    args = ["replay", str(tud_session), "--adapt", "--adapt-every", "40", "--adapt-steps", "2", "--max-frames", "45"]
+    result = CliRunner().invoke(main, [*args, "--adapt-no-recalibrate", "--adapt-train-blocks", "all", "--quiet"])
+    assert result.exit_code == 0, result.output
+    result = CliRunner().invoke(main, [*args, "--adapt-no-recalibrate", "--out", str(out), "--quiet"])
+    assert result.exit_code == 0, result.output
+    assert "adaptation: 1 weight swap(s) applied at frame 40" in result.output
+    swap = Session(out).swaps()[40]
+    assert swap.recalibration is None  # the ablation: the re-identifier keeps its statistics
+    result = CliRunner().invoke(main, ["replay", str(out), "--verify", "--quiet"])
+    assert result.exit_code == 0 and "verify: OK" in result.output
