@@ -11,6 +11,9 @@ for the original extractor and each variant (`adapt_offline` with TrainConfig(st
     frames 0-399), over the TUD-Stadtmitte people (never seen) and over Market-1501 crop views;
   - the mean cosine between the adapted and the original embeddings of the TUD crops, and the median
     training step time.
+Then the same on TUD-Stadtmitte: trained on its first half (frames < 89, the target is gt person 2), plasticity
+as gt person 2 against the other TUD people on frames >= 89 (clear crops every 5 frames, and every frame with
+occluded crops too), forgetting over the PETS people and Market-1501.
 Targets (adapt issue): plasticity higher than the original; forgetting drops by at most 0.02 AUC.
 """
 
@@ -47,6 +50,8 @@ SESSIONS = {
     "tud": (DATA / "tud-stadtmitte" / "TUD-Stadtmitte.mp4", "box:181,95,76,227@0", ROOT / "out" / "tud.mcap"),
 }
 SPLIT = 400
+TUD_SPLIT = 89  # half of TUD-Stadtmitte's 179 frames
+TUD_TARGET = "2"
 
 
 def session(name: str) -> Path:
@@ -112,13 +117,61 @@ def main() -> int:
             out = folder / f"{len(rows)}.pt"
             report = adapt_offline([folder / "train"], out, TrainConfig(**{"steps": args.steps, **parse_variant(text)}))
             rows[text] = (figures(load_adapted(out)), 1000 * float(np.median(report.step_seconds)))
+        print_rows(f"PETS09 harvest: {len(train)} training crops (frames < {SPLIT}), {args.steps} steps", rows)
+
+        # TUD-Stadtmitte: adapted on its own first half; forgetting measured on PETS and Market people
+        harvest_session(tud, folder / "tud-all", progress=True)
+        tud_train, _, _ = split_harvest(read_harvest(folder / "tud-all"), TUD_SPLIT)
+        write_harvest(tud_train, folder / "tud-train")
+        tud_later = gt_person_crops(
+            tud,
+            DATA / "tud-stadtmitte" / "gt" / "gt.txt",
+            {str(i): (i,) for i in range(1, 11)},
+            frames=range(TUD_SPLIT, 179),
+        )
+        tud_target = tud_later.pop(TUD_TARGET)
+        # the clear crops above are few (the target soon leaves) and already perfectly apart: also every frame,
+        # occluded crops included
+        tud_every = gt_person_crops(
+            tud,
+            DATA / "tud-stadtmitte" / "gt" / "gt.txt",
+            {str(i): (i,) for i in range(1, 11)},
+            frames=range(TUD_SPLIT, 179),
+            spacing=1,
+            max_overlap=1.0,
+        )
+        tud_every_target = tud_every.pop(TUD_TARGET)
+        pets_all = {**others, "1": target}
+
+        def tud_figures(model) -> dict[str, float]:
+            return {
+                "plasticity gt": embedding_auc(
+                    embed(model, tud_target), embed(model, [c for v in tud_later.values() for c in v])
+                ),
+                "plasticity all frames": embedding_auc(
+                    embed(model, tud_every_target), embed(model, [c for v in tud_every.values() for c in v])
+                ),
+                "forget PETS people": forgetting_auc(model, pets_all),
+                "forget Market": forgetting_auc(model, market),
+            }
+
+        tud_rows = {"original": (tud_figures(base), None)}
+        for text in args.variants:
+            out = folder / f"tud-{len(tud_rows)}.pt"
+            config = TrainConfig(**{"steps": args.steps, **parse_variant(text)})
+            report = adapt_offline([folder / "tud-train"], out, config)
+            tud_rows[text] = (tud_figures(load_adapted(out)), 1000 * float(np.median(report.step_seconds)))
+        print_rows(f"TUD harvest: {len(tud_train)} training crops (frames < {TUD_SPLIT}), {args.steps} steps", tud_rows)
+    return 0
+
+
+def print_rows(title: str, rows: dict) -> None:
     names = list(rows["original"][0])
-    print(f"PETS09 harvest: {len(train)} training crops (frames < {SPLIT}), {args.steps} steps")
+    print(title)
     print(f"  {'variant':<34}" + "".join(f"{n:>22}" for n in names) + f"{'ms/step':>10}")
     for text, (values, step_ms) in rows.items():
         cells = "".join(f"{values[n]:>22.4f}" for n in names)
         print(f"  {text:<34}{cells}{'' if step_ms is None else f'{step_ms:>10.0f}'}")
-    return 0
 
 
 if __name__ == "__main__":
