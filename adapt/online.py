@@ -14,8 +14,9 @@ it), used by `carpe run --adapt` (`run_pipeline(adapter_factory=...)`) and `carp
 
 A round (`Rounds.train_round`) makes `steps` trainer steps on batches drawn from the memory (adapt.memory),
 then re-calibrates the re-identifier to the new weights (see carpe.swap): the newest `calibration_crops`
-target crops are embedded by the new model, their mean and variance are the new target model, their eq. (1)
-distances to it give mu_d, var_d and lambda_d, and the newest crop of each distractor track gives its look.
+target crops are embedded by the new model, their mean and variance are the new target model, their
+leave-one-out eq. (1) distances (each crop against the model of the others) give mu_d, var_d and lambda_d,
+and the newest crop of each distractor track gives its look.
 Crops are harvested as `carpe harvest` does (adapt.harvest: trusted frames only, with the quality gates).
 """
 
@@ -353,10 +354,10 @@ class BackgroundAdapter:
         self._rounds += 1
 
     def close(self) -> None:
-        if self._process.is_alive():
+        if self._process.is_alive() and not self._in_flight:
             self._inbox.put(None)
             self._process.join(timeout=5)
-        if self._process.is_alive():  # mid-round: its result would be dropped anyway
+        if self._process.is_alive():  # mid-round: its result would be dropped anyway, so do not wait for it
             self._process.terminate()
             self._process.join(timeout=5)
         for q in (self._inbox, self._outbox):

@@ -158,3 +158,37 @@ def test_an_unwritable_record_path_is_a_clear_error(tmp_path):
         return  # running as root: permissions do not stop us
     result = CliRunner().invoke(main, ["run", str(PETS_VIDEO), "--record", str(locked / "s.mcap")])
     assert result.exit_code == 1 and "cannot create" in result.output
+
+
+def _children(pid: int) -> list[int]:
+    with open(f"/proc/{pid}/task/{pid}/children") as file:
+        return [int(child) for child in file.read().split()]
+
+
+def _alive(pid: int) -> bool:
+    try:
+        with open(f"/proc/{pid}/stat") as file:
+            return file.read().split(") ")[-1][0] != "Z"  # a zombie has exited
+    except FileNotFoundError:
+        return False
+
+
+@pytest.mark.skipif(not Path("/proc/self/task").is_dir(), reason="needs /proc to list child processes")
+def test_sigterm_stops_an_adapting_run_and_its_trainer(tmp_path):
+    path = tmp_path / "adapting.mcap"
+    process = _start(path, "--adapt", "--adapt-every", "40", "--adapt-steps", "3")
+    _wait_for_size(path, 30 * CHUNK, process)
+    children = _children(process.pid)
+    assert children  # the trainer process (and multiprocessing's resource tracker)
+    process.send_signal(signal.SIGTERM)
+    out, err = process.communicate(timeout=60)
+    assert process.returncode == 143, err
+    session = Session(path)
+    assert session.recording["ended"] == "stopped by SIGTERM"
+    summary = Replay(path).run(verify=True)  # with whatever swaps happened before the stop
+    assert summary.verified, summary.first_difference
+    assert len(summary.swaps) == len(session.swaps())
+    deadline = time.monotonic() + 15
+    while any(_alive(pid) for pid in children) and time.monotonic() < deadline:
+        time.sleep(0.1)
+    assert not any(_alive(pid) for pid in children), "the trainer outlived the run"
