@@ -26,9 +26,7 @@ from __future__ import annotations
 
 import contextlib
 import copy
-import json
 import multiprocessing
-import sys
 from collections.abc import Iterable, Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -39,11 +37,10 @@ import numpy as np
 import torch
 from torch.utils.data import DataLoader, Dataset
 
-from adapt.harvest import CROPS, JSONL, Crop, HarvestError
+from adapt.harvest import Crop, HarvestError, harvest_records
 from adapt.memory import Batch, Memory
 
 PREFETCH = 2  # batches in flight per worker (the DataLoader's prefetch_factor)
-_PLACEHOLDER = np.zeros((1, 1, 3), dtype=np.uint8)  # to check a record with Crop.from_record, nothing decoded
 _JPEG_START, _JPEG_END = b"\xff\xd8\xff", b"\xff\xd9"
 
 
@@ -77,24 +74,10 @@ def _check_jpeg(path: Path, where: str) -> None:
 
 def read_index(harvest_dir: str | Path, start: int = 0) -> list[CropRef]:
     """The crops of a written harvest as refs, in record order, numbered from `start`; no image is decoded."""
-    harvest_dir = Path(harvest_dir)
-    path = harvest_dir / JSONL
-    if not path.is_file():
-        raise HarvestError(f"{harvest_dir} is not a harvest (no {JSONL})")
     refs = []
-    with path.open(encoding="utf-8") as lines:
-        for number, line in enumerate(lines, start=1):
-            where = f"{path}:{number}"
-            try:
-                record = json.loads(line)
-                crop = Crop.from_record(record, _PLACEHOLDER)  # the checks read_harvest makes, on the record
-                crop_path = harvest_dir / CROPS / record["image"]
-                for field in ("session", "session_sha256"):  # one string per session, not one per crop
-                    record[field] = sys.intern(record[field])
-            except (ValueError, KeyError, TypeError) as error:
-                raise HarvestError(f"{where}: not a crop record ({type(error).__name__}: {error})") from None
-            _check_jpeg(crop_path, where)
-            refs.append(CropRef(start + len(refs), str(crop_path), record, crop.label, crop.key))
+    for where, crop, record, crop_path in harvest_records(harvest_dir):
+        _check_jpeg(crop_path, where)
+        refs.append(CropRef(start + len(refs), str(crop_path), record, crop.label, crop.key))
     return refs
 
 

@@ -24,6 +24,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import shutil
+import sys
 import tempfile
 from collections import Counter
 from collections.abc import Iterable, Iterator
@@ -471,20 +472,38 @@ def write_harvest(crops: Iterable[Crop], out_dir: str | Path, config: HarvestCon
     return summary
 
 
-def read_harvest(out_dir: str | Path) -> list[Crop]:
-    """The crops of a written harvest, in the order they were written (images decoded from their JPEG files)."""
+_NO_PIXELS = np.zeros((1, 1, 3), dtype=np.uint8)  # to check a record with Crop.from_record, nothing decoded
+
+
+def harvest_records(out_dir: str | Path) -> Iterator[tuple[str, Crop, dict[str, Any], Path]]:
+    """Each record of a written harvest, in order, checked as a Crop without its pixels:
+    (where, e.g. "DIR/harvest.jsonl:3"; the crop; its JSON record; its JPEG file). Nothing is decoded."""
     out_dir = Path(out_dir)
     path = out_dir / JSONL
     if not path.is_file():
         raise HarvestError(f"{out_dir} is not a harvest (no {JSONL})")
-    crops = []
     with path.open(encoding="utf-8") as lines:
         for number, line in enumerate(lines, start=1):
-            record = json.loads(line)
-            image = cv2.imread(str(out_dir / CROPS / record["image"]), cv2.IMREAD_COLOR)
-            if image is None:
-                raise HarvestError(f"{path}:{number}: image {record['image']} is missing or does not decode")
-            crops.append(Crop.from_record(record, image))
+            where = f"{path}:{number}"
+            try:
+                record = json.loads(line)
+                for field in ("session", "session_sha256"):  # one string per session, not one per crop
+                    record[field] = sys.intern(record[field])
+                crop = Crop.from_record(record, _NO_PIXELS)  # after interning: crop.key shares the string
+                crop_path = out_dir / CROPS / record["image"]
+            except (ValueError, KeyError, TypeError) as error:
+                raise HarvestError(f"{where}: not a crop record ({type(error).__name__}: {error})") from None
+            yield where, crop, record, crop_path
+
+
+def read_harvest(out_dir: str | Path) -> list[Crop]:
+    """The crops of a written harvest, in the order they were written (images decoded from their JPEG files)."""
+    crops = []
+    for where, _, record, crop_path in harvest_records(out_dir):
+        image = cv2.imread(str(crop_path), cv2.IMREAD_COLOR)
+        if image is None:
+            raise HarvestError(f"{where}: image {record['image']} is missing or does not decode")
+        crops.append(Crop.from_record(record, image))
     return crops
 
 

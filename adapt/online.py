@@ -88,23 +88,6 @@ class OnlineConfig:
 # -- a training round ------------------------------------------------------------------------------------
 
 
-@dataclass(frozen=True)
-class RoundResult:
-    """What a round hands back: a WeightSwap without the frame it will apply to."""
-
-    checkpoint: bytes
-    recalibration: Recalibration | None
-    round: int
-    steps: int
-    loss: float
-    targets: int
-    distractors: int
-    trained_until: int
-
-    def swap_at(self, frame: int) -> WeightSwap:
-        return WeightSwap(frame=frame, **{f.name: getattr(self, f.name) for f in dataclasses.fields(self)})
-
-
 class Rounds:
     """The trainer, its memory and batch generator, and the rounds made so far (one per process)."""
 
@@ -137,7 +120,8 @@ class Rounds:
         distractors = len(self.memory.reservoir.items("distractor"))
         return targets >= self.config.min_targets and distractors >= self.config.min_distractors
 
-    def train_round(self) -> RoundResult:
+    def train_round(self, next_frame: int) -> WeightSwap:
+        """A round; its swap names `next_frame`, the earliest it can apply to (the adapter sets the actual one)."""
         config = self.config
         targets = len(self.memory.reservoir.items("target"))
         distractors = len(self.memory.reservoir.items("distractor"))
@@ -146,7 +130,8 @@ class Rounds:
             for _ in range(config.steps)
         ]
         self.rounds += 1
-        return RoundResult(
+        return WeightSwap(
+            frame=next_frame,
             checkpoint=self._checkpoint_bytes(),
             recalibration=self.recalibration() if config.recalibrate else None,
             round=self.rounds,
@@ -248,20 +233,20 @@ class SyncAdapter:
         self.config = config
         self.rounds = Rounds(config, _base_weights(pipeline), pipeline.config.reid)
         self.harvester = _LazyHarvester(pipeline, config, name)
-        self._ready: RoundResult | None = None
+        self._ready: WeightSwap | None = None
         self._seen = 0
 
     def poll(self, frame: int) -> WeightSwap | None:
         if self._ready is None:
             return None
         ready, self._ready = self._ready, None
-        return ready.swap_at(frame)
+        return dataclasses.replace(ready, frame=frame)  # the next frame (a replay skips incomplete ones)
 
     def observe(self, result) -> None:
         self.rounds.add(self.harvester.crops(result))
         self._seen += 1
         if self._seen % self.config.every_frames == 0 and self.rounds.ready():
-            self._ready = self.rounds.train_round()
+            self._ready = self.rounds.train_round(result.frame.index + 1)
 
     def __enter__(self) -> SyncAdapter:
         return self
@@ -283,13 +268,13 @@ def _worker(config: OnlineConfig, base_weights: str, reid: ReidConfig, inbox, ou
     torch.set_num_threads(config.train.threads)
     try:
         rounds = Rounds(config, base_weights, reid)
-        outbox.put(("started", None))
         while True:
             request = inbox.get()
             if request is None:
                 return
-            rounds.add([crop_from_state(state) for state in request])
-            outbox.put(("round", rounds.train_round()))
+            next_frame, crops = request
+            rounds.add([crop_from_state(state) for state in crops])
+            outbox.put(("round", rounds.train_round(next_frame)))
     except BaseException as error:  # reported to the frame loop, which stops the run with it
         outbox.put(("error", f"{type(error).__name__}: {error}"))
 
@@ -330,10 +315,8 @@ class BackgroundAdapter:
             return None
         if kind == "error":
             raise AdaptError(f"online adaptation failed: {value}")
-        if kind == "started":
-            return None
         self._in_flight = False
-        return value.swap_at(frame)
+        return dataclasses.replace(value, frame=frame)  # whenever it came back
 
     def observe(self, result) -> None:
         crops = self.harvester.crops(result)
@@ -347,7 +330,7 @@ class BackgroundAdapter:
             return
         if self._targets < self.config.min_targets or self._distractors < self.config.min_distractors:
             return
-        self._inbox.put([crop_state(crop) for crop in self._pending])
+        self._inbox.put((frame + 1, [crop_state(crop) for crop in self._pending]))
         self._pending = []
         self._in_flight = True
         self._last_start = frame

@@ -50,7 +50,6 @@ import contextlib
 import copy
 import dataclasses
 import hashlib
-import json
 import math
 import os
 import time
@@ -67,7 +66,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from adapt.data import CropRef, PlannedBatch, loaded_batches, plan_batches, read_index
-from adapt.harvest import CROPS, JSONL, Crop, HarvestError
+from adapt.harvest import JSONL, Crop, HarvestError
 from adapt.memory import Batch, Memory, generator
 from carpe import models
 from carpe.models import sha256_of
@@ -172,15 +171,12 @@ def weights_sha256(model: nn.Module | Mapping[str, torch.Tensor]) -> str:
     return digest.hexdigest()
 
 
-def harvest_sha256(harvest_dir: str | Path) -> str:
-    """sha256 of a written harvest: its records file, then every crop file in record order."""
-    harvest_dir = Path(harvest_dir)
-    digest = hashlib.sha256()
-    records = (harvest_dir / JSONL).read_bytes()
-    digest.update(records)
-    for line in records.decode("utf-8").splitlines():
-        name = json.loads(line)["image"]
-        digest.update(name.encode() + b"|" + (harvest_dir / CROPS / name).read_bytes())
+def harvest_sha256(harvest_dir: str | Path, refs: Sequence[CropRef]) -> str:
+    """sha256 of a written harvest: its records file, then every crop file in record order (`refs`, its
+    `adapt.data.read_index`, so the records are not parsed again)."""
+    digest = hashlib.sha256((Path(harvest_dir) / JSONL).read_bytes())
+    for ref in refs:
+        digest.update(ref.record["image"].encode() + b"|" + Path(ref.path).read_bytes())
     return digest.hexdigest()
 
 
@@ -237,13 +233,6 @@ def soft_triplet_loss(embeddings: torch.Tensor, is_target: torch.Tensor, mining:
     return F.softplus(d_ap[:, :, None] - d_tn[:, None, :]).mean()
 
 
-@dataclass(frozen=True)
-class StepResult:
-    loss: float  # triplet + reg_weight * regulariser: what was minimised
-    triplet: float
-    regulariser: float  # unweighted
-
-
 class Trainer:
     """Fine-tunes a copy of OSNet x0.25 (from a torchreid checkpoint path, or a module that is deep-copied).
 
@@ -289,7 +278,6 @@ class Trainer:
             self._start_weights = [parameter.detach().clone() for parameter in self._trained]
         self.optimizer = torch.optim.Adam(self._trained, lr=config.lr)
         self.steps_done = 0
-        self.last: StepResult | None = None
 
     def losses(self, batch: Batch) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """(total, triplet, regulariser) of a batch under the current weights (with gradients)."""
@@ -317,8 +305,7 @@ class Trainer:
             total.backward()
             self.optimizer.step()
         self.steps_done += 1
-        self.last = StepResult(total.item(), triplet.item(), regulariser.item())
-        return self.last.loss
+        return total.item()
 
     def state_dict(self) -> dict[str, Any]:
         return {"model": self.model.state_dict(), "optimizer": self.optimizer.state_dict(), "step": self.steps_done}
@@ -449,8 +436,8 @@ def _read_harvests(harvest_dirs: Sequence[str | Path]) -> tuple[list[CropRef], l
     for harvest_dir in map(Path, harvest_dirs):
         try:
             these = read_index(harvest_dir, start=len(refs))
-            digest = harvest_sha256(harvest_dir)
-        except (HarvestError, OSError, ValueError, KeyError) as error:
+            digest = harvest_sha256(harvest_dir, these)
+        except (HarvestError, OSError) as error:
             raise AdaptError(f"harvest {harvest_dir} cannot be read: {error}") from None
         sessions: dict[tuple[str, str], None] = {}
         for ref in these:
@@ -468,7 +455,7 @@ def _read_harvests(harvest_dirs: Sequence[str | Path]) -> tuple[list[CropRef], l
     return refs, lineage
 
 
-def _check_training_set(crops: list[Crop], harvest_dirs: Sequence[str | Path], config: TrainConfig) -> None:
+def _check_training_set(crops: Sequence[CropRef], harvest_dirs: Sequence[str | Path]) -> None:
     targets = sum(crop.label == "target" for crop in crops)
     distractors = len(crops) - targets
     where = ", ".join(str(d) for d in harvest_dirs)
@@ -533,7 +520,7 @@ def adapt_offline(
     if not out.parent.is_dir():
         raise AdaptError(f"cannot write {out}: folder {out.parent} does not exist")
     refs, harvests = _read_harvests(harvest_dirs)
-    _check_training_set(refs, harvest_dirs, config)
+    _check_training_set(refs, harvest_dirs)
     weights_path = Path(weights) if weights is not None else models.resolve(BASE_MODEL)
     trainer = Trainer(weights_path, config)
     lineage = {

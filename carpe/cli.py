@@ -339,8 +339,9 @@ def replay(
     events = ", ".join(f"{k} {v}" for k, v in sorted(summary.events.items()) if k) or "none"
     click.echo(f"{summary.frames} frames, target in {with_target}; events: {events}")
     if summary.swaps:
-        applied = ", ".join(f"frame {frame} ({sha[:12]})" for frame, sha in summary.swaps)
-        click.echo(f"adaptation: {len(summary.swaps)} weight swap(s) applied at {applied}")
+        from carpe.swap import describe_swaps
+
+        click.echo(f"adaptation: {describe_swaps(summary.swaps, 'applied at')}")
     elif adapt_online:
         click.echo("adaptation: no weight swap (too few trusted crops for a round)")
     if summary.incomplete_frames:

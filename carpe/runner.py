@@ -17,6 +17,7 @@ from carpe.config import load_config
 from carpe.decisions_io import DecisionsWriter
 from carpe.pipeline import FrameResult, Pipeline
 from carpe.sources import Source, SourceInfo, open_source
+from carpe.swap import describe_swaps
 from carpe.targets import parse_target
 
 
@@ -56,8 +57,7 @@ class RunSummary:
         if self.wall_s > 0:
             lines.append(f"  end-to-end: {self.frames / self.wall_s:.1f} frames/s over {self.wall_s:.1f} s")
         if self.swaps:
-            applied = ", ".join(f"frame {frame} ({sha[:12]})" for frame, sha in self.swaps)
-            lines.append(f"  adaptation: {len(self.swaps)} weight swap(s) at {applied}")
+            lines.append(f"  adaptation: {describe_swaps(self.swaps)}")
         if self.recording is not None:
             lines.append(f"  {self.recording.describe()}")
         return "\n".join(lines)

@@ -11,6 +11,7 @@ same weights and the same re-calibration at the same frame.
 from __future__ import annotations
 
 import hashlib
+from collections.abc import Iterable
 from dataclasses import dataclass
 
 import numpy as np
@@ -91,3 +92,9 @@ class WeightSwap:
         )
 
     __hash__ = None  # type: ignore[assignment]
+
+
+def describe_swaps(swaps: Iterable[tuple[int, str]], verb: str = "at") -> str:
+    """'N weight swap(s) at frame F (sha12), ...' for the (frame, weights sha256) pairs a run or replay applied."""
+    swaps = list(swaps)
+    return f"{len(swaps)} weight swap(s) {verb} " + ", ".join(f"frame {frame} ({sha[:12]})" for frame, sha in swaps)

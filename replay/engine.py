@@ -188,12 +188,12 @@ class Replay:
         base = load_config(config_path) if config_path is not None else self.recorded
         self.overrides = list(overrides)
         self.variant = apply_overrides(base, self.overrides) if self.overrides else base
-        if adapter_factory is not None and from_stage in (None, "decision"):
-            from_stage = from_stage or "extractor"  # adapting changes the embeddings: they are recomputed
+        if adapter_factory is not None:  # adapting changes the embeddings: they are recomputed
+            if from_stage == "decision":
+                raise ReplayError("--adapt recomputes the embeddings: replay from the extractor stage or earlier")
+            from_stage = from_stage or "extractor"
         self.plan = make_plan(self.recorded, self.variant, from_stage)
         self.adapter_factory = adapter_factory
-        if adapter_factory is not None and STAGES.index(self.plan.from_stage) > STAGES.index("extractor"):
-            raise ReplayError("--adapt recomputes the embeddings: replay from the extractor stage or earlier")
         self.applies_recorded_swaps = adapter_factory is None and not any(
             key.startswith("extractor.") for key in self.plan.changes
         )
@@ -240,14 +240,13 @@ class Replay:
     def _materialise_attachments(self, stack: ExitStack) -> PipelineConfig:
         """Attached weights become the first place models are looked for; an attached gallery replaces the
         recorded path (which belonged to the recording machine)."""
-        attachments = self.session.attachment_data()
-        if not attachments:
+        # weight swaps (adapt/) are not files a stage looks for: Session.swaps reads them
+        names = [a.name for a in self.session.attachments if not a.name.startswith("adapt/")]
+        if not names:
             return self.variant
         folder = Path(stack.enter_context(tempfile.TemporaryDirectory(prefix="carpe-replay-")))
         variant = self.variant
-        for name, data in sorted(attachments.items()):
-            if name.startswith("adapt/"):
-                continue  # weight swaps: applied from memory at their frames (Session.swaps)
+        for name, data in sorted(self.session.attachment_data(names).items()):
             path = folder / Path(name).name
             path.write_bytes(data)
             if name.startswith("gallery/") and variant.faces.gallery == self.recorded.faces.gallery:
@@ -439,15 +438,3 @@ class Replay:
             stage_models = {self.recorded.detector.model, self.recorded.extractor.model}
             reused.update(name for name in self.session.models if name not in stage_models)  # the face models
         return {name: sha for name, sha in sorted(self.session.models.items()) if name in reused}
-
-
-def replay_session(
-    session: str | Path,
-    overrides: list[str] | tuple[str, ...] = (),
-    config_path: str | Path | None = None,
-    from_stage: str | None = None,
-    out: str | Path | None = None,
-    verify: bool = False,
-    progress: bool = False,
-) -> ReplaySummary:
-    return Replay(session, overrides, config_path, from_stage).run(out, verify=verify, progress=progress)

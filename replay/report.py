@@ -32,7 +32,7 @@ from matplotlib.ticker import MaxNLocator
 
 from carpe.types import DECISION_SOURCES, Decision
 from recorder import codec
-from recorder.writer import TOPIC_IMAGE, TOPIC_RAW_IMAGE, TOPIC_TRACKS
+from recorder.writer import TOPIC_TRACKS
 from replay.engine import config_changes
 
 # TABLE_ROWS and format_cell: the rows and cell format of `format_table`, so that the page and `carpe eval` agree
@@ -46,7 +46,7 @@ from replay.metrics import (
     load_mot_gt,
     load_mot_others,
 )
-from replay.session import Session
+from replay.session import Session, SessionError, decode_image
 
 MAX_CROPS = 24  # crops per session: a page stays a few MB even for a long session
 CROP_HEIGHT = 128  # pixels
@@ -167,14 +167,12 @@ def frame_outcomes(decisions: list[tuple[Decision, str]], gt: GroundTruth, num_f
     return outcomes
 
 
-def _decode_image(message) -> np.ndarray | None:
-    """A recorded foxglove CompressedImage (JPEG) or bgr8 RawImage as BGR pixels; None if it does not decode."""
-    if hasattr(message, "format"):
-        return cv2.imdecode(np.frombuffer(message.data, np.uint8), cv2.IMREAD_COLOR)
-    if message.encoding != "bgr8":
+def _image_or_none(message) -> np.ndarray | None:
+    """The recorded image as BGR pixels, or None when it does not decode (the report shows no crop then)."""
+    try:
+        return decode_image(message)
+    except SessionError:
         return None
-    rows = np.frombuffer(message.data, np.uint8).reshape(message.height, message.step)
-    return rows[:, : message.width * 3].reshape(message.height, message.width, 3)
 
 
 def crop_target(image: np.ndarray, box: Sequence[float], height: int = CROP_HEIGHT) -> bytes | None:
@@ -192,16 +190,9 @@ def crop_target(image: np.ndarray, box: Sequence[float], height: int = CROP_HEIG
     return data.tobytes() if ok else None
 
 
-def image_topic(session: Session) -> str | None:
-    for topic in (TOPIC_IMAGE, TOPIC_RAW_IMAGE):
-        if session.count(topic):
-            return topic
-    return None
-
-
 def read_crops(session: Session, decisions: list[tuple[Decision, str]], limit: int = MAX_CROPS) -> list[Crop]:
     """The target crop of the first `limit` re-identifications, decoding only those frames' images."""
-    topic = image_topic(session)
+    topic = session.image_topic()
     wanted = {d.frame: d for d, event in decisions if event == "reid" and d.box is not None}
     wanted = {frame: wanted[frame] for frame in sorted(wanted)[:limit]}
     if topic is None or not wanted:
@@ -212,7 +203,7 @@ def read_crops(session: Session, decisions: list[tuple[Decision, str]], limit: i
         if sequence > last:
             break  # file order is frame order: nothing wanted is left
         decision = wanted.get(sequence)
-        image = None if decision is None or sequence in crops else _decode_image(message)
+        image = None if decision is None or sequence in crops else _image_or_none(message)
         jpeg = None if image is None else crop_target(image, decision.box)
         if jpeg is not None:
             crops[sequence] = Crop(
@@ -514,7 +505,7 @@ def format_comparison(a: SessionData, b: SessionData) -> str:
 
 
 def format_crops(data: SessionData) -> str:
-    if image_topic(data.session) is None:
+    if data.session.image_topic() is None:
         return f"<h3>{_e(data.label)}: {_e(data.name)}</h3><p class='note'>This session has no recorded images.</p>"
     if not data.reid_frames:
         return f"<h3>{_e(data.label)}: {_e(data.name)}</h3><p class='note'>No re-identification in this session.</p>"

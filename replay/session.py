@@ -21,6 +21,8 @@ import numpy as np
 import zstandard
 from mcap.exceptions import McapError
 from mcap.reader import make_reader
+from mcap.records import Attachment
+from mcap.stream_reader import StreamReader
 
 from carpe.config import PipelineConfig, config_from_dict
 from carpe.swap import WeightSwap
@@ -83,9 +85,9 @@ class Session:
                 self.metadata = {record.name: dict(record.metadata) for record in reader.iter_metadata()}
                 # from the summary's index: opening a session does not read attached weights
                 indexes = summary.attachment_indexes if summary is not None else []
-                self.attachments = tuple(
-                    AttachmentInfo(a.name, a.media_type, a.data_size) for a in sorted(indexes, key=lambda a: a.offset)
-                )
+                ordered = sorted(indexes, key=lambda a: a.offset)
+                self.attachments = tuple(AttachmentInfo(a.name, a.media_type, a.data_size) for a in ordered)
+                self._attachment_offsets = {a.name: a.offset for a in ordered}
         except (McapError, ValueError, OSError, EOFError) as error:
             raise SessionError(f"{self.path} is not a readable MCAP file ({type(error).__name__}: {error})") from None
         if summary is None or summary.statistics is None:
@@ -210,18 +212,32 @@ class Session:
         if bundle:
             yield current, stamp, bundle
 
-    def attachment_data(self) -> dict[str, bytes]:
-        """Every attachment by name (weights under models/NAME/FILE, the face gallery under gallery/)."""
+    def attachment_data(self, names: Iterable[str] | None = None) -> dict[str, bytes]:
+        """Attachments by name, all or those in `names` (weights under models/NAME/FILE, the face gallery under
+        gallery/, weight swaps under adapt/): each read from where the summary's index says, and no other."""
+        wanted = (
+            list(self._attachment_offsets) if names is None else [n for n in names if n in self._attachment_offsets]
+        )
+        data = {}
         with open(self.path, "rb") as stream:
-            return {a.name: a.data for a in make_reader(stream).iter_attachments()}
+            for name in sorted(set(wanted), key=self._attachment_offsets.__getitem__):
+                stream.seek(self._attachment_offsets[name])
+                record = next(StreamReader(stream, skip_magic=True).records)
+                if not isinstance(record, Attachment):
+                    raise SessionError(
+                        f"{self.path}: the index of attachment {name} points at a {type(record).__name__}"
+                    )
+                data[name] = record.data
+        return data
 
     def swaps(self) -> dict[int, WeightSwap]:
         """The online adaptation's weight swaps by the frame they apply to, with their weights (attachments)."""
         if not self.count(TOPIC_SWAP):
             return {}
-        attachments = self.attachment_data()
+        messages = [message for _, _, message in self.messages([TOPIC_SWAP])]
+        attachments = self.attachment_data(message.attachment for message in messages)
         swaps = {}
-        for _, _, message in self.messages([TOPIC_SWAP]):
+        for message in messages:
             data = attachments.get(message.attachment)
             if data is None:
                 raise SessionError(
@@ -236,7 +252,7 @@ class Session:
 
     def decisions(self, topic: str = TOPIC_DECISION) -> list[tuple[Decision, str]]:
         """Every recorded Decision with the re-identifier's event of its frame."""
-        return [codec.decision_from_pb(message) for _, _, message in self.messages([topic])]
+        return [codec.decision_from_pb(message) for _, _, _, message in self.raw_messages([topic])]
 
     def decision_records(self, topic: str = TOPIC_DECISION) -> list[dict]:
         """The decisions as the decisions file has them (`Decision.to_json_dict`)."""
