@@ -306,6 +306,12 @@ def recover(broken, fixed, quiet):
 )
 @click.option("--max-frames", type=int, default=None, help="Stop after this many frames.")
 @click.option(
+    "--target",
+    "target_text",
+    default=None,
+    help="Follow someone else than the recorded target (a --target spec of `carpe run`), from the embeddings.",
+)
+@click.option(
     "--adapt",
     "adapt_online",
     is_flag=True,
@@ -322,6 +328,7 @@ def replay(
     from_stage,
     verify,
     max_frames,
+    target_text,
     adapt_online,
     adapt,
     quiet,
@@ -332,7 +339,11 @@ def replay(
     from replay.engine import Replay
 
     adapter_factory = _adapter_factory("sync", adapt) if adapt_online else None
-    job = Replay(session, list(overrides), config_path, from_stage, adapter_factory=adapter_factory)
+    job = Replay(session, list(overrides), config_path, from_stage, adapter_factory=adapter_factory, target=target_text)
+    if verify and job.target_changed:
+        raise CarpeError(
+            "--verify compares with the recorded decisions, which follow the recorded target: drop --target"
+        )
     click.echo(job.plan.describe())
     summary = job.run(out_path, verify=verify, progress=not quiet, max_frames=max_frames)
     with_target = sum(record["target_id"] is not None for record in summary.decisions)

@@ -117,6 +117,31 @@ class ReidConfig:
     # On a drop, forget the blacklist entries gathered since the last identity change.
     drop_forgets_blacklist: bool = False
     blacklist_look_alpha: float = 0.2
+    # --- the learned target model (carpe/reid/head.py), beside the statistical one; head = False is CARPE-ID ---
+    # A ridge-regression head over the embeddings, target (1) vs the people beside it (0), learnt from the
+    # frames the re-identifier trusts and refitted in closed form (OCL-RPF's heads, Ye et al. 2024).
+    head: bool = True
+    head_short: int = 16  # short-term memory: the newest samples per label
+    head_long: int = 64  # long-term memory: a reservoir per label of what the short-term one let go
+    head_alpha: float = 1.0  # ridge penalty (OCL-RPF: 1.0)
+    head_min_samples: int = 3  # samples of each label before the head has a say
+    # Negatives are the others in view whose box overlaps the target's by at most this IoU (a crop that
+    # shows half the target is no distractor).
+    head_neg_max_iou: float = 0.3
+    # The kept target is learnt from (and the statistical model updated) only while it scores >= this.
+    head_trust: float = 0.5
+    # The kept ID is dropped after head_drop_frames frames in a row scoring below head_drop (an ID handed
+    # to somebody else, or a target that left while the tracker put its ID on a stand-in).
+    head_drop: float = 0.25
+    head_drop_frames: int = 2
+    # A re-identification candidate scoring below head_accept is refused, whatever its distance.
+    head_accept: float = 0.5
+    # Evidence that confirms at once: the statistical model accepts the candidate and the head scores it
+    # >= head_strong, by head_margin over everybody else in view. Without the statistical model's yes (or
+    # before its warm-up), such a candidate is adopted after confirm_frames frames (head_alone).
+    head_strong: float = 0.7
+    head_margin: float = 0.3
+    head_alone: bool = True
 
 
 PAPER_REID = {
@@ -131,6 +156,7 @@ PAPER_REID = {
     "blacklist_min_cos": -1.0,
     "blacklist_gate": 0.0,
     "drop_forgets_blacklist": False,
+    "head": False,
 }
 
 

@@ -18,7 +18,7 @@ from carpe.decisions_io import DecisionsWriter
 from carpe.pipeline import FrameResult, Pipeline
 from carpe.sources import Source, SourceInfo, open_source
 from carpe.swap import describe_swaps
-from carpe.targets import parse_target
+from carpe.targets import TargetError, parse_target
 
 
 @dataclass
@@ -38,6 +38,7 @@ class RunSummary:
     swaps: list[tuple[int, str]] = field(default_factory=list)  # online adaptation: (frame, weights sha256)
     # the frame loop's time per frame (adaptation's poll and harvest included; the prefetching detector's hidden)
     frame_seconds: list[float] = field(default_factory=list)
+    unpicked: str = ""  # why the target was never picked (the run then reported no target in any frame)
 
     @property
     def tracks_per_frame(self) -> float:
@@ -60,6 +61,8 @@ class RunSummary:
             lines.append(f"  adaptation: {describe_swaps(self.swaps)}")
         if self.recording is not None:
             lines.append(f"  {self.recording.describe()}")
+        if self.unpicked:
+            lines.append(f"  WARNING: the target was never picked, so no frame has one: {self.unpicked}")
         return "\n".join(lines)
 
 
@@ -113,6 +116,10 @@ def run_pipeline(
     target = parse_target(target_text)
     source = open_source(source_spec, fps) if isinstance(source_spec, str) else source_spec
     info = source.info
+    if target.kind == "box" and info.num_frames and target.frame >= info.num_frames:
+        raise TargetError(
+            f"--target {target}: frame {target.frame} is past the source's last frame ({info.num_frames - 1})"
+        )
     pipeline = Pipeline(config, target, frame_rate=info.fps, with_baseline=with_baseline or bool(baseline_path))
     summary = RunSummary(source=info.description, fps=info.fps, baseline=[] if pipeline.baseline else None)
     total = info.num_frames if max_frames is None else min(max_frames, info.num_frames or max_frames)
@@ -170,5 +177,9 @@ def run_pipeline(
                 ended = "max frames"
             summary.recording = recorder.close(ended)
     summary.wall_s = time.perf_counter() - started
+    if not pipeline.follower.selected:
+        summary.unpicked = pipeline.follower.resolver.unresolved()
+        if target.kind == "box" and summary.frames <= target.frame + 1:
+            summary.unpicked = f"--target {target}: the source ended at frame {summary.frames - 1}, before a track could match the box of frame {target.frame} (a new track is confirmed on its second frame)"
     summary.latency_ms = pipeline.latency_summary()
     return summary

@@ -75,10 +75,16 @@ class TargetResolver:
     the criterion `carpe eval` scores with: a lower bar picks the occluder of a half-hidden person.
     """
 
-    def __init__(self, spec: TargetSpec, box_min_iou: float = 0.5, box_window: int = 20) -> None:
+    def __init__(
+        self, spec: TargetSpec, box_min_iou: float = 0.5, box_window: int = 20, box_rival_iou: float = 0.3
+    ) -> None:
         self.spec = spec
         self.box_min_iou = box_min_iou
         self.box_window = box_window
+        # A second track overlapping the box by this much makes the frame ambiguous (a person half hidden
+        # behind another: the occluder's box covers the pick too). Such frames are passed over.
+        self.box_rival_iou = box_rival_iou
+        self.ambiguous: list[tuple[int, tuple[tuple[int, float], ...]]] = []  # (frame, ((track, IoU), ...))
 
     def resolve(self, tracks: Tracks) -> int | None:
         spec = self.spec
@@ -93,14 +99,42 @@ class TargetResolver:
             if tracks.frame_index < spec.frame:
                 return None
             if tracks.frame_index > spec.frame + self.box_window:
-                raise TargetError(
-                    f"--target {spec}: no track overlaps the box (IoU >= {self.box_min_iou}) "
-                    f"within {self.box_window} frames of frame {spec.frame}"
-                )
+                raise TargetError(self.unresolved())
             if len(tracks) == 0:
                 return None
             assert spec.box is not None
             ious = box_iou(np.asarray(spec.box, dtype=np.float64), tracks.boxes.astype(np.float64))
-            best = int(np.argmax(ious))
-            return int(tracks.ids[best]) if ious[best] >= self.box_min_iou else None
+            order = np.argsort(-ious, kind="stable")  # best first; ties: the lower id (tracks are sorted)
+            best = int(order[0])
+            if ious[best] < self.box_min_iou:
+                return None
+            if len(order) > 1 and ious[int(order[1])] >= self.box_rival_iou:
+                rivals = tuple(
+                    (int(tracks.ids[i]), round(float(ious[i]), 2)) for i in order if ious[i] >= self.box_rival_iou
+                )
+                self.ambiguous.append((tracks.frame_index, rivals))
+                return None
+            return int(tracks.ids[best])
         return None  # face targets are resolved by face fusion
+
+    def unresolved(self) -> str:
+        """Why the spec has not been resolved (yet), for an error or the run's summary."""
+        spec = self.spec
+        if spec.kind == "box":
+            text = (
+                f"--target {spec}: no track overlaps the box alone (IoU >= {self.box_min_iou}, and no other track "
+                f">= {self.box_rival_iou}) within {self.box_window} frames of frame {spec.frame}"
+            )
+            if self.ambiguous:
+                frame, rivals = self.ambiguous[-1]
+                named = ", ".join(f"track {t} (IoU {v:.2f})" for t, v in rivals)
+                text += (
+                    f"; in {len(self.ambiguous)} frame(s) several tracks overlapped it, e.g. frame {frame}: {named}"
+                    " (a person half hidden behind another): pick a frame where the person stands clear"
+                )
+            return text
+        if spec.kind == "face":
+            return f"--target {spec}: the face was never recognised inside a person box"
+        if spec.kind == "id":
+            return f"--target {spec}: MOT ID {spec.track_id} never appeared"
+        return f"--target {spec}: nobody was detected"

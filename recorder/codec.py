@@ -10,6 +10,7 @@ from __future__ import annotations
 import numpy as np
 
 from carpe.reid.carpe_id import ReidState
+from carpe.reid.head import EMPTY_HEAD, HeadState
 from carpe.swap import Recalibration, WeightSwap
 from carpe.types import Candidate, Decision, Detections, Embeddings, Faces, TargetPose, Tracks
 from recorder.schemas import carpe_v1_pb2 as pb
@@ -210,6 +211,8 @@ def state_to_pb(state: ReidState, selected: bool, frame: int, stamp_ns: int, rea
         ],
         pending_count=state.pending_count,
         strikes=state.strikes,
+        head=_head_to_pb(state.head),
+        head_strikes=state.head_strikes,
     )
     for name, value in (
         ("tracked_id", state.tracked_id),
@@ -239,8 +242,41 @@ def state_from_pb(msg: pb.ReidState) -> tuple[ReidState, bool]:
         pending_id=_optional(msg, "pending_id"),
         pending_count=msg.pending_count,
         strikes=msg.strikes,
+        head=_head_from_pb(msg.head) if msg.HasField("head") else EMPTY_HEAD,
+        head_strikes=msg.head_strikes,
     )
     return state, msg.selected
+
+
+def _head_to_pb(head: HeadState) -> pb.LearnedHead:
+    memories = head.arrays()
+    dim = max((rows.shape[1] for rows in memories.values() if len(rows)), default=0)
+    return pb.LearnedHead(
+        dim=dim,
+        **{name: np.asarray(rows, _F32).tobytes() for name, rows in memories.items()},
+        pos_seen=head.pos_seen,
+        neg_seen=head.neg_seen,
+        weights=_f64_bytes(head.weights),
+    )
+
+
+def _head_from_pb(msg: pb.LearnedHead) -> HeadState:
+    def rows(data: bytes) -> np.ndarray:
+        if not data:
+            return EMPTY_HEAD.pos_short
+        array = _vectors(data, len(data) // (4 * msg.dim), msg.dim)
+        array.setflags(write=False)
+        return array
+
+    return HeadState(
+        pos_short=rows(msg.pos_short),
+        neg_short=rows(msg.neg_short),
+        pos_long=rows(msg.pos_long),
+        neg_long=rows(msg.neg_long),
+        pos_seen=msg.pos_seen,
+        neg_seen=msg.neg_seen,
+        weights=_f64_array(msg.weights),
+    )
 
 
 def swap_to_pb(swap: WeightSwap, stamp_ns: int) -> pb.WeightSwap:

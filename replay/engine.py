@@ -178,12 +178,18 @@ class Replay:
         config_path: str | Path | None = None,
         from_stage: str | None = None,
         adapter_factory: Callable[[Pipeline], Adapter] | None = None,
+        target: str | None = None,
     ) -> None:
         """`adapter_factory(pipeline)`: re-run online adaptation during the replay (`carpe replay --adapt`,
         e.g. `adapt.online.SyncAdapter`) instead of applying the recorded weight swaps. Without one, the recorded
         swaps are applied at their frames, unless the variant changes the extractor (they were trained from
-        the recorded extractor's weights)."""
+        the recorded extractor's weights). `target`: follow someone else than the recorded target (a --target
+        spec); the decisions are recomputed from the recorded embeddings (a follow suite picks many people in
+        one recording this way)."""
         self.session = session if isinstance(session, Session) else Session(session)
+        recorded_target = str(self.session.session["target"])
+        self.target_text = recorded_target if target is None else str(parse_target(target))
+        self.target_changed = self.target_text != recorded_target
         self.recorded = self.session.config
         base = load_config(config_path) if config_path is not None else self.recorded
         self.overrides = list(overrides)
@@ -258,10 +264,9 @@ class Replay:
         """The variant's pipeline with the models of the stages this replay computes loaded now (so that the
         output's metadata can name their files), the others never."""
         variant = self._materialise_attachments(stack)
-        info = self.session.session
         pipeline = Pipeline(
             variant,
-            parse_target(info["target"]),
+            parse_target(self.target_text),
             frame_rate=self.session.fps,
             with_baseline=self.session.count(TOPIC_BASELINE) > 0,
             lazy=True,
@@ -396,6 +401,11 @@ class Replay:
             "changes": json.dumps({k: [a, b] for k, (a, b) in self.plan.changes.items()}, sort_keys=True),
             "replayed_from": self.plan.from_stage,
             "faces": self.plan.faces,
+            **(
+                {"target": self.target_text, "recorded_target": str(self.session.session["target"])}
+                if self.target_changed
+                else {}
+            ),
         }
 
     def _writer(self, out: Path, stack: ExitStack, pipeline: Pipeline) -> SessionWriter:
@@ -414,7 +424,7 @@ class Replay:
             width=int(info["width"]),
             height=int(info["height"]),
             num_frames=int(info["num_frames"]) if info.get("num_frames") else None,
-            target=info["target"],
+            target=self.target_text,
             config=dataclasses.replace(
                 self.variant, record=dataclasses.replace(self.variant.record, split_size_mb=0.0, split_duration_s=0.0)
             ),

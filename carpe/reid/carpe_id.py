@@ -21,7 +21,9 @@ import numpy as np
 
 from carpe.boxes import box_iou
 from carpe.config import ReidConfig
+from carpe.reid import head as learned
 from carpe.reid import maths
+from carpe.reid.head import EMPTY_HEAD, HeadState
 from carpe.swap import Recalibration
 from carpe.types import Candidate, DecisionSource
 
@@ -52,6 +54,8 @@ class ReidState:
     pending_id: int | None = None  # candidate waiting for confirmation (confirm_frames > 1)
     pending_count: int = 0
     strikes: int = 0  # consecutive frames the kept target was above the drop gate
+    head: HeadState = EMPTY_HEAD  # the learned target model (carpe/reid/head.py)
+    head_strikes: int = 0  # consecutive frames the kept target scored below reid.head_drop
 
     @property
     def blacklisted_ids(self) -> frozenset[int]:
@@ -79,6 +83,8 @@ class ReidState:
             "pending_id": self.pending_id,
             "pending_count": self.pending_count,
             "strikes": self.strikes,
+            "head": _head_to_dict(self.head),
+            "head_strikes": self.head_strikes,
         }
 
     @staticmethod
@@ -102,6 +108,8 @@ class ReidState:
             pending_id=values["pending_id"],
             pending_count=int(values["pending_count"]),
             strikes=int(values["strikes"]),
+            head=_head_from_dict(values.get("head")),
+            head_strikes=int(values.get("head_strikes", 0)),
         )
 
     def __eq__(self, other: object) -> bool:
@@ -130,6 +138,37 @@ def replace(state: ReidState, **changes: Any) -> ReidState:
 def _readonly(array: np.ndarray) -> np.ndarray:
     array.setflags(write=False)
     return array
+
+
+def _head_to_dict(head: HeadState) -> dict[str, Any]:
+    return {
+        **{name: rows.tolist() for name, rows in head.arrays().items()},
+        "pos_seen": head.pos_seen,
+        "neg_seen": head.neg_seen,
+        "weights": None if head.weights is None else head.weights.tolist(),
+    }
+
+
+def _head_from_dict(values: dict[str, Any] | None) -> HeadState:
+    if values is None:  # a state written before the head existed
+        return EMPTY_HEAD
+
+    def rows(name: str) -> np.ndarray:
+        data = values[name]
+        return _readonly(
+            np.asarray(data, dtype=np.float32).reshape(len(data), -1) if data else np.zeros((0, 0), np.float32)
+        )
+
+    weights = values["weights"]
+    return HeadState(
+        pos_short=rows("pos_short"),
+        neg_short=rows("neg_short"),
+        pos_long=rows("pos_long"),
+        neg_long=rows("neg_long"),
+        pos_seen=int(values["pos_seen"]),
+        neg_seen=int(values["neg_seen"]),
+        weights=None if weights is None else _readonly(np.asarray(weights, dtype=np.float64)),
+    )
 
 
 @dataclass(frozen=True)
@@ -175,7 +214,7 @@ class CarpeId:
     @staticmethod
     def select(state: ReidState, track_id: int) -> ReidState:
         """The user picks a MOT ID to follow (Algorithm 1's input `tracking_id`)."""
-        return replace(state, tracked_id=int(track_id), pending_id=None, pending_count=0, strikes=0)
+        return replace(state, tracked_id=int(track_id), pending_id=None, pending_count=0, strikes=0, head_strikes=0)
 
     @staticmethod
     def recalibrate(state: ReidState, recalibration: Recalibration) -> ReidState:
@@ -203,6 +242,9 @@ class CarpeId:
             strikes=0,
             pending_id=None,
             pending_count=0,
+            # the head's samples are embeddings of the old weights: it starts again in the new space
+            head=EMPTY_HEAD,
+            head_strikes=0,
         )
 
     def distances(self, state: ReidState, vectors: np.ndarray) -> np.ndarray:
@@ -229,6 +271,10 @@ class CarpeId:
         dists = self.distances(state, vectors)
         threshold_used = state.lambda_d
         excluded = set(faces.other_tracks)
+        # the learned head's score of every track, from the head before this frame's learning (NaN: no say)
+        head_on = cfg.enabled and cfg.head
+        head_units = learned.unit_rows(vectors) if head_on and ids else None
+        head_scores = learned.scores(state.head, head_units) if head_units is not None else np.full(len(ids), np.nan)
 
         target: int | None = None
         source: DecisionSource = "none"
@@ -264,19 +310,24 @@ class CarpeId:
                 armed = cfg.drop_gate > 0 and state.warm and state.updates >= cfg.warmup_updates
                 gate = cfg.drop_gate * state.lambda_d if armed else math.inf
                 strikes = strikes + 1 if dists[row[tracked]] > gate else 0
-                if strikes >= cfg.drop_frames:
+                # the head catches what the statistics absorb: the ID handed to a person it learnt as a distractor
+                score = head_scores[row[tracked]]
+                head_strikes = state.head_strikes + 1 if score < cfg.head_drop else 0  # NaN (no say) compares False
+                if strikes >= cfg.drop_frames or head_strikes >= cfg.head_drop_frames:
                     state = self._drop(state)
                     event = "drop"
                 else:
-                    state = replace(state, strikes=strikes)
+                    state = replace(state, strikes=strikes, head_strikes=head_strikes)
                     target, source, event = tracked, "mot", "kept"
 
         # 3. Re-identification (lines 12-19) when the target is not in view under its ID.
         units = _Units(vectors)  # each track's unit vector, made when a blacklist check first needs it
         blacklisted = self._blocked(state, ids, units)  # after 1-2, which may have changed the blacklist
         min_dist: float | None = None
-        if target is None and cfg.enabled and state.warm and state.updates >= cfg.warmup_updates:
-            chosen, min_dist, state = self._reidentify(state, ids, dists, blacklisted | excluded)
+        warm = state.warm and state.updates >= cfg.warmup_updates
+        early = head_on and cfg.head_alone and state.head.fitted  # the head may re-identify before the warm-up
+        if target is None and cfg.enabled and (warm or early):
+            chosen, min_dist, state = self._reidentify(state, ids, dists, blacklisted | excluded, head_scores, warm)
             if chosen is not None:
                 target, source, event = chosen, "reid", "reid"
                 state = replace(state, tracked_id=chosen, tenure=state.tenure + 1, strikes=0)
@@ -301,9 +352,10 @@ class CarpeId:
         # Target model update (lines 21-29) and the blacklist manager (section III-B).
         if target is not None:
             x = np.asarray(vectors[row[target]], dtype=np.float64)
+            score = float(head_scores[row[target]])
             if state.mu is None:
                 state = self._initialise(state, x)
-            elif self._may_update(source, distance, threshold_used):
+            elif self._may_update(source, distance, threshold_used) and not score < cfg.head_trust:
                 own = distance if distance is not None else 0.0
                 # Gap: line 26 feeds min_dist, still MAX_FLOAT when the target kept its ID. "own" uses the
                 # target's own distance; "paper" updates the threshold only on re-identification frames.
@@ -311,6 +363,12 @@ class CarpeId:
                 state = self._update(state, x, own, threshold_input)
             if cfg.blacklist and self._trusted(source, distance, threshold_used):
                 state = self._blacklist_others(state, target, ids, boxes, units, row)
+            if (
+                head_units is not None
+                and self._trusted(source, distance, threshold_used)
+                and not score < cfg.head_trust
+            ):
+                state = self._learn(state, target, ids, boxes, head_units, row)
 
         outcome = ReidOutcome(
             target_id=target,
@@ -329,33 +387,92 @@ class CarpeId:
         return np.sqrt(var) if self.config.distance_scale == "std" else var
 
     def _reidentify(
-        self, state: ReidState, ids: list[int], dists: np.ndarray, blocked: frozenset[int] | set[int]
+        self,
+        state: ReidState,
+        ids: list[int],
+        dists: np.ndarray,
+        blocked: frozenset[int] | set[int],
+        head_scores: np.ndarray,
+        warm: bool,
     ) -> tuple[int | None, float | None, ReidState]:
-        """Lines 12-19: the nearest non-blacklisted track below lambda_d (ties: lowest id)."""
+        """Lines 12-19 (the nearest non-blacklisted track below lambda_d, ties: lowest id), with the learned
+        head's word: it vetoes a candidate it scores below head_accept, confirms at once one that both models
+        pick by a margin, and alone (head_alone) proposes one it is sure of, to be confirmed over confirm_frames.
+        `warm`: the statistical model has had its warm-up (else only the head may propose)."""
         cfg = self.config
-        assert state.lambda_d is not None
-        best_id, best = None, math.inf
-        for index, track_id in enumerate(ids):
-            if track_id not in blocked and float(dists[index]) < best:
-                best_id, best = track_id, float(dists[index])
-        # the runner-up is anyone else in view, blacklisted or not: it is how far the other people are
-        second = min((float(d) for t, d in zip(ids, dists, strict=True) if t != best_id), default=math.inf)
-        clear = math.isfinite(second) and best <= cfg.clear_winner_ratio * second
-        accepted = best < state.lambda_d
-        # Documented addition: the best must be clearly better than the runner-up (1.0 = the paper).
-        if accepted and cfg.ratio_test < 1.0 and math.isfinite(second) and best > cfg.ratio_test * second:
-            accepted = False
-        # Documented addition: above lambda_d but below clear_winner_gate * lambda_d, a candidate is still
-        # accepted when it is much nearer the model than everybody else in view (0 = the paper: never).
-        if not accepted and cfg.clear_winner_gate > 0 and best < cfg.clear_winner_gate * state.lambda_d and clear:
-            accepted = True
-        if best_id is None or not accepted:
+        chosen: int | None = None
+        chosen_dist: float | None = None
+        instant = False
+        if warm:
+            assert state.lambda_d is not None
+            best_id, best = None, math.inf
+            for index, track_id in enumerate(ids):
+                if track_id not in blocked and float(dists[index]) < best:
+                    best_id, best = track_id, float(dists[index])
+            # the runner-up is anyone else in view, blacklisted or not: it is how far the other people are
+            second = min((float(d) for t, d in zip(ids, dists, strict=True) if t != best_id), default=math.inf)
+            clear = math.isfinite(second) and best <= cfg.clear_winner_ratio * second
+            accepted = best < state.lambda_d
+            # Documented addition: the best must be clearly better than the runner-up (1.0 = the paper).
+            if accepted and cfg.ratio_test < 1.0 and math.isfinite(second) and best > cfg.ratio_test * second:
+                accepted = False
+            # Documented addition: above lambda_d but below clear_winner_gate * lambda_d, a candidate is still
+            # accepted when it is much nearer the model than everybody else in view (0 = the paper: never).
+            if not accepted and cfg.clear_winner_gate > 0 and best < cfg.clear_winner_gate * state.lambda_d and clear:
+                accepted = True
+            if best_id is not None and accepted:
+                score = float(head_scores[ids.index(best_id)])
+                if score < cfg.head_accept:  # NaN (no head yet) compares False: no veto
+                    accepted = False
+                else:
+                    instant = self._head_sure(ids, head_scores, best_id)
+            if accepted:
+                chosen, chosen_dist = best_id, best
+        if chosen is None and cfg.head_alone:
+            ranked = [(float(head_scores[i]), -t) for i, t in enumerate(ids) if t not in blocked]
+            ranked = [item for item in ranked if math.isfinite(item[0])]
+            if ranked:
+                top = -max(ranked)[1]  # the highest score; ties: the lowest id
+                if self._head_sure(ids, head_scores, top):
+                    chosen = top
+                    distance = float(dists[ids.index(top)])
+                    chosen_dist = distance if math.isfinite(distance) else None
+        if chosen is None:
             return None, None, replace(state, pending_id=None, pending_count=0)
-        # Documented addition: the same candidate must win confirm_frames frames in a row (1 = the paper).
-        count = state.pending_count + 1 if state.pending_id == best_id else 1
-        if count < cfg.confirm_frames:
-            return None, None, replace(state, pending_id=best_id, pending_count=count)
-        return best_id, best, replace(state, pending_id=None, pending_count=0)
+        # Documented addition: the same candidate must win confirm_frames frames in a row (1 = the paper),
+        # unless both models agree on it with a margin (the head's `_head_sure` on a candidate the statistics took).
+        count = state.pending_count + 1 if state.pending_id == chosen else 1
+        if count < (1 if instant else cfg.confirm_frames):
+            return None, None, replace(state, pending_id=chosen, pending_count=count)
+        return chosen, chosen_dist, replace(state, pending_id=None, pending_count=0)
+
+    def _head_sure(self, ids: list[int], head_scores: np.ndarray, track_id: int) -> bool:
+        """The head scores `track_id` >= head_strong, by head_margin over everybody else in view (0 when alone)."""
+        cfg = self.config
+        score = float(head_scores[ids.index(track_id)])
+        if not score >= cfg.head_strong:
+            return False
+        others = [float(v) for t, v in zip(ids, head_scores, strict=True) if t != track_id]
+        return score - max(others, default=0.0) >= cfg.head_margin
+
+    def _learn(
+        self, state: ReidState, target: int, ids: list[int], boxes: np.ndarray, units: np.ndarray, row: dict[int, int]
+    ) -> ReidState:
+        """The head learns this trusted frame: the target's embedding as positive, the people beside it
+        (boxes overlapping the target's by at most head_neg_max_iou) as negatives."""
+        cfg = self.config
+        overlaps = box_iou(boxes[row[target]], boxes)
+        others = [row[t] for t in ids if t != target and overlaps[row[t]] <= cfg.head_neg_max_iou]
+        head = learned.learn(
+            state.head,
+            units[[row[target]]],
+            units[others] if others else units[:0],
+            short=cfg.head_short,
+            long=cfg.head_long,
+            alpha=cfg.head_alpha,
+            min_samples=cfg.head_min_samples,
+        )
+        return replace(state, head=head)
 
     def _initialise(self, state: ReidState, x: np.ndarray) -> ReidState:
         """initialize_variables(): mu is the first feature, sigma (our var) a zero vector."""
@@ -510,7 +627,7 @@ class CarpeId:
         """
         if self.config.drop_forgets_blacklist:
             state = self._new_tenure(replace(state, tracked_id=None))
-        return replace(state, tracked_id=None, strikes=0, pending_id=None, pending_count=0)
+        return replace(state, tracked_id=None, strikes=0, head_strikes=0, pending_id=None, pending_count=0)
 
     @staticmethod
     def _unblacklist(state: ReidState, track_id: int) -> ReidState:
