@@ -318,18 +318,19 @@ def render(headers: list[str], rows: list[list[str]], markdown: bool = False, te
 def per_target_table(variant: str, targets: list[Target], outcomes: dict[tuple[str, str], Outcome]) -> str:
     headers = ["target", "set", "pick", "visible-correct %", "wrong-person %", "wrong %"]
     headers += ["delay mean s", "delay max s", "never recovered", "F1"]
-    rows = []
+    rows, errors = [], []
     for target in targets:
         outcome = outcomes[(target.name, variant)]
         row = [target.name, "tuned" if target.tuned else "out-of-sample", target.spec]
         r = outcome.result
         if r is None:
-            rows.append(row + [f"error: {outcome.error}"] + [""] * 6)
+            rows.append(row + ["error"] + ["-"] * 6)
+            errors.append(f"  {target.name}: {outcome.error}")
             continue
         row += [cell(r.visible_correct_pct), cell(wrong_person_pct(r)), cell(r.wrong_pct_of_reported or 0.0)]
         row += [cell(r.reid_delay_mean_s, ".2f"), cell(r.reid_delay_max_s, ".2f"), str(r.unrecovered_waits)]
         rows.append(row + [cell(r.f1, ".3f")])
-    return render(headers, rows, text_columns=3)
+    return "\n".join([render(headers, rows, text_columns=3), *errors])  # errors below: they are long
 
 
 @dataclass(frozen=True)
@@ -400,24 +401,27 @@ def summary_table(summaries: dict[str, Summary], markdown: bool) -> str:
     return render(headers, rows, markdown)
 
 
-def checks(s: Summary, scored: list[tuple[Target, EvalResult]]) -> list[tuple[bool, str]]:
-    """The issue's pass/fail bars for the default row."""
+def checks(s: Summary, scored: list[tuple[Target, EvalResult]]) -> list[tuple[str, str]]:
+    """The issue's bars for the default row: (PASS, FAIL or SKIP when nothing was measured, what)."""
     weak = [t.name for t, r in scored if wrong_person_pct(r) >= 2 or (r.visible_correct_pct or 0.0) < 50]
     weak += [f"{name} (error)" for name in s.errors]
 
-    def at_least(value: float | None, bar: float) -> bool:
-        return value is not None and value >= bar
+    def verdict(value: float | None, passed: Callable[[float], bool]) -> str:
+        return "SKIP" if value is None else "PASS" if passed(value) else "FAIL"
 
     return [
-        (at_least(s.reentry, 85), f"mean visible-correct over PETS re-entry pairs >= 85: {cell(s.reentry)}"),
-        (at_least(s.tud, 85), f"mean visible-correct over TUD people >= 85: {cell(s.tud)}"),
         (
-            not weak,
+            verdict(s.reentry, lambda v: v >= 85),
+            f"mean visible-correct over PETS re-entry pairs >= 85: {cell(s.reentry)}",
+        ),
+        (verdict(s.tud, lambda v: v >= 85), f"mean visible-correct over TUD people >= 85: {cell(s.tud)}"),
+        (
+            "FAIL" if weak else "PASS",
             "every target wrong-person < 2 % and visible-correct >= 50 %"
             + (f": not {', '.join(weak)}" if weak else ""),
         ),
         (
-            s.delay_mean is not None and s.delay_mean <= 0.5,
+            verdict(s.delay_mean, lambda v: v <= 0.5),
             f"pooled re-ID delay mean <= 0.5 s: {cell(s.delay_mean, '.2f')}",
         ),
     ]
@@ -480,45 +484,21 @@ def write_json(path: Path, targets: list[Target], variants: dict[str, list[str]]
     print(f"wrote {len(records)} results to {path}")
 
 
-def main() -> int:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--workers", type=int, default=2, help="replay processes (default 2)")
-    parser.add_argument("--variant", action="append", default=[], help="NAME:key=value,key=value (repeatable)")
-    parser.add_argument("--only", action="append", default=[], help="run only this row of VARIANTS (repeatable)")
-    parser.add_argument("--targets", default=None, help="run only the targets whose name matches this regex")
-    parser.add_argument("--per-target", default=DEFAULT_ROW, help="the row whose per-target table is printed, or 'all'")
-    parser.add_argument("--json", type=Path, default=None, help="write every (target, variant) result here")
-    parser.add_argument("--markdown", action="store_true", help="print the summary as a Markdown table")
-    args = parser.parse_args()
-    started = time.perf_counter()
-
-    variants = choose_variants(args.variant, args.only)
-    for clip in CLIPS:
-        if not clip.video.exists() or not clip.gt.exists():
-            print(f"no data at {clip.video} / {clip.gt} (set CARPE_DATA)", file=sys.stderr)
-            return 2
-    all_targets, notes = [], []
+def all_targets() -> tuple[list[Target], list[str]]:
+    """Every clip's targets, in report order, and the notes to print with them."""
+    targets, notes = [], []
     for clip in CLIPS:
         found, skipped = make_targets(clip)
-        all_targets += found
+        targets += found
         notes += skipped
-    notes += [
-        f"TUNED_ON names {name!r}, which is no target" for name in sorted(TUNED_ON - {t.name for t in all_targets})
-    ]
-    print_targets(all_targets, notes)
-    targets = [t for t in all_targets if args.targets is None or re.search(args.targets, t.name)]
-    if not targets or not variants:
-        print("nothing to run (check --targets / --only)", file=sys.stderr)
-        return 2
+    names = {t.name for t in targets}
+    notes += [f"TUNED_ON names {name!r}, which is no target" for name in sorted(TUNED_ON - names)]
+    return targets, notes
 
-    # The recording follows the clip's first target whatever --targets says: its perception is the same.
-    sessions = {}
-    for clip in CLIPS:
-        if any(t.clip == clip for t in targets):
-            sessions[clip.name] = ensure_session(clip, next(t for t in all_targets if t.clip == clip).spec)
-    recorded = time.perf_counter()
 
-    jobs = [
+def make_jobs(targets: list[Target], variants: dict[str, list[str]], sessions: dict[str, Path]) -> list[Job]:
+    """Variants outer, targets inner: the order of the JSON records."""
+    return [
         Job(
             t.name,
             name,
@@ -533,9 +513,11 @@ def main() -> int:
         for name, overrides in variants.items()
         for t in targets
     ]
-    outcomes = run_jobs(jobs, args.workers)
-    replayed = time.perf_counter()
 
+
+def report(
+    args: argparse.Namespace, targets: list[Target], variants: dict[str, list[str]], outcomes: list[Outcome]
+) -> None:
     by_key = {(o.target, o.variant): o for o in outcomes}
     for name in list(variants) if args.per_target == "all" else [args.per_target]:
         if name not in variants:
@@ -552,10 +534,48 @@ def main() -> int:
     print(summary_table(summaries, args.markdown))
     if DEFAULT_ROW in summaries:
         print(f"\nchecks ({DEFAULT_ROW} row, over the targets run):")
-        for passed, text in checks(summaries[DEFAULT_ROW], scored_by_row[DEFAULT_ROW]):
-            print(f"  {'PASS' if passed else 'FAIL'}  {text}")
+        for verdict, text in checks(summaries[DEFAULT_ROW], scored_by_row[DEFAULT_ROW]):
+            print(f"  {verdict}  {text}")
     if args.json is not None:
         write_json(args.json, targets, variants, outcomes)
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--workers", type=int, default=2, help="replay processes (default 2)")
+    parser.add_argument("--variant", action="append", default=[], help="NAME:key=value,key=value (repeatable)")
+    parser.add_argument("--only", action="append", default=[], help="run only this row of VARIANTS (repeatable)")
+    parser.add_argument("--targets", default=None, help="run only the targets whose name matches this regex")
+    parser.add_argument("--per-target", default=DEFAULT_ROW, help="the row whose per-target table is printed, or 'all'")
+    parser.add_argument("--json", type=Path, default=None, help="write every (target, variant) result here")
+    parser.add_argument("--markdown", action="store_true", help="print the summary as a Markdown table")
+    args = parser.parse_args()
+    started = time.perf_counter()
+
+    variants = choose_variants(args.variant, args.only)
+    missing = [str(path) for clip in CLIPS for path in (clip.video, clip.gt) if not path.exists()]
+    if missing:
+        print(f"no data at {', '.join(missing)} (set CARPE_DATA)", file=sys.stderr)
+        return 2
+    everyone, notes = all_targets()
+    print_targets(everyone, notes)
+    targets = [t for t in everyone if args.targets is None or re.search(args.targets, t.name)]
+    if not targets or not variants:
+        print("nothing to run (check --targets / --only)", file=sys.stderr)
+        return 2
+
+    # Each recording follows its clip's first target whatever --targets says: the perception is the same.
+    sessions = {
+        clip.name: ensure_session(clip, next(t.spec for t in everyone if t.clip == clip))
+        for clip in CLIPS
+        if any(t.clip == clip for t in targets)
+    }
+    recorded = time.perf_counter()
+    jobs = make_jobs(targets, variants, sessions)
+    outcomes = run_jobs(jobs, args.workers)
+    replayed = time.perf_counter()
+
+    report(args, targets, variants, outcomes)
     print(
         f"\nwall time {replayed - started:.1f} s: sessions {recorded - started:.1f} s, "
         f"{len(jobs)} replays {replayed - recorded:.1f} s on {args.workers} workers"

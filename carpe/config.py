@@ -123,7 +123,7 @@ class ReidConfig:
     head: bool = True
     head_short: int = 16  # short-term memory: the newest samples per label
     head_long: int = 64  # long-term memory: a reservoir per label of what the short-term one let go
-    head_alpha: float = 1.0  # ridge penalty (OCL-RPF: 1.0)
+    head_alpha: float = 0.1  # ridge penalty (OCL-RPF: 1.0; 0.1 fits the few samples of the first seconds tighter)
     head_min_samples: int = 3  # samples of each label before the head has a say
     # Negatives are the others in view whose box overlaps the target's by at most this IoU (a crop that
     # shows half the target is no distractor).
@@ -139,9 +139,11 @@ class ReidConfig:
     # Evidence that confirms at once: the statistical model accepts the candidate and the head scores it
     # >= head_strong, by head_margin over everybody else in view. Without the statistical model's yes (or
     # before its warm-up), such a candidate is adopted after confirm_frames frames (head_alone).
-    head_strong: float = 0.7
+    head_strong: float = 0.6
     head_margin: float = 0.3
     head_alone: bool = True
+    # A blacklisted ID is not blocked while both models call it the target (below lambda_d, head sure).
+    head_unblocks: bool = True
 
 
 PAPER_REID = {

@@ -325,6 +325,13 @@ class CarpeId:
         blacklisted = self._blocked(state, ids, units)  # after 1-2, which may have changed the blacklist
         min_dist: float | None = None
         warm = state.warm and state.updates >= cfg.warmup_updates
+        if blacklisted and head_on and cfg.head_unblocks and warm:
+            # a tracker that hands a distractor's ID to the target: when both models say "target" (below lambda_d,
+            # and the head sure of it), the look-bound blacklist, which can miss a hand-over between look-alikes, yields
+            assert state.lambda_d is not None
+            blacklisted = frozenset(
+                t for t in blacklisted if not (dists[row[t]] < state.lambda_d and self._head_sure(ids, head_scores, t))
+            )
         early = head_on and cfg.head_alone and state.head.fitted  # the head may re-identify before the warm-up
         if target is None and cfg.enabled and (warm or early):
             chosen, min_dist, state = self._reidentify(state, ids, dists, blacklisted | excluded, head_scores, warm)
