@@ -35,7 +35,7 @@ from tqdm import tqdm
 
 from carpe.config import PAPER_REID, ConfigError, PipelineConfig, apply_overrides
 from carpe.sources import open_source
-from carpe.targets import TargetError
+from carpe.targets import TargetError, parse_target
 from replay.engine import Replay, ReplayError
 from replay.metrics import Box, EvalResult, evaluate, iou, load_mot_gt, load_mot_others
 from replay.session import Session, SessionError
@@ -50,6 +50,13 @@ VARIANTS: dict[str, list[str]] = {
     "MOT only": ["reid.enabled=false", "reid.drop_gate=0"],  # follow the first ID, never re-identify
     "paper (Algorithm 1 as written)": [f"reid.{key}={value}" for key, value in PAPER_REID.items()],
     "default": [],
+    "CARPE-ID + additions, no learned head (the previous default)": ["reid.head=false"],
+    "  without head drop (hand-over caught by the head)": ["reid.head_drop_frames=0"],
+    "  without head veto (candidates it scores low refused)": ["reid.head_accept=-1000"],
+    "  without head learning gate (learn only what it trusts)": ["reid.head_trust=-1000"],
+    "  without sure confirmation (both models agree: at once)": ["reid.sure_confirm_frames=3"],
+    "  without head alone (re-ID before warm-up / above lambda_d)": ["reid.head_alone=false"],
+    "  without head un-blocking (of a blacklisted ID)": ["reid.head_unblocks=false"],
     "without confirm_frames=3": ["reid.confirm_frames=1"],
     "without update_gate": ["reid.update_gate=0"],
     "without drop_gate": ["reid.drop_gate=0"],
@@ -261,7 +268,11 @@ def run_job(job: Job) -> Outcome:
     except (TargetError, ReplayError, ConfigError) as error:
         return Outcome(job.target, job.variant, None, f"{type(error).__name__}: {error}")
     gt, others = _ground_truth(job.gt, job.ids)
-    return Outcome(job.target, job.variant, evaluate(summary.decisions, gt, job.fps, job.num_frames, others=others))
+    # Scored from the pick on: before it nobody had asked for this person, so those frames say nothing.
+    pick = parse_target(job.spec).frame
+    gt = {frame: box for frame, box in gt.items() if frame >= pick}
+    decisions = [record for record in summary.decisions if record["frame"] >= pick]
+    return Outcome(job.target, job.variant, evaluate(decisions, gt, job.fps, job.num_frames, others=others))
 
 
 def run_jobs(jobs: list[Job], workers: int) -> list[Outcome]:

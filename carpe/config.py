@@ -133,7 +133,7 @@ class ReidConfig:
     # The kept ID is dropped after head_drop_frames frames in a row scoring below head_drop (an ID handed
     # to somebody else, or a target that left while the tracker put its ID on a stand-in).
     head_drop: float = 0.25
-    head_drop_frames: int = 2
+    head_drop_frames: int = 2  # 0 = the head never drops the kept ID
     # A re-identification candidate scoring below head_accept is refused, whatever its distance.
     head_accept: float = 0.5
     # Evidence that confirms at once: the statistical model accepts the candidate and the head scores it
@@ -142,6 +142,8 @@ class ReidConfig:
     head_strong: float = 0.6
     head_margin: float = 0.3
     head_alone: bool = True
+    # Frames a candidate both models are sure of must win in a row (confirm_frames = no faster confirmation).
+    sure_confirm_frames: int = 1
     # A blacklisted ID is not blocked while both models call it the target (below lambda_d, head sure).
     head_unblocks: bool = True
 

@@ -211,3 +211,93 @@ def test_clear_winner_above_lambda(warm):
         state, np.array([2, 5]), np.array([box(100), box(0)]), np.array([noisy(distractor, rng), near])
     )
     assert out.target_id == 5 and out.source == "reid"
+
+
+# -- the learned head (carpe/reid/head.py) in the decision, with the default config ------------------------
+
+
+def _follow(config: ReidConfig, frames: int, seed: int = 5):
+    """`frames` frames of target 1 (person 10) beside distractor 2 (person 20), from the pick on."""
+    reid, rng = CarpeId(config), np.random.default_rng(seed)
+    target, distractor = person(10), person(20)
+    state, outcomes = run(
+        reid,
+        CarpeId.select(ReidState(), 1),
+        [[(1, noisy(target, rng), 0), (2, noisy(distractor, rng), 100)] for _ in range(frames)],
+    )
+    assert all(o.target_id == 1 for o in outcomes)
+    return reid, state, rng, target, distractor
+
+
+def test_the_head_catches_an_id_handed_to_a_distractor_within_two_frames():
+    for head_on, most_frames in ((True, 2), (False, 3)):
+        reid, state, rng, target, distractor = _follow(ReidConfig(head=head_on), 30)
+        # the tracker hands ID 1 to the distractor (its own ID 2 ends)
+        state, outcomes = run(reid, state, [[(1, noisy(distractor, rng), 100)] for _ in range(10)])
+        drop = next(i for i, o in enumerate(outcomes) if o.event == "drop")
+        assert drop < most_frames
+        assert all(o.target_id is None for o in outcomes[drop:])  # not re-adopted
+    assert ReidConfig().head_drop_frames == 2
+
+
+def test_a_target_lost_before_the_warm_up_is_reidentified_by_the_head():
+    config = ReidConfig()
+    assert config.warmup_updates == 10
+    reid, state, rng, target, distractor = _follow(config, 5)  # the picked track dies after 5 frames
+    assert state.updates < config.warmup_updates and state.head.fitted
+    back = [[(2, noisy(distractor, rng), 100), (3, noisy(target, rng), 5)] for _ in range(6)]
+    _, outcomes = run(reid, state, back)
+    assert [o.target_id for o in outcomes] == [None] * (config.confirm_frames - 1) + [3] * (7 - config.confirm_frames)
+    # without the head the statistics alone wait for their warm-up, which a lost target never completes
+    reid, state, rng, target, distractor = _follow(ReidConfig(head=False), 5)
+    _, outcomes = run(reid, state, back)
+    assert all(o.target_id is None for o in outcomes)
+
+
+def test_when_both_models_are_sure_the_target_is_confirmed_at_once():
+    for sure_frames in (1, 3):
+        reid, state, rng, target, distractor = _follow(ReidConfig(sure_confirm_frames=sure_frames), 30)
+        _, outcomes = run(
+            reid, state, [[(2, noisy(distractor, rng), 100), (3, noisy(target, rng), 5)] for _ in range(4)]
+        )
+        first = next(i for i, o in enumerate(outcomes) if o.target_id == 3)
+        assert first == sure_frames - 1 and outcomes[first].event == "reid"
+
+
+def test_the_head_vetoes_a_look_alike_it_learnt_as_a_distractor():
+    # a person the statistics cannot tell from the target (below lambda_d), whom the head learnt beside it
+    def lookalike_back(head_on: bool):
+        reid, rng = CarpeId(ReidConfig(head=head_on)), np.random.default_rng(8)
+        target = person(10)
+        lookalike = target + 0.04 * person(30)
+        lookalike /= np.linalg.norm(lookalike)
+        state, _ = run(
+            reid,
+            CarpeId.select(ReidState(), 1),
+            [[(1, noisy(target, rng), 0), (2, noisy(lookalike, rng), 100)] for _ in range(30)],
+        )
+        # the target leaves; the look-alike comes back under a new ID, which no blacklist holds
+        return run(reid, state, [[(4, noisy(lookalike, rng), 60)] for _ in range(8)])[1]
+
+    with_head, without = lookalike_back(True), lookalike_back(False)
+    assert without[0].candidates[0].distance < without[0].threshold  # CARPE-ID alone takes the look-alike
+    assert [o.target_id for o in without][-1] == 4
+    assert all(o.target_id is None for o in with_head)
+
+
+def test_a_zero_embedding_is_never_followed_and_nan_is_refused():
+    reid, state, rng, target, distractor = _follow(ReidConfig(), 30)
+    frames = [[(2, noisy(distractor, rng), 100), (5, np.zeros(DIM), 5)] for _ in range(6)]
+    after, outcomes = run(reid, state, frames)
+    assert all(o.target_id is None for o in outcomes)
+    assert after.head.positives == state.head.positives  # nothing learnt from it
+    with pytest.raises(ValueError, match="non-finite embedding for track"):
+        run(reid, state, [[(5, np.full(DIM, np.nan), 5)]])
+
+
+def test_the_head_is_part_of_the_state_and_round_trips():
+    _, state, *_ = _follow(ReidConfig(), 40)
+    assert state.head.fitted and state.head.pos_seen > 0  # the reservoir has been offered samples
+    restored = ReidState.from_dict(state.to_dict())
+    assert restored == state
+    np.testing.assert_array_equal(restored.head.weights, state.head.weights)

@@ -313,7 +313,7 @@ class CarpeId:
                 # the head catches what the statistics absorb: the ID handed to a person it learnt as a distractor
                 score = head_scores[row[tracked]]
                 head_strikes = state.head_strikes + 1 if score < cfg.head_drop else 0  # NaN (no say) compares False
-                if strikes >= cfg.drop_frames or head_strikes >= cfg.head_drop_frames:
+                if strikes >= cfg.drop_frames or 0 < cfg.head_drop_frames <= head_strikes:
                     state = self._drop(state)
                     event = "drop"
                 else:
@@ -449,7 +449,7 @@ class CarpeId:
         # Documented addition: the same candidate must win confirm_frames frames in a row (1 = the paper),
         # unless both models agree on it with a margin (the head's `_head_sure` on a candidate the statistics took).
         count = state.pending_count + 1 if state.pending_id == chosen else 1
-        if count < (1 if instant else cfg.confirm_frames):
+        if count < (cfg.sure_confirm_frames if instant else cfg.confirm_frames):
             return None, None, replace(state, pending_id=chosen, pending_count=count)
         return chosen, chosen_dist, replace(state, pending_id=None, pending_count=0)
 
