@@ -330,7 +330,9 @@ class CarpeId:
             # and the head sure of it), the look-bound blacklist, which can miss a hand-over between look-alikes, yields
             assert state.lambda_d is not None
             blacklisted = frozenset(
-                t for t in blacklisted if not (dists[row[t]] < state.lambda_d and self._head_sure(ids, head_scores, t))
+                t
+                for t in blacklisted
+                if t not in row or not (dists[row[t]] < state.lambda_d and self._head_sure(ids, head_scores, t))
             )
         early = head_on and cfg.head_alone and state.head.fitted  # the head may re-identify before the warm-up
         if target is None and cfg.enabled and (warm or early):
