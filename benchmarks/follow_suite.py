@@ -17,6 +17,7 @@ reported apart, as out-of-sample.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import multiprocessing
 import os
@@ -33,7 +34,7 @@ from pathlib import Path
 
 from tqdm import tqdm
 
-from carpe.config import PAPER_REID, ConfigError, PipelineConfig, apply_overrides
+from carpe.config import PAPER_REID, ConfigError, PipelineConfig, ReidConfig, apply_overrides
 from carpe.sources import open_source
 from carpe.targets import TargetError, parse_target
 from replay.engine import Replay, ReplayError
@@ -45,13 +46,20 @@ ROOT = Path(__file__).resolve().parents[1]
 DATA = Path(os.environ.get("CARPE_DATA", ROOT.parent / "shared" / "data"))
 OUT = ROOT / "out" / "follow"
 
-# Rows: name -> `section.key=value` overrides of the recorded config. Add a row per new part.
+# The decision stage of every row starts from this code's defaults, not from the config the session was
+# recorded with (a session recorded by an older version would otherwise replay that version's defaults).
+CURRENT_REID = tuple(f"reid.{key}={value}" for key, value in dataclasses.asdict(ReidConfig()).items())
+
+# Rows: name -> `section.key=value` overrides of the current defaults. Add a row per new part.
 VARIANTS: dict[str, list[str]] = {
     "MOT only": ["reid.enabled=false", "reid.drop_gate=0"],  # follow the first ID, never re-identify
     "paper (Algorithm 1 as written)": [f"reid.{key}={value}" for key, value in PAPER_REID.items()],
     "default": [],
     "CARPE-ID + additions, no learned head (the previous default)": ["reid.head=false"],
     "  without head drop (hand-over caught by the head)": ["reid.head_drop_frames=0"],
+    "  without head switch (kept ID in doubt, target sure elsewhere)": ["reid.head_switch=false"],
+    "  without agreeing cues (head first + nearest: smaller margin)": ["reid.head_agree_margin=0.3"],
+    "  without head hold (a wavering candidate keeps its count)": ["reid.head_hold=false"],
     "  without head veto (candidates it scores low refused)": ["reid.head_accept=-1000"],
     "  without head learning gate (learn only what it trusts)": ["reid.head_trust=-1000"],
     "  without sure confirmation (both models agree: at once)": ["reid.sure_confirm_frames=3"],
@@ -71,7 +79,7 @@ TUNED_ON = frozenset({"pets 1+19", "pets 3+11", "pets 5+9", "tud 2", "tud 3", "t
 
 # PETS gt gives a person who leaves and comes back a new id (see the data README): these are one person each.
 PETS_PAIRS: tuple[tuple[int, ...], ...] = ((1, 19), (3, 11), (5, 9), (4, 12), (6, 10), (2, 13))
-PETS_CLUSTERS: tuple[tuple[int, ...], ...] = ((8, 14, 18),)
+PETS_CLUSTERS: tuple[tuple[int, ...], ...] = ((15, 14, 18, 8),)
 
 MIN_VISIBLE_S = 2.0  # shorter appearances leave nothing to follow
 PICK_MAX_IOU = 0.3  # a pick is unambiguous when no other person's box overlaps it more than this
@@ -264,7 +272,7 @@ def _ground_truth(path: str, ids: tuple[int, ...]) -> tuple[dict[int, Box], dict
 def run_job(job: Job) -> Outcome:
     """Replay one target through one variant and score it. Top-level, so that the pool can pickle it."""
     try:
-        summary = Replay(_session(job.session), list(job.overrides), target=job.spec).run()
+        summary = Replay(_session(job.session), [*CURRENT_REID, *job.overrides], target=job.spec).run()
     except (TargetError, ReplayError, ConfigError) as error:
         return Outcome(job.target, job.variant, None, f"{type(error).__name__}: {error}")
     gt, others = _ground_truth(job.gt, job.ids)

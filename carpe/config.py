@@ -142,8 +142,16 @@ class ReidConfig:
     head_strong: float = 0.6
     head_margin: float = 0.3
     head_alone: bool = True
+    # ... with this smaller margin when the candidate is also the statistical model's nearest (two cues agree).
+    head_agree_margin: float = 0.15
+    # A candidate waiting for confirmation keeps its count through a frame in which it is not sure enough, as
+    # long as it stays the head's first choice above head_accept (False: any such frame starts the count again).
+    head_hold: bool = True
     # Frames a candidate both models are sure of must win in a row (confirm_frames = no faster confirmation).
     sure_confirm_frames: int = 1
+    # The kept ID is let go at once when it is in doubt (below head_accept) while both models call another
+    # track the target (below lambda_d, head sure): the tracker handed the ID over as the target walked on.
+    head_switch: bool = True
     # A blacklisted ID is not blocked while both models call it the target (below lambda_d, head sure).
     head_unblocks: bool = True
 

@@ -313,7 +313,14 @@ class CarpeId:
                 # the head catches what the statistics absorb: the ID handed to a person it learnt as a distractor
                 score = head_scores[row[tracked]]
                 head_strikes = state.head_strikes + 1 if score < cfg.head_drop else 0  # NaN (no say) compares False
-                if strikes >= cfg.drop_frames or 0 < cfg.head_drop_frames <= head_strikes:
+                # ... and the ID handed over while the target shows up elsewhere: the kept ID in doubt (below
+                # head_accept) and another track that both models are sure of (below lambda_d, head sure)
+                switch = (
+                    cfg.head_switch
+                    and score < cfg.head_accept
+                    and self._sure_rival(state, ids, dists, head_scores, tracked)
+                )
+                if strikes >= cfg.drop_frames or 0 < cfg.head_drop_frames <= head_strikes or switch:
                     state = self._drop(state)
                     event = "drop"
                 else:
@@ -442,11 +449,18 @@ class CarpeId:
             ranked = [item for item in ranked if math.isfinite(item[0])]
             if ranked:
                 top = -max(ranked)[1]  # the highest score; ties: the lowest id
-                if self._head_sure(ids, head_scores, top):
+                # the statistics' nearest too (two cues agree, above lambda_d or before the warm-up): a smaller margin will do
+                free = [(float(dists[i]), t) for i, t in enumerate(ids) if t not in blocked and math.isfinite(dists[i])]
+                nearest = min(free)[1] if free else None
+                agree = nearest == top
+                margin = cfg.head_agree_margin if agree else cfg.head_margin
+                if self._head_sure(ids, head_scores, top, margin, cfg.head_accept if agree else None):
                     chosen = top
                     distance = float(dists[ids.index(top)])
                     chosen_dist = distance if math.isfinite(distance) else None
         if chosen is None:
+            if cfg.head_hold and self._still_leading(state.pending_id, ids, head_scores, blocked):
+                return None, None, state  # a wavering frame of the waiting candidate: it keeps its count
             return None, None, replace(state, pending_id=None, pending_count=0)
         # Documented addition: the same candidate must win confirm_frames frames in a row (1 = the paper),
         # unless both models agree on it with a margin (the head's `_head_sure` on a candidate the statistics took).
@@ -455,14 +469,45 @@ class CarpeId:
             return None, None, replace(state, pending_id=chosen, pending_count=count)
         return chosen, chosen_dist, replace(state, pending_id=None, pending_count=0)
 
-    def _head_sure(self, ids: list[int], head_scores: np.ndarray, track_id: int) -> bool:
-        """The head scores `track_id` >= head_strong, by head_margin over everybody else in view (0 when alone)."""
+    def _still_leading(
+        self, pending: int | None, ids: list[int], head_scores: np.ndarray, blocked: frozenset[int] | set[int]
+    ) -> bool:
+        """The candidate waiting for confirmation is in view, not blocked, scores >= head_accept and is still the
+        head's first choice (a frame of doubt, not a rival)."""
+        if pending is None or pending not in ids or pending in blocked:
+            return False
+        score = float(head_scores[ids.index(pending)])
+        others = [float(v) for t, v in zip(ids, head_scores, strict=True) if t != pending and t not in blocked]
+        return score >= self.config.head_accept and all(score > v for v in others)
+
+    def _sure_rival(
+        self, state: ReidState, ids: list[int], dists: np.ndarray, head_scores: np.ndarray, tracked: int
+    ) -> bool:
+        """Another track than `tracked` that both models call the target: below lambda_d (after the warm-up) and
+        the head sure of it."""
+        if state.lambda_d is None or state.updates < self.config.warmup_updates:
+            return False
+        return any(
+            t != tracked and dists[i] < state.lambda_d and self._head_sure(ids, head_scores, t)
+            for i, t in enumerate(ids)
+        )
+
+    def _head_sure(
+        self,
+        ids: list[int],
+        head_scores: np.ndarray,
+        track_id: int,
+        margin: float | None = None,
+        strong: float | None = None,
+    ) -> bool:
+        """The head scores `track_id` >= `strong` (head_strong), by `margin` (head_margin) over everybody else in
+        view (0 when alone)."""
         cfg = self.config
         score = float(head_scores[ids.index(track_id)])
-        if not score >= cfg.head_strong:
+        if not score >= (cfg.head_strong if strong is None else strong):
             return False
         others = [float(v) for t, v in zip(ids, head_scores, strict=True) if t != track_id]
-        return score - max(others, default=0.0) >= cfg.head_margin
+        return score - max(others, default=0.0) >= (cfg.head_margin if margin is None else margin)
 
     def _learn(
         self, state: ReidState, target: int, ids: list[int], boxes: np.ndarray, units: np.ndarray, row: dict[int, int]
