@@ -9,7 +9,8 @@ harvests each (`carpe harvest`), fine-tunes one extractor per session on the cro
 both see the same recorded JPEG frames. Prints the target figures of both against the ground truth
 (F1, visible frames correct, wrong %, re-ID delay). Then a third replay adapts online, in the loop
 (`carpe replay --adapt`: a round of `--round-steps` steps after every `--every` frames, each swap re-calibrating
-the re-identifier). Target (adapt issue): better F1 or re-ID delay on at least one sequence, worse on none.
+the re-identifier). Each of the three runs with the learned head on (the default) and off, and is also scored on
+the second half alone, which the offline extractor never trained on. Target (adapt issue): better F1 or re-ID delay on at least one sequence, worse on none.
 """
 
 from __future__ import annotations
@@ -24,6 +25,7 @@ from adapt.evaluate import split_harvest
 from adapt.harvest import harvest_session, read_harvest, write_harvest
 from adapt.online import OnlineConfig, SyncAdapter
 from adapt.trainer import TrainConfig, adapt_offline
+from carpe.config import ReidConfig
 from replay.engine import Replay
 from replay.metrics import evaluate, format_table, load_mot_gt, load_mot_others
 from replay.session import Session
@@ -31,6 +33,8 @@ from replay.session import Session
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from adapt_plasticity import DATA, session  # noqa: E402  (the same sessions and data folder)
 
+# The decision stage from this code's defaults, whatever the session was recorded with.
+CURRENT_REID = [f"reid.{key}={value}" for key, value in dataclasses.asdict(ReidConfig()).items()]
 GT = {
     "pets": (DATA / "pets09-s2l1" / "gt" / "gt.txt", [1, 19]),
     "tud": (DATA / "tud-stadtmitte" / "gt" / "gt.txt", [2]),
@@ -61,15 +65,30 @@ def main() -> int:
             adapt_offline([folder / f"{name}-train"], weights, TrainConfig(steps=args.steps), progress=False)
             gt, others = load_mot_gt(gt_path, ids), load_mot_others(gt_path, ids)
             fps = Session(path).fps
-            results = {}
-            for label, overrides in (("original", []), ("adapted", [f"extractor.weights={weights}"])):
-                summary = Replay(path, overrides, from_stage="extractor").run(progress=True)
-                results[label] = evaluate(summary.decisions, gt, fps, summary.frames, others=others)
-            summary = Replay(path, adapter_factory=lambda pipeline: SyncAdapter(online, pipeline)).run(progress=True)
-            results["online"] = evaluate(summary.decisions, gt, fps, summary.frames, others=others)
-            print(f"{name}: online swaps at frames {[frame for frame, _ in summary.swaps]}")
-            print(f"{name}: {frames} frames, adapted on the crops of frames < {frames // 2}, replayed from tracks")
+            results, second_half = {}, {}
+            half = frames // 2
+            later_gt = {frame: box for frame, box in gt.items() if frame >= half}
+            for head in ("on", "off"):
+                # the learned head (reid.head, on by default) adapts online too: side by side with the backbone
+                base = [*CURRENT_REID, f"reid.head={head == 'on'}"]
+                for label, overrides in (("original", []), ("adapted", [f"extractor.weights={weights}"])):
+                    summary = Replay(path, [*base, *overrides], from_stage="extractor").run(progress=True)
+                    key = f"{label}, head {head}"
+                    results[key] = evaluate(summary.decisions, gt, fps, summary.frames, others=others)
+                    later = [d for d in summary.decisions if d["frame"] >= half]
+                    second_half[key] = evaluate(later, later_gt, fps, summary.frames, others=others)
+                summary = Replay(path, base, adapter_factory=lambda pipeline: SyncAdapter(online, pipeline)).run(
+                    progress=True
+                )
+                key = f"online, head {head}"
+                results[key] = evaluate(summary.decisions, gt, fps, summary.frames, others=others)
+                later = [d for d in summary.decisions if d["frame"] >= half]
+                second_half[key] = evaluate(later, later_gt, fps, summary.frames, others=others)
+                print(f"{name}: online swaps at frames {[frame for frame, _ in summary.swaps]}")
+            print(f"{name}: {frames} frames, adapted on the crops of frames < {half}, replayed from tracks")
             print(format_table(results))
+            print(f"{name}: frames {half}-{frames - 1} only (not trained on by the offline extractor)")
+            print(format_table(second_half))
     return 0
 
 

@@ -5,8 +5,9 @@ to out/follow/, reused while its detector, tracker and extractor settings are th
 of its ground truth seen for at least 2 s is a target, picked at the first frame where nobody else's box
 overlaps theirs. For every (target, decision variant) the decision stage is replayed from the recorded
 embeddings (`replay.engine.Replay(..., target=spec)`) and scored against that person's gt boxes
-(`replay.metrics.evaluate`). The defaults were chosen on a few targets (TUNED_ON); the others are
-reported apart, as out-of-sample.
+(`replay.metrics.evaluate`), from the pick on. CARPE-ID's documented additions were tuned on a few targets
+(TUNED_ON, "tuned"); the others are reported apart ("others"). The learned head's few parameters were set
+looking at the whole suite, so for the head no target here is out of sample: videos we do not have are.
 
     python benchmarks/follow_suite.py [--workers 2]
     python benchmarks/follow_suite.py --only default --only "MOT only" --targets 'pets 1\\+19|tud 2'
@@ -74,7 +75,8 @@ VARIANTS: dict[str, list[str]] = {
 }
 DEFAULT_ROW = "default"
 
-# The targets the defaults were chosen on; every other target is out-of-sample.
+# The targets CARPE-ID's additions (confirm_frames, the gates, clear winner) were tuned on, in earlier
+# releases; every other target is reported apart. The head's parameters were set on the whole suite.
 TUNED_ON = frozenset({"pets 1+19", "pets 3+11", "pets 5+9", "tud 2", "tud 3", "tud 6", "tud 7", "tud 8"})
 
 # PETS gt gives a person who leaves and comes back a new id (see the data README): these are one person each.
@@ -340,7 +342,7 @@ def per_target_table(variant: str, targets: list[Target], outcomes: dict[tuple[s
     rows, errors = [], []
     for target in targets:
         outcome = outcomes[(target.name, variant)]
-        row = [target.name, "tuned" if target.tuned else "out-of-sample", target.spec]
+        row = [target.name, "tuned" if target.tuned else "other", target.spec]
         r = outcome.result
         if r is None:
             rows.append(row + ["error"] + ["-"] * 6)
@@ -402,7 +404,7 @@ def summarise(scored: list[tuple[Target, EvalResult]], errors: list[str]) -> Sum
 
 
 def summary_table(summaries: dict[str, Summary], markdown: bool) -> str:
-    headers = ["variant", "PETS pairs", "TUD", "all", "tuned", "out-of-sample", "max wrong-person %"]
+    headers = ["variant", "PETS pairs", "TUD", "all", "tuned", "others", "max wrong-person %"]
     headers += ["pooled wrong-person %", "min visible-correct", "delay mean s", "delay max s", "never recovered"]
     headers += ["errors"]
     rows = [
@@ -474,7 +476,7 @@ def print_targets(targets: list[Target], notes: list[str]) -> None:
         f"\n{len(targets)} targets (visible >= {MIN_VISIBLE_S:g} s, picked where nobody overlaps by IoU > {PICK_MAX_IOU:g}):"
     )
     for t in targets:
-        tag = "tuned" if t.tuned else "out-of-sample"
+        tag = "tuned" if t.tuned else "other"
         print(f"  {t.name:14s} {tag:13s} visible {t.visible_s:5.1f} s  {t.spec}")
     for note in notes:
         print(f"  note: {note}")

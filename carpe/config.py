@@ -132,7 +132,7 @@ class ReidConfig:
     head_trust: float = 0.5
     # The kept ID is dropped after head_drop_frames frames in a row scoring below head_drop (an ID handed
     # to somebody else, or a target that left while the tracker put its ID on a stand-in).
-    head_drop: float = 0.25
+    head_drop: float = 0.45
     head_drop_frames: int = 2  # 0 = the head never drops the kept ID
     # A re-identification candidate scoring below head_accept is refused, whatever its distance.
     head_accept: float = 0.5

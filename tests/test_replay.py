@@ -245,3 +245,22 @@ def test_a_session_without_a_stage_it_must_read_is_refused(pets_session, tmp_pat
     with pytest.raises(ReplayError, match="has no /carpe/embeddings: it cannot be replayed from embeddings"):
         Replay(path, ["reid.threshold_k=2.5"])
     assert Replay(path, ["reid.threshold_k=2.5"], from_stage="extractor").plan.from_stage == "extractor"
+
+
+def test_a_replay_can_follow_someone_else_and_each_head_variant_verifies(pets_session, tmp_path):
+    # person 4 (gt 4+12), picked from the recorded embeddings of a session that followed person 1
+    other = "box:724,269,25.136,99.601@21"
+    out = tmp_path / "person4.mcap"
+    summary = Replay(pets_session, target=other).run(out)
+    followed = {record["target_id"] for record in summary.decisions if record["target_id"] is not None}
+    recorded = {record["target_id"] for record in Session(pets_session).decision_records() if record["target_id"]}
+    assert followed and not followed & recorded  # nobody the recording followed
+    written = Session(out)
+    assert written.session["target"] == other and written.metadata["carpe.lineage"]["target"] == other
+    assert Replay(out).run(verify=True).verified  # the output is a session like any other
+    # the variant without the learned head, recorded and replayed: verify OK too
+    no_head = tmp_path / "no_head.mcap"
+    Replay(pets_session, ["reid.head=false"]).run(no_head)
+    assert Replay(no_head).run(verify=True).verified
+    result = CliRunner().invoke(main, ["replay", str(pets_session), "--target", other, "--verify", "--quiet"])
+    assert result.exit_code == 1 and "drop --target" in result.output

@@ -18,6 +18,7 @@ part of `ReidState`, restored by snapshots and replayed bit for bit.
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -91,13 +92,28 @@ def unit_rows(vectors: np.ndarray) -> np.ndarray:
     return out
 
 
+@functools.cache
+def _blas():
+    from threadpoolctl import ThreadpoolController  # found once: it scans the loaded libraries
+
+    return ThreadpoolController()
+
+
+def one_blas_thread():
+    """A context in which BLAS and LAPACK run on one thread. OpenBLAS splits a product's sums among its threads,
+    so the head's weights (and every decision after them) would depend on the thread count; on one thread they
+    are the same bits with 1 or 2 threads configured (tested). About 10 us a call."""
+    return _blas().limit(limits=1, user_api="blas")
+
+
 def scores(head: HeadState, units: np.ndarray) -> np.ndarray:
     """The head's target score of each unit row (about 1 = target, about 0 = distractor); NaN while the head
     is not fitted. A zero row scores 0."""
     if head.weights is None:
         return np.full(len(units), np.nan)
     w = head.weights
-    out = np.asarray(units, dtype=np.float64) @ w[:-1] + w[-1]
+    with one_blas_thread():
+        out = np.asarray(units, dtype=np.float64) @ w[:-1] + w[-1]
     empty = ~np.any(units != 0, axis=1)
     out[empty] = 0.0
     return out
@@ -168,10 +184,11 @@ def fit(positives: np.ndarray, negatives: np.ndarray, alpha: float) -> np.ndarra
     weight = np.concatenate(
         [np.full(n_pos, (n_pos + n_neg) / (2.0 * n_pos)), np.full(n_neg, (n_pos + n_neg) / (2.0 * n_neg))]
     )
-    gram = x @ x.T
-    gram[np.diag_indices_from(gram)] += alpha / weight
-    dual = np.linalg.solve(gram, y)
-    return _readonly(x.T @ dual)
+    with one_blas_thread():
+        gram = x @ x.T
+        gram[np.diag_indices_from(gram)] += alpha / weight
+        dual = np.linalg.solve(gram, y)
+        return _readonly(x.T @ dual)
 
 
 def _stack(a: np.ndarray, b: np.ndarray) -> np.ndarray:
