@@ -70,3 +70,14 @@ def test_scores_are_nan_until_both_labels_have_enough_samples():
 def test_unit_rows_refuses_a_vector_that_is_not_a_matrix():
     with pytest.raises(ValueError, match="expected a"):
         unit_rows(np.zeros(4))
+
+
+@pytest.mark.parametrize(
+    "change", [{"head_alpha": 0.0}, {"head_short": 0}, {"head_min_samples": 0}, {"head_drop_frames": -1}]
+)
+def test_bad_head_settings_are_refused(change):
+    from carpe.config import ReidConfig
+    from carpe.reid.carpe_id import CarpeId
+
+    with pytest.raises(ValueError, match="reid.head_"):
+        CarpeId(ReidConfig(**change))

@@ -207,6 +207,12 @@ class CarpeId:
             raise ValueError(f"reid.target_distance must be 'own' or 'paper', got {config.target_distance!r}")
         if config.sigma_floor <= 0:
             raise ValueError("reid.sigma_floor must be > 0 (eq. 1 divides by sigma)")
+        if config.head_short < 1 or config.head_long < 0 or config.head_min_samples < 1:
+            raise ValueError("reid.head_short and reid.head_min_samples must be >= 1, reid.head_long >= 0")
+        if config.head_alpha <= 0:
+            raise ValueError("reid.head_alpha must be > 0 (the ridge system is singular without it)")
+        if config.head_drop_frames < 0 or config.sure_confirm_frames < 1:
+            raise ValueError("reid.head_drop_frames must be >= 0 (0 = off), reid.sure_confirm_frames >= 1")
         self.config = config
 
     # -- public API ---------------------------------------------------------------------------------
