@@ -309,6 +309,22 @@ def config_from_dict(values: dict[str, Any]) -> PipelineConfig:
     return _build(PipelineConfig, values, "config")
 
 
+# Settings added after sessions were first recorded, with the value that reproduces what a session recorded
+# without them decided. A recorded config holds every setting of its version, so it lacks one only when it
+# predates it: replaying such a session's own variant must still give its recorded decisions.
+LATER_ADDITIONS: dict[str, dict[str, Any]] = {"reid": {"head": False}}
+
+
+def recorded_config_from_dict(values: dict[str, Any]) -> PipelineConfig:
+    """The config a session was recorded with (its `carpe.config` metadata), from any earlier version."""
+    values = {key: dict(value) if isinstance(value, dict) else value for key, value in values.items()}
+    for section, settings in LATER_ADDITIONS.items():
+        if isinstance(values.get(section), dict):
+            for key, value in settings.items():
+                values[section].setdefault(key, value)
+    return config_from_dict(values)
+
+
 def apply_overrides(config: PipelineConfig, overrides: list[str] | tuple[str, ...]) -> PipelineConfig:
     """Apply `section.key=value` strings, e.g. `reid.threshold_k=2.5`."""
     values = config.to_dict()

@@ -24,7 +24,7 @@ from mcap.reader import make_reader
 from mcap.records import Attachment
 from mcap.stream_reader import StreamReader
 
-from carpe.config import PipelineConfig, config_from_dict
+from carpe.config import PipelineConfig, recorded_config_from_dict
 from carpe.swap import WeightSwap
 from carpe.types import Decision
 from recorder import codec
@@ -131,7 +131,7 @@ class Session:
 
     @property
     def config(self) -> PipelineConfig:
-        return config_from_dict(json.loads(self.metadata["carpe.config"]["json"]))
+        return recorded_config_from_dict(json.loads(self.metadata["carpe.config"]["json"]))
 
     @property
     def models(self) -> dict[str, str]:

@@ -50,3 +50,14 @@ def test_bad_files(tmp_path):
     unknown.write_text("[reid]\nthreshold = 2.0\n")
     with pytest.raises(ConfigError, match=r"config.reid: unknown key\(s\) \['threshold'\]"):
         load_config(unknown)
+
+
+def test_a_config_recorded_before_a_setting_existed_keeps_what_it_did():
+    from carpe.config import recorded_config_from_dict
+
+    old = PipelineConfig().to_dict()
+    for key in [k for k in old["reid"] if k.startswith("head") or k == "sure_confirm_frames"]:
+        del old["reid"][key]  # a session of the release before the learned head
+    assert recorded_config_from_dict(old).reid.head is False  # replays decide as it was recorded
+    assert recorded_config_from_dict(PipelineConfig().to_dict()).reid.head is True  # a session of now: as written
+    assert PipelineConfig().reid.head is True  # new runs have the head
