@@ -373,8 +373,7 @@ class Replay:
             if writer is not None:
                 writer.close("end of session")
                 temporary = writer.summary.paths[0]
-                temporary.replace(out)
-                stack.pop_all()  # nothing left to clean up: the output is in place
+                temporary.replace(out)  # the temporary file's clean-up (registered on the stack) now finds nothing
                 summary.out = Path(out)
         return summary
 

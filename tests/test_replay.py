@@ -125,6 +125,51 @@ def test_attached_weights_are_used_when_the_model_store_has_none(tmp_path, monke
     assert summary.frames == 6
 
 
+def test_a_replay_with_attachments_and_out_cleans_up_everything(tmp_path, monkeypatch):
+    """The output is renamed into place, then every clean-up still runs: the attachments' temporary folder,
+    the model store's preference for it, the progress bar and the adapter (it used to be dropped)."""
+    import tempfile
+
+    from adapt.online import OnlineConfig, SyncAdapter
+    from carpe.runner import run_pipeline
+    from recorder.writer import recorder_factory
+
+    session = tmp_path / "attached.mcap"
+    run_pipeline(
+        str(PETS_VIDEO),
+        PETS_TARGET,
+        max_frames=6,
+        progress=False,
+        recorder_factory=recorder_factory(session, PETS_TARGET, attach_models=True),
+    )
+    scratch = tmp_path / "scratch"
+    scratch.mkdir()
+    monkeypatch.setattr(tempfile, "tempdir", str(scratch))  # where the replay's temporary folder goes
+    preferred = list(models._PREFERRED)
+    closed = []
+
+    class Noted:  # the adapter, with a note of its closing
+        def __init__(self, pipeline):
+            self.adapter = SyncAdapter(OnlineConfig(every_frames=100), pipeline)
+
+        def __enter__(self):
+            return self.adapter.__enter__()
+
+        def __exit__(self, *exc):
+            closed.append(True)
+            return self.adapter.__exit__(*exc)
+
+    adapter_factory = Noted
+
+    summary = Replay(session, adapter_factory=adapter_factory).run(tmp_path / "out.mcap")
+    assert summary.out == tmp_path / "out.mcap" and summary.out.exists()
+    assert list(scratch.glob("carpe-replay-*")) == []  # the attachments' folder is gone (torch keeps its own there)
+    assert models._PREFERRED == preferred  # the model store no longer prefers it
+    assert closed == [True]  # the adapter was closed
+    assert not list(tmp_path.glob(".out.mcap.partial"))
+    assert Session(summary.out).count("/carpe/decision") == 6
+
+
 def test_bad_input_says_what_to_do(pets_session, tmp_path):
     with pytest.raises(ConfigError, match="unknown key 'threshold_q'"):
         Replay(pets_session, ["reid.threshold_q=2"])
