@@ -8,6 +8,11 @@ Precedence of identity evidence, highest first (see README, "Face and appearance
   1. a recognised target face inside a person box (eqs. 5-8 of Kuroiwa et al.),
   2. the stored MOT ID of the target (Algorithm 1, lines 9-11),
   3. CARPE-ID re-identification: the non-blacklisted track nearest to the target model, below lambda_d.
+
+The learned head (`carpe.reid.head`, `ReidState.head`) has a say in 2 and 3: it lets go of a kept ID it
+scores low, vetoes candidates it scores low, confirms at once what both models are sure of, and alone
+re-identifies before the statistics' warm-up. It learns after the decision, so every frame is scored by a
+head that has not seen it.
 """
 
 from __future__ import annotations
