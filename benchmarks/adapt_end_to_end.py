@@ -25,7 +25,7 @@ from adapt.evaluate import split_harvest
 from adapt.harvest import harvest_session, read_harvest, write_harvest
 from adapt.online import OnlineConfig, SyncAdapter
 from adapt.trainer import TrainConfig, adapt_offline
-from carpe.config import ReidConfig
+from carpe.config import PipelineConfig, section_overrides
 from replay.engine import Replay
 from replay.metrics import evaluate, format_table, load_mot_gt, load_mot_others
 from replay.session import Session
@@ -34,7 +34,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from adapt_plasticity import DATA, session  # noqa: E402  (the same sessions and data folder)
 
 # The decision stage from this code's defaults, whatever the session was recorded with.
-CURRENT_REID = [f"reid.{key}={value}" for key, value in dataclasses.asdict(ReidConfig()).items()]
+CURRENT_REID = section_overrides(PipelineConfig(), "reid")
 GT = {
     "pets": (DATA / "pets09-s2l1" / "gt" / "gt.txt", [1, 19]),
     "tud": (DATA / "tud-stadtmitte" / "gt" / "gt.txt", [2]),

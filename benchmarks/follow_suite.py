@@ -18,7 +18,6 @@ looking at the whole suite, so for the head no target here is out of sample: vid
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import json
 import multiprocessing
 import os
@@ -35,13 +34,13 @@ from pathlib import Path
 
 from tqdm import tqdm
 
-from carpe.config import PAPER_REID, ConfigError, PipelineConfig, ReidConfig, apply_overrides
+from carpe.config import PAPER_REID, ConfigError, PipelineConfig, apply_overrides, section_overrides
 from carpe.sources import open_source
 from carpe.targets import TargetError, parse_target
 from replay.engine import Replay, ReplayError
 from replay.metrics import Box, EvalResult, evaluate, iou, load_mot_gt, load_mot_others
 from replay.session import Session, SessionError
-from replay.sweep import THREAD_ENV
+from replay.sweep import thread_env
 
 ROOT = Path(__file__).resolve().parents[1]
 DATA = Path(os.environ.get("CARPE_DATA", ROOT.parent / "shared" / "data"))
@@ -49,7 +48,7 @@ OUT = ROOT / "out" / "follow"
 
 # The decision stage of every row starts from this code's defaults, not from the config the session was
 # recorded with (a session recorded by an older version would otherwise replay that version's defaults).
-CURRENT_REID = tuple(f"reid.{key}={value}" for key, value in dataclasses.asdict(ReidConfig()).items())
+CURRENT_REID = tuple(section_overrides(PipelineConfig(), "reid"))
 
 # Rows: name -> `section.key=value` overrides of the current defaults. Add a row per new part.
 VARIANTS: dict[str, list[str]] = {
@@ -287,13 +286,11 @@ def run_job(job: Job) -> Outcome:
 
 def run_jobs(jobs: list[Job], workers: int) -> list[Outcome]:
     """Every job on a spawned process pool; the outcomes in job order."""
-    # The workers inherit this environment; numpy reads it when it loads, which in a spawned worker is
-    # while this module is imported, before any pool initializer could run. One BLAS thread per worker:
-    # workers x threads beyond the cores only fight over them.
-    os.environ.update(THREAD_ENV)
+    # One BLAS thread per worker (workers x threads beyond the cores only fight over them), set in the
+    # environment the spawned workers inherit, as `carpe sweep` does.
     outcomes: list[Outcome | None] = [None] * len(jobs)
     context = multiprocessing.get_context("spawn")  # a forked child would inherit half-copied thread pools
-    with ProcessPoolExecutor(max_workers=workers, mp_context=context) as pool:
+    with thread_env(), ProcessPoolExecutor(max_workers=workers, mp_context=context) as pool:
         futures = {pool.submit(run_job, job): index for index, job in enumerate(jobs)}
         for future in tqdm(as_completed(futures), total=len(jobs), unit="job", desc="follow suite"):
             outcomes[futures[future]] = future.result()

@@ -325,6 +325,12 @@ def recorded_config_from_dict(values: dict[str, Any]) -> PipelineConfig:
     return config_from_dict(values)
 
 
+def section_overrides(config: PipelineConfig, section: str) -> list[str]:
+    """`section.key=value` for every value of one section of `config`: applied to a recorded session's config, they
+    replay that stage from `config` (e.g. this version's defaults) whatever version recorded the session."""
+    return [f"{section}.{key}={value}" for key, value in config.to_dict()[section].items()]
+
+
 def apply_overrides(config: PipelineConfig, overrides: list[str] | tuple[str, ...]) -> PipelineConfig:
     """Apply `section.key=value` strings, e.g. `reid.threshold_k=2.5`."""
     values = config.to_dict()

@@ -178,8 +178,12 @@ def run_pipeline(
             summary.recording = recorder.close(ended)
     summary.wall_s = time.perf_counter() - started
     if not pipeline.follower.selected:
-        summary.unpicked = pipeline.follower.resolver.unresolved()
         if target.kind == "box" and summary.frames <= target.frame + 1:
-            summary.unpicked = f"--target {target}: the source ended at frame {summary.frames - 1}, before a track could match the box of frame {target.frame} (a new track is confirmed on its second frame)"
+            summary.unpicked = (
+                f"--target {target}: the source ended at frame {summary.frames - 1}, before a track could match "
+                f"the box of frame {target.frame} (a new track is confirmed on its second frame)"
+            )
+        else:
+            summary.unpicked = pipeline.follower.resolver.unresolved()
     summary.latency_ms = pipeline.latency_summary()
     return summary

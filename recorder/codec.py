@@ -10,7 +10,7 @@ from __future__ import annotations
 import numpy as np
 
 from carpe.reid.carpe_id import ReidState
-from carpe.reid.head import EMPTY_HEAD, HeadState
+from carpe.reid.head import EMPTY_HEAD, HeadState, as_rows
 from carpe.swap import Recalibration, WeightSwap
 from carpe.types import Candidate, Decision, Detections, Embeddings, Faces, TargetPose, Tracks
 from recorder.schemas import carpe_v1_pb2 as pb
@@ -249,32 +249,23 @@ def state_from_pb(msg: pb.ReidState) -> tuple[ReidState, bool]:
 
 
 def _head_to_pb(head: HeadState) -> pb.LearnedHead:
-    memories = head.arrays()
+    memories = head.memories()
     dim = max((rows.shape[1] for rows in memories.values() if len(rows)), default=0)
     return pb.LearnedHead(
         dim=dim,
         **{name: np.asarray(rows, _F32).tobytes() for name, rows in memories.items()},
-        pos_seen=head.pos_seen,
-        neg_seen=head.neg_seen,
+        **{name: getattr(head, name) for name in HeadState.COUNTERS},
         weights=_f64_bytes(head.weights),
     )
 
 
 def _head_from_pb(msg: pb.LearnedHead) -> HeadState:
     def rows(data: bytes) -> np.ndarray:
-        if not data:
-            return EMPTY_HEAD.pos_short
-        array = _vectors(data, len(data) // (4 * msg.dim), msg.dim)
-        array.setflags(write=False)
-        return array
+        return as_rows(_vectors(data, len(data) // (4 * msg.dim), msg.dim) if data else np.zeros((0, 0), _F32))
 
     return HeadState(
-        pos_short=rows(msg.pos_short),
-        neg_short=rows(msg.neg_short),
-        pos_long=rows(msg.pos_long),
-        neg_long=rows(msg.neg_long),
-        pos_seen=msg.pos_seen,
-        neg_seen=msg.neg_seen,
+        **{name: rows(getattr(msg, name)) for name in HeadState.MEMORIES},
+        **{name: getattr(msg, name) for name in HeadState.COUNTERS},
         weights=_f64_array(msg.weights),
     )
 

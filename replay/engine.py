@@ -188,8 +188,9 @@ class Replay:
         one recording this way)."""
         self.session = session if isinstance(session, Session) else Session(session)
         recorded_target = str(self.session.session["target"])
-        self.target_text = recorded_target if target is None else str(parse_target(target))
-        self.target_changed = self.target_text != recorded_target
+        # compared as specs, so that the recorded target written another way ("7" or "box:1,2,3.0,4@0") is no change
+        self.target_changed = target is not None and parse_target(target) != parse_target(recorded_target)
+        self.target_text = str(parse_target(target)) if self.target_changed else recorded_target
         self.recorded = self.session.config
         base = load_config(config_path) if config_path is not None else self.recorded
         self.overrides = list(overrides)

@@ -247,7 +247,7 @@ THREAD_ENV = {"OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1", "MKL_NUM_THRE
 
 
 @contextmanager
-def _thread_env() -> Iterator[None]:
+def thread_env() -> Iterator[None]:
     """THREAD_ENV in os.environ while worker processes are started (they inherit it), then restored."""
     saved = {key: os.environ.get(key) for key in THREAD_ENV}
     os.environ.update(THREAD_ENV)
@@ -314,7 +314,7 @@ def _run_pool(jobs: list[Job], workers: int, progress: bool) -> list[dict]:
     rows: list[dict | None] = [None] * len(jobs)
     # spawn, not fork: a forked child inherits the parent's torch / onnxruntime thread pools half-copied.
     context = multiprocessing.get_context("spawn")
-    with _thread_env(), ProcessPoolExecutor(max_workers=workers, mp_context=context) as pool:
+    with thread_env(), ProcessPoolExecutor(max_workers=workers, mp_context=context) as pool:
         futures = {pool.submit(run_job, job): index for index, job in enumerate(jobs)}
         with _bar(len(jobs), progress) as bar:
             for future in as_completed(futures):

@@ -108,8 +108,8 @@ def test_a_raw_image_session_replays_from_frames_exactly(tmp_path):
     assert list(again.messages(["/carpe/embeddings"])) == list(live.messages(["/carpe/embeddings"]))
 
 
-def test_attached_weights_are_used_when_the_model_store_has_none(tmp_path, monkeypatch):
-    session = tmp_path / "attached.mcap"
+def _attached_session(path: Path) -> Path:
+    """6 PETS frames recorded with `--attach-models`: the session carries its weights."""
     from carpe.runner import run_pipeline
     from recorder.writer import recorder_factory
 
@@ -118,8 +118,13 @@ def test_attached_weights_are_used_when_the_model_store_has_none(tmp_path, monke
         PETS_TARGET,
         max_frames=6,
         progress=False,
-        recorder_factory=recorder_factory(session, PETS_TARGET, attach_models=True),
+        recorder_factory=recorder_factory(path, PETS_TARGET, attach_models=True),
     )
+    return path
+
+
+def test_attached_weights_are_used_when_the_model_store_has_none(tmp_path, monkeypatch):
+    session = _attached_session(tmp_path / "attached.mcap")
     monkeypatch.setattr(models, "search_dirs", lambda: list(models._PREFERRED))  # no model store at all
     summary = Replay(session, from_stage="extractor").run(verify=True)
     assert summary.frames == 6
@@ -131,17 +136,8 @@ def test_a_replay_with_attachments_and_out_cleans_up_everything(tmp_path, monkey
     import tempfile
 
     from adapt.online import OnlineConfig, SyncAdapter
-    from carpe.runner import run_pipeline
-    from recorder.writer import recorder_factory
 
-    session = tmp_path / "attached.mcap"
-    run_pipeline(
-        str(PETS_VIDEO),
-        PETS_TARGET,
-        max_frames=6,
-        progress=False,
-        recorder_factory=recorder_factory(session, PETS_TARGET, attach_models=True),
-    )
+    session = _attached_session(tmp_path / "attached.mcap")
     scratch = tmp_path / "scratch"
     scratch.mkdir()
     monkeypatch.setattr(tempfile, "tempdir", str(scratch))  # where the replay's temporary folder goes

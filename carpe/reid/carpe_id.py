@@ -88,7 +88,7 @@ class ReidState:
             "pending_id": self.pending_id,
             "pending_count": self.pending_count,
             "strikes": self.strikes,
-            "head": _head_to_dict(self.head),
+            "head": self.head.to_dict(),
             "head_strikes": self.head_strikes,
         }
 
@@ -113,7 +113,7 @@ class ReidState:
             pending_id=values["pending_id"],
             pending_count=int(values["pending_count"]),
             strikes=int(values["strikes"]),
-            head=_head_from_dict(values.get("head")),
+            head=HeadState.from_dict(values.get("head")),
             head_strikes=int(values.get("head_strikes", 0)),
         )
 
@@ -143,37 +143,6 @@ def replace(state: ReidState, **changes: Any) -> ReidState:
 def _readonly(array: np.ndarray) -> np.ndarray:
     array.setflags(write=False)
     return array
-
-
-def _head_to_dict(head: HeadState) -> dict[str, Any]:
-    return {
-        **{name: rows.tolist() for name, rows in head.arrays().items()},
-        "pos_seen": head.pos_seen,
-        "neg_seen": head.neg_seen,
-        "weights": None if head.weights is None else head.weights.tolist(),
-    }
-
-
-def _head_from_dict(values: dict[str, Any] | None) -> HeadState:
-    if values is None:  # a state written before the head existed
-        return EMPTY_HEAD
-
-    def rows(name: str) -> np.ndarray:
-        data = values[name]
-        return _readonly(
-            np.asarray(data, dtype=np.float32).reshape(len(data), -1) if data else np.zeros((0, 0), np.float32)
-        )
-
-    weights = values["weights"]
-    return HeadState(
-        pos_short=rows("pos_short"),
-        neg_short=rows("neg_short"),
-        pos_long=rows("pos_long"),
-        neg_long=rows("neg_long"),
-        pos_seen=int(values["pos_seen"]),
-        neg_seen=int(values["neg_seen"]),
-        weights=None if weights is None else _readonly(np.asarray(weights, dtype=np.float64)),
-    )
 
 
 @dataclass(frozen=True)
@@ -379,22 +348,20 @@ class CarpeId:
         # Target model update (lines 21-29) and the blacklist manager (section III-B).
         if target is not None:
             x = np.asarray(vectors[row[target]], dtype=np.float64)
-            score = float(head_scores[row[target]])
+            # the head's doubt (a score below head_trust; NaN, no say, is no doubt) stops both models learning
+            doubted = float(head_scores[row[target]]) < cfg.head_trust
+            trusted = self._trusted(source, distance, threshold_used)
             if state.mu is None:
                 state = self._initialise(state, x)
-            elif self._may_update(source, distance, threshold_used) and not score < cfg.head_trust:
+            elif self._may_update(source, distance, threshold_used) and not doubted:
                 own = distance if distance is not None else 0.0
                 # Gap: line 26 feeds min_dist, still MAX_FLOAT when the target kept its ID. "own" uses the
                 # target's own distance; "paper" updates the threshold only on re-identification frames.
                 threshold_input = own if cfg.target_distance == "own" else min_dist
                 state = self._update(state, x, own, threshold_input)
-            if cfg.blacklist and self._trusted(source, distance, threshold_used):
+            if cfg.blacklist and trusted:
                 state = self._blacklist_others(state, target, ids, boxes, units, row)
-            if (
-                head_units is not None
-                and self._trusted(source, distance, threshold_used)
-                and not score < cfg.head_trust
-            ):
+            if head_units is not None and trusted and not doubted:
                 state = self._learn(state, target, ids, boxes, head_units, row)
 
         outcome = ReidOutcome(

@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import functools
 from dataclasses import dataclass, field
+from typing import Any, ClassVar
 
 import numpy as np
 
@@ -58,17 +59,41 @@ class HeadState:
     def fitted(self) -> bool:
         return self.weights is not None
 
-    def arrays(self) -> dict[str, np.ndarray]:
-        """The memories by field name (for serialisation)."""
+    # the fields that hold sample memories (unit float32 rows), and the reservoirs' counters
+    MEMORIES: ClassVar[tuple[str, ...]] = ("pos_short", "neg_short", "pos_long", "neg_long")
+    COUNTERS: ClassVar[tuple[str, ...]] = ("pos_seen", "neg_seen")
+
+    def memories(self) -> dict[str, np.ndarray]:
+        """The sample memories by field name (for serialisation)."""
+        return {name: getattr(self, name) for name in self.MEMORIES}
+
+    def to_dict(self) -> dict[str, Any]:
+        """A JSON-serialisable copy (for `ReidState.to_dict`); float32 and float64 survive JSON exactly."""
         return {
-            "pos_short": self.pos_short,
-            "neg_short": self.neg_short,
-            "pos_long": self.pos_long,
-            "neg_long": self.neg_long,
+            **{name: rows.tolist() for name, rows in self.memories().items()},
+            **{name: getattr(self, name) for name in self.COUNTERS},
+            "weights": None if self.weights is None else self.weights.tolist(),
         }
+
+    @staticmethod
+    def from_dict(values: dict[str, Any] | None) -> HeadState:
+        """The inverse of `to_dict`; None (a state written before the head existed) is the empty head."""
+        if values is None:
+            return EMPTY_HEAD
+        weights = values["weights"]
+        return HeadState(
+            **{name: as_rows(np.asarray(values[name], np.float32)) for name in HeadState.MEMORIES},
+            **{name: int(values[name]) for name in HeadState.COUNTERS},
+            weights=None if weights is None else _readonly(np.asarray(weights, np.float64)),
+        )
 
 
 EMPTY_HEAD = HeadState()
+
+
+def as_rows(array: np.ndarray) -> np.ndarray:
+    """A memory as stored: read-only float32 rows; an empty one is the shared (0, 0) array."""
+    return _EMPTY if array.size == 0 else _readonly(array)
 
 
 def splitmix64(value: int) -> int:
