@@ -366,6 +366,7 @@ class Summary:
     delay_mean: float | None  # pooled over every recovered wait
     delay_max: float | None
     unrecovered: int
+    f1_mean: float | None  # mean over targets of their F1 (each frame scored as decided, before it is learnt from)
     errors: list[str]  # targets without a result
 
 
@@ -396,6 +397,7 @@ def summarise(scored: list[tuple[Target, EvalResult]], errors: list[str]) -> Sum
         delay_mean=mean(delays),
         delay_max=max(delays, default=None),
         unrecovered=sum(r.unrecovered_waits for r in results),
+        f1_mean=mean([r.f1 or 0.0 for r in results]),
         errors=errors,
     )
 
@@ -403,7 +405,7 @@ def summarise(scored: list[tuple[Target, EvalResult]], errors: list[str]) -> Sum
 def summary_table(summaries: dict[str, Summary], markdown: bool) -> str:
     headers = ["variant", "PETS pairs", "TUD", "all", "tuned", "others", "max wrong-person %"]
     headers += ["pooled wrong-person %", "min visible-correct", "delay mean s", "delay max s", "never recovered"]
-    headers += ["errors"]
+    headers += ["F1 mean", "errors"]
     rows = [
         [
             name,
@@ -412,6 +414,7 @@ def summary_table(summaries: dict[str, Summary], markdown: bool) -> str:
             cell(s.delay_mean, ".2f"),
             cell(s.delay_max, ".2f"),
             str(s.unrecovered),
+            cell(s.f1_mean, ".3f"),
             str(len(s.errors)),
         ]
         for name, s in summaries.items()
