@@ -40,8 +40,8 @@ from adapt.harvest import Crop
 from adapt.trainer import crops_tensor
 from carpe.boxes import box_iou
 from carpe.perception.extractor import crop_box
+from recorder.session import Session, decode_image
 from replay.metrics import load_mot_gt
-from replay.session import Session, decode_image
 
 # PETS09 S2L1 gt ids that are one person (tests/data README: judged by eye and by two re-ID models, not
 # official). Person "1" (ids 1 + 19) is the target of the recorded sessions.

@@ -41,8 +41,8 @@ from carpe.perception.extractor import crop_box
 from carpe.targets import TargetError, parse_target
 from carpe.types import Candidate, Decision, Tracks
 from recorder import codec
-from recorder.writer import TOPIC_DECISION, TOPIC_TRACKS
-from replay.session import Session, decode_image
+from recorder.format import TOPIC_DECISION, TOPIC_TRACKS
+from recorder.session import Session, decode_image
 
 LABELS = ("target", "distractor")
 NEGATIVE_MODES = ("visible", "blacklisted")

@@ -37,9 +37,9 @@ from tqdm import tqdm
 from carpe.config import PAPER_REID, ConfigError, PipelineConfig, apply_overrides, section_overrides
 from carpe.sources import open_source
 from carpe.targets import TargetError, parse_target
+from recorder.session import Session, SessionError
 from replay.engine import Replay, ReplayError
 from replay.metrics import Box, EvalResult, evaluate, iou, load_mot_gt, load_mot_others
-from replay.session import Session, SessionError
 from replay.sweep import thread_env
 
 ROOT = Path(__file__).resolve().parents[1]

@@ -28,10 +28,10 @@ from pathlib import Path  # noqa: E402
 
 from mcap.reader import make_reader  # noqa: E402
 
+from recorder.format import TOPIC_DECISION, TOPIC_EMBEDDINGS, TOPIC_TRACKS  # noqa: E402
 from recorder.schemas import carpe_v1_pb2 as pb  # noqa: E402
-from recorder.writer import TOPIC_DECISION, TOPIC_EMBEDDINGS, TOPIC_TRACKS  # noqa: E402
+from recorder.session import Session  # noqa: E402
 from replay.engine import Replay  # noqa: E402
-from replay.session import Session  # noqa: E402
 
 DATA = Path(os.environ.get("CARPE_DATA", Path(__file__).resolve().parents[1].parent / "shared" / "data"))
 PETS = DATA / "pets09-s2l1" / "vtest.avi"

@@ -41,7 +41,7 @@ from carpe.pipeline import FrameResult
 from carpe.runner import run_pipeline
 from carpe.sources import VideoSource
 from recorder import codec, foxglove
-from recorder.writer import (
+from recorder.format import (
     TOPIC_ANNOTATIONS,
     TOPIC_BASELINE,
     TOPIC_DECISION,
@@ -52,10 +52,8 @@ from recorder.writer import (
     TOPIC_POSE,
     TOPIC_STATE,
     TOPIC_TRACKS,
-    SessionInfo,
-    SessionWriter,
-    snapshot_reason,
 )
+from recorder.writer import SessionInfo, SessionWriter, snapshot_reason
 
 DATA = Path(os.environ.get("CARPE_DATA", Path(__file__).resolve().parents[1].parent / "shared" / "data"))
 PETS = DATA / "pets09-s2l1" / "vtest.avi"

@@ -28,9 +28,9 @@ def _fail_cleanly(function):
         from carpe.sources import SourceError
         from carpe.targets import TargetError
         from recorder.recover import RecoverError
+        from recorder.session import SessionError
         from recorder.writer import RecorderError
         from replay.engine import ReplayError
-        from replay.session import SessionError
         from replay.sweep import SweepError
 
         try:
@@ -271,8 +271,8 @@ def _open_source(
 @_fail_cleanly
 def info(session, as_json):
     """What a recorded SESSION holds: source, duration, frames, channels, target summary, models, config."""
+    from recorder.session import Session
     from replay.info import format_info, session_info
-    from replay.session import Session
 
     summary = session_info(Session(session))
     click.echo(json.dumps(summary, indent=2) if as_json else format_info(summary))
@@ -379,8 +379,8 @@ def replay(
 @_fail_cleanly
 def diff(a, b, as_json):
     """How two sessions of one recording decide differently: agreement, first divergence, identity events."""
+    from recorder.session import Session
     from replay.diff import diff_sessions
-    from replay.session import Session
 
     result = diff_sessions(Session(a), Session(b))
     click.echo(json.dumps(result.to_dict(), indent=2) if as_json else result.describe())
@@ -568,8 +568,8 @@ def _load_ground_truth(gt_path, target_ids, gt_boxes):
 def eval_(decisions, gt_path, target_ids, gt_boxes, fps, as_json):
     """Score decision files or recorded sessions (.mcap) against ground truth, side by side."""
     from carpe.decisions_io import read_decisions
+    from recorder.session import Session
     from replay.metrics import evaluate, format_table
-    from replay.session import Session
 
     ground_truth = _load_ground_truth(gt_path, target_ids, gt_boxes)
     if ground_truth is None:

@@ -15,9 +15,6 @@ from carpe.swap import Recalibration, WeightSwap
 from carpe.types import Candidate, Decision, Detections, Embeddings, Faces, TargetPose, Tracks
 from recorder.schemas import carpe_v1_pb2 as pb
 
-SCHEMA_VERSION = 1
-SCHEMA_PACKAGE = "carpe.v1"
-
 _F32 = np.dtype("<f4")
 _F64 = np.dtype("<f8")
 

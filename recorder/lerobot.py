@@ -37,9 +37,9 @@ from carpe import __version__
 from carpe.sources import SourceError, SourceInfo
 from carpe.types import DECISION_SOURCES, Frame
 from recorder import codec
+from recorder.format import TOPIC_DECISION
 from recorder.ros2 import ExportError
-from recorder.writer import TOPIC_DECISION
-from replay.session import Session, SessionError, decode_image
+from recorder.session import Session, SessionError, decode_image
 
 CAMERA_KEY = "observation.images.camera"
 BOX_KEY = "carpe.target.box"  # float32 x1 y1 x2 y2, pixels; NaN when there is no target

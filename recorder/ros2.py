@@ -39,9 +39,9 @@ from carpe.decisions_io import encode_record
 from carpe.sources import SourceError, SourceInfo
 from carpe.types import Frame
 from recorder import codec
+from recorder.format import SCHEMA_VERSION, TOPIC_ANNOTATIONS, TOPIC_DECISION, TOPIC_IMAGE, TOPIC_RAW_IMAGE
 from recorder.mcap_file import file_problem
 from recorder.schemas import carpe_v1_pb2
-from recorder.writer import TOPIC_ANNOTATIONS, TOPIC_DECISION, TOPIC_IMAGE, TOPIC_RAW_IMAGE
 
 IMAGE_TYPE = "sensor_msgs/msg/Image"
 COMPRESSED_IMAGE_TYPE = "sensor_msgs/msg/CompressedImage"
@@ -520,10 +520,10 @@ def _session_topics(path: Path, reader: McapReader, plan: dict[str, _Export]) ->
     session = metadata.get("carpe.session")
     if session is None:
         raise ExportError(f"{path} is an MCAP file but not a carpe session (no carpe.session metadata)")
-    if session.get("schema_version") != str(codec.SCHEMA_VERSION):
+    if session.get("schema_version") != str(SCHEMA_VERSION):
         raise ExportError(
             f"{path} was recorded with carpe schema version {session.get('schema_version', '?')}; "
-            f"this carpe reads version {codec.SCHEMA_VERSION}"
+            f"this carpe reads version {SCHEMA_VERSION}"
         )
     counts: dict[str, int] = {}
     for channel in summary.channels.values():

@@ -35,26 +35,25 @@ from carpe.pipeline import FrameResult
 from carpe.sources import SourceInfo
 from carpe.swap import WeightSwap
 from recorder import codec, foxglove
+from recorder.format import (
+    PROFILE,
+    SCHEMA_PACKAGE,
+    SCHEMA_VERSION,
+    TOPIC_ANNOTATIONS,
+    TOPIC_BASELINE,
+    TOPIC_DECISION,
+    TOPIC_DETECTIONS,
+    TOPIC_DROPPED,
+    TOPIC_EMBEDDINGS,
+    TOPIC_FACES,
+    TOPIC_IMAGE,
+    TOPIC_POSE,
+    TOPIC_RAW_IMAGE,
+    TOPIC_STATE,
+    TOPIC_SWAP,
+    TOPIC_TRACKS,
+)
 from recorder.schemas import carpe_v1_pb2 as pb
-
-PROFILE = "carpe"
-
-# One topic per stage output; Foxglove's standard schemas for what a person looks at.
-TOPIC_IMAGE = "/camera/image/compressed"
-TOPIC_RAW_IMAGE = "/camera/image"
-TOPIC_ANNOTATIONS = "/camera/annotations"
-TOPIC_DETECTIONS = "/carpe/detections"
-TOPIC_TRACKS = "/carpe/tracks"
-TOPIC_EMBEDDINGS = "/carpe/embeddings"
-TOPIC_FACES = "/carpe/faces"
-TOPIC_DECISION = "/carpe/decision"
-TOPIC_BASELINE = "/carpe/baseline_decision"
-TOPIC_STATE = "/carpe/reid_state"
-TOPIC_POSE = "/carpe/target_pose"
-TOPIC_DROPPED = "/carpe/dropped_frames"
-TOPIC_SWAP = "/carpe/adapt/swap"
-# Written for every recorded frame (with the default JPEG images).
-PER_FRAME_TOPICS = (TOPIC_IMAGE, TOPIC_ANNOTATIONS, TOPIC_DETECTIONS, TOPIC_TRACKS, TOPIC_EMBEDDINGS, TOPIC_DECISION)
 
 # Re-identifier events after which the state is snapshotted (besides every record.snapshot_every frames).
 SNAPSHOT_EVENTS = frozenset({"init", "reid", "face-switch", "drop"})
@@ -100,8 +99,8 @@ class SessionInfo:
 
     def metadata(self, part: int, started_at: str) -> dict[str, dict[str, str]]:
         session = {
-            "schema_version": str(codec.SCHEMA_VERSION),
-            "schema_package": codec.SCHEMA_PACKAGE,
+            "schema_version": str(SCHEMA_VERSION),
+            "schema_package": SCHEMA_PACKAGE,
             "carpe_version": __version__,
             "source": self.source,
             "fps": repr(self.fps),

@@ -13,9 +13,9 @@ from collections.abc import Sequence
 from dataclasses import dataclass, field
 
 from carpe.types import Decision
+from recorder.session import Session
 from replay.engine import config_changes
 from replay.metrics import iou
-from replay.session import Session
 
 IDENTITY_EVENTS = frozenset({"init", "reid", "face-switch", "drop"})
 

@@ -32,7 +32,7 @@ from carpe.swap import WeightSwap
 from carpe.targets import parse_target
 from carpe.types import Decision, Faces, Frame
 from recorder import codec
-from recorder.writer import (
+from recorder.format import (
     TOPIC_BASELINE,
     TOPIC_DECISION,
     TOPIC_DETECTIONS,
@@ -41,10 +41,9 @@ from recorder.writer import (
     TOPIC_IMAGE,
     TOPIC_RAW_IMAGE,
     TOPIC_TRACKS,
-    SessionInfo,
-    SessionWriter,
 )
-from replay.session import Session, decode_image
+from recorder.session import Session, decode_image
+from recorder.writer import SessionInfo, SessionWriter
 
 
 class Adapter(Protocol):

@@ -5,8 +5,8 @@ from __future__ import annotations
 from collections import Counter
 
 from carpe.config import PipelineConfig
-from recorder.writer import TOPIC_DROPPED, TOPIC_SWAP
-from replay.session import Session
+from recorder.format import TOPIC_DROPPED, TOPIC_SWAP
+from recorder.session import Session
 
 
 def _non_default(values: dict, defaults: dict, prefix: str = "") -> dict[str, object]:

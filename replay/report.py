@@ -32,7 +32,8 @@ from matplotlib.ticker import MaxNLocator
 
 from carpe.types import DECISION_SOURCES, Decision
 from recorder import codec
-from recorder.writer import TOPIC_TRACKS
+from recorder.format import TOPIC_TRACKS
+from recorder.session import Session, SessionError, decode_image
 from replay.engine import config_changes
 
 # TABLE_ROWS and format_cell: the rows and cell format of `format_table`, so that the page and `carpe eval` agree
@@ -46,7 +47,6 @@ from replay.metrics import (
     load_mot_gt,
     load_mot_others,
 )
-from replay.session import Session, SessionError, decode_image
 
 MAX_CROPS = 24  # crops per session: a page stays a few MB even for a long session
 CROP_HEIGHT = 128  # pixels

@@ -179,7 +179,7 @@ def variant_name(overrides: Sequence[str]) -> str:
 @lru_cache(maxsize=8)
 def _recorded_boxes(path: str, size: int, mtime_ns: int) -> dict[int, Any]:
     """Frame -> recorded box, read once per worker process (size and mtime in the key: a rewritten file)."""
-    from replay.session import Session
+    from recorder.session import Session
 
     return {record["frame"]: record["box"] for record in Session(path).decision_records()}
 
@@ -263,9 +263,9 @@ def thread_env() -> Iterator[None]:
 
 def make_jobs(sessions: Sequence[str | Path], grid: Grid) -> list[Job]:
     """Variants outer, sessions inner; checks the sessions and their ground truth before any replay."""
+    from recorder.session import Session, SessionError
     from replay.engine import Replay, ReplayError
     from replay.metrics import load_mot_gt
-    from replay.session import Session, SessionError
 
     names = [Path(s).name for s in sessions]
     if not names:

@@ -24,10 +24,10 @@ from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
+from recorder.session import Session
 from replay.diff import same_target
 from replay.engine import Replay, ReplaySummary
 from replay.metrics import EvalResult, evaluate, load_mot_gt, load_mot_others
-from replay.session import Session
 
 
 @dataclass(frozen=True)

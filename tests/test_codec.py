@@ -13,6 +13,7 @@ import pytest
 from carpe.reid.carpe_id import ReidState
 from carpe.types import Candidate, Decision, Detections, Embeddings, Faces, TargetPose, Tracks
 from recorder import codec
+from recorder.format import SCHEMA_PACKAGE
 from recorder.schemas import carpe_v1_pb2 as pb
 
 SCHEMAS = Path(codec.__file__).parent / "schemas"
@@ -115,7 +116,7 @@ def test_state_restores_exactly_with_blacklist_and_looks():
 
 def test_schema_names_are_versioned():
     assert pb.Decision.DESCRIPTOR.full_name == "carpe.v1.Decision"
-    assert codec.SCHEMA_PACKAGE == pb.DESCRIPTOR.package
+    assert SCHEMA_PACKAGE == pb.DESCRIPTOR.package
 
 
 def test_generated_code_matches_the_proto_file(tmp_path):

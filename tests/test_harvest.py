@@ -23,9 +23,9 @@ from carpe.boxes import box_iou
 from carpe.models import sha256_of
 from carpe.perception.extractor import crop_box
 from recorder import codec
-from recorder.writer import TOPIC_DECISION, TOPIC_IMAGE, TOPIC_TRACKS
+from recorder.format import TOPIC_DECISION, TOPIC_IMAGE, TOPIC_TRACKS
+from recorder.session import Session
 from replay.metrics import load_mot_gt
-from replay.session import Session
 from tests.conftest import PETS_GT, PETS_TARGET, PETS_VIDEO, needs_pets, record_session
 
 pytestmark = needs_pets

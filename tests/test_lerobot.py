@@ -28,7 +28,7 @@ from recorder.lerobot import (
     export_session,
 )
 from recorder.ros2 import ExportError
-from replay.session import Session, decode_image
+from recorder.session import Session, decode_image
 from tests.conftest import PETS_TARGET, PETS_VIDEO, needs_pets, record_session
 
 pytestmark = needs_pets

@@ -19,9 +19,10 @@ from carpe.reid.carpe_id import CarpeId, ReidState
 from carpe.runner import run_pipeline
 from carpe.swap import Recalibration, WeightSwap
 from recorder import codec
-from recorder.writer import TOPIC_EMBEDDINGS, TOPIC_SWAP, recorder_factory
+from recorder.format import TOPIC_EMBEDDINGS, TOPIC_SWAP
+from recorder.session import Session, SessionError
+from recorder.writer import recorder_factory
 from replay.engine import Replay
-from replay.session import Session, SessionError
 from tests.conftest import PETS_TARGET, PETS_VIDEO, needs_pets, needs_tud
 
 QUICK = OnlineConfig(every_frames=40, steps=3, min_targets=4, min_distractors=4)

@@ -20,7 +20,7 @@ from carpe.config import RecordConfig, load_config
 from carpe.decisions_io import read_decisions
 from carpe.runner import run_pipeline
 from recorder import codec
-from recorder.writer import (
+from recorder.format import (
     PER_FRAME_TOPICS,
     TOPIC_ANNOTATIONS,
     TOPIC_BASELINE,
@@ -31,13 +31,9 @@ from recorder.writer import (
     TOPIC_RAW_IMAGE,
     TOPIC_STATE,
     TOPIC_TRACKS,
-    Recorder,
-    RecorderError,
-    SessionInfo,
-    SessionWriter,
-    recorder_factory,
 )
-from replay.session import Session, SessionError, message_class
+from recorder.session import Session, SessionError, message_class
+from recorder.writer import Recorder, RecorderError, SessionInfo, SessionWriter, recorder_factory
 from tests.conftest import FACES, PETS_VIDEO, needs_faces, needs_pets
 
 pytestmark = needs_pets

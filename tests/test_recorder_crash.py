@@ -16,10 +16,10 @@ from mcap.reader import make_reader
 
 from carpe.cli import main
 from carpe.decisions_io import read_decisions
+from recorder.format import PER_FRAME_TOPICS, TOPIC_DECISION, TOPIC_IMAGE
 from recorder.recover import recover
-from recorder.writer import PER_FRAME_TOPICS, TOPIC_DECISION, TOPIC_IMAGE
+from recorder.session import Session
 from replay.engine import Replay
-from replay.session import Session
 from tests.conftest import PETS_VIDEO, needs_pets
 
 pytestmark = needs_pets

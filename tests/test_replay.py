@@ -13,9 +13,9 @@ from click.testing import CliRunner
 from carpe import models
 from carpe.cli import main
 from carpe.config import ConfigError, PipelineConfig, apply_overrides
+from recorder.session import Session
 from replay.diff import diff_sessions
 from replay.engine import Replay, ReplayError, make_plan
-from replay.session import Session
 from replay.testing import assert_reproduces, assert_variant
 from tests.conftest import PETS_GT, PETS_TARGET, PETS_VIDEO, needs_pets, record_session
 

@@ -11,9 +11,9 @@ import cv2
 import numpy as np
 import pytest
 
+from recorder.session import Session, SessionError
 from replay.metrics import evaluate, load_mot_gt, load_mot_others
 from replay.report import MAX_CROPS, SECTIONS, write_report
-from replay.session import Session, SessionError
 from tests.conftest import PETS_GT
 
 PETS_IDS = [1, 19]

@@ -19,9 +19,10 @@ from mcap_ros2.decoder import DecoderFactory
 from carpe.runner import run_pipeline
 from carpe.sources import SourceError, VideoSource
 from recorder import codec, ros2
+from recorder.format import TOPIC_ANNOTATIONS, TOPIC_DECISION, TOPIC_IMAGE, TOPIC_RAW_IMAGE
 from recorder.ros2 import ExportError, Ros2BagSource, export_session
 from recorder.schemas.carpe_v1_pb2 import Decision
-from recorder.writer import TOPIC_ANNOTATIONS, TOPIC_DECISION, TOPIC_IMAGE, TOPIC_RAW_IMAGE, recorder_factory
+from recorder.writer import recorder_factory
 from tests.conftest import PETS_VIDEO, needs_pets
 
 pytestmark = needs_pets

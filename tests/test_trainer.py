@@ -295,8 +295,8 @@ def test_carpe_adapt_command(harvest_dir, run20, tmp_path):
 def test_the_extractor_runs_an_adapted_checkpoint_and_a_replay_uses_it(pets_session, run20, tmp_path):
     """`extractor.weights=CKPT`: embeddings from the adapted weights, replayed from tracks, hash on record."""
     from carpe import models
+    from recorder.session import Session
     from replay.engine import Replay
-    from replay.session import Session
 
     out = tmp_path / "adapted.mcap"
     summary = Replay(pets_session, [f"extractor.weights={run20.out}"]).run(out=out, max_frames=15)

@@ -28,9 +28,9 @@ from carpe.config import PipelineConfig, recorded_config_from_dict
 from carpe.swap import WeightSwap
 from carpe.types import Decision
 from recorder import codec
+from recorder.format import SCHEMA_PACKAGE, SCHEMA_VERSION, TOPIC_DECISION, TOPIC_IMAGE, TOPIC_RAW_IMAGE, TOPIC_SWAP
 from recorder.mcap_file import file_problem
 from recorder.schemas import carpe_v1_pb2
-from recorder.writer import TOPIC_DECISION, TOPIC_IMAGE, TOPIC_RAW_IMAGE, TOPIC_SWAP
 
 
 class SessionError(RuntimeError):
@@ -55,7 +55,7 @@ class AttachmentInfo:
 def message_class(schema_name: str):
     """The generated protobuf class of a schema name (carpe.v1.* or foxglove.*)."""
     package, _, name = schema_name.rpartition(".")
-    if package == codec.SCHEMA_PACKAGE:
+    if package == SCHEMA_PACKAGE:
         cls = getattr(carpe_v1_pb2, name, None)
     elif package == "foxglove":
         try:
@@ -111,10 +111,10 @@ class Session:
                 "to run the pipeline on a ROS 2 bag, use `carpe run BAG.mcap --topic TOPIC`"
             )
         version = session.get("schema_version", "?")
-        if version != str(codec.SCHEMA_VERSION):
+        if version != str(SCHEMA_VERSION):
             raise SessionError(
                 f"{self.path} was recorded with carpe schema version {version} (carpe "
-                f"{session.get('carpe_version', '?')}); this carpe reads version {codec.SCHEMA_VERSION}: "
+                f"{session.get('carpe_version', '?')}); this carpe reads version {SCHEMA_VERSION}: "
                 "use the carpe release that recorded it"
             )
 

@@ -1,0 +1,30 @@
+"""The session file format in one place: profile, schema version, topic names.
+
+The writer (`recorder.writer`) and the reader (`recorder.session`) both take their names from here, and so does
+every other module that reads a session.
+"""
+
+from __future__ import annotations
+
+PROFILE = "carpe"
+
+# The carpe.v1 protobuf package (recorder/schemas/carpe_v1.proto); a reader refuses another version.
+SCHEMA_VERSION = 1
+SCHEMA_PACKAGE = "carpe.v1"
+
+# One topic per stage output; Foxglove's standard schemas for what a person looks at.
+TOPIC_IMAGE = "/camera/image/compressed"
+TOPIC_RAW_IMAGE = "/camera/image"
+TOPIC_ANNOTATIONS = "/camera/annotations"
+TOPIC_DETECTIONS = "/carpe/detections"
+TOPIC_TRACKS = "/carpe/tracks"
+TOPIC_EMBEDDINGS = "/carpe/embeddings"
+TOPIC_FACES = "/carpe/faces"
+TOPIC_DECISION = "/carpe/decision"
+TOPIC_BASELINE = "/carpe/baseline_decision"
+TOPIC_STATE = "/carpe/reid_state"
+TOPIC_POSE = "/carpe/target_pose"
+TOPIC_DROPPED = "/carpe/dropped_frames"
+TOPIC_SWAP = "/carpe/adapt/swap"
+# Written for every recorded frame (with the default JPEG images).
+PER_FRAME_TOPICS = (TOPIC_IMAGE, TOPIC_ANNOTATIONS, TOPIC_DETECTIONS, TOPIC_TRACKS, TOPIC_EMBEDDINGS, TOPIC_DECISION)
