@@ -18,7 +18,7 @@ preprocessing, L2-normalised as the pipeline does) and scores them so.
 Usage::
 
     from adapt.evaluate import PETS_PEOPLE, gt_person_crops, separation_auc, forgetting_auc
-    from adapt.trainer import load_adapted
+    from adapt.checkpoint import load_adapted
     people = gt_person_crops("pets.mcap", "gt.txt", PETS_PEOPLE, frames=range(400, 795))
     target = people.pop("1")
     print(separation_auc(load_adapted("adapted.pt"), target, [c for cs in people.values() for c in cs]))
@@ -39,9 +39,10 @@ from torch import nn
 from adapt.harvest import Crop
 from adapt.trainer import crops_tensor
 from carpe.boxes import box_iou
+from carpe.errors import InputError
 from carpe.perception.extractor import crop_box
 from recorder.session import Session, decode_image
-from replay.metrics import load_mot_gt
+from replay.groundtruth import load_mot_gt
 
 # PETS09 S2L1 gt ids that are one person (tests/data README: judged by eye and by two re-ID models, not
 # official). Person "1" (ids 1 + 19) is the target of the recorded sessions.
@@ -178,7 +179,7 @@ def gt_person_crops(
     session = session if isinstance(session, Session) else Session(session)
     topic = session.image_topic()
     if topic is None:
-        raise ValueError(f"{session.path} has no images: record with record.image_format=jpeg or raw")
+        raise InputError(f"{session.path} has no images: record with record.image_format=jpeg or raw")
     boxes = {name: load_mot_gt(gt_path, list(ids)) for name, ids in people.items()}
     wanted = {
         f for name in boxes for f in boxes[name] if f % spacing == 0 and (frames is None or f in frames)
@@ -218,8 +219,8 @@ def market_person_crops(folder: str | Path) -> dict[str, list[np.ndarray]]:
     for path in sorted(Path(folder).glob("*.jpg")):
         image = cv2.imread(str(path), cv2.IMREAD_COLOR)
         if image is None:
-            raise ValueError(f"{path} does not decode")
+            raise InputError(f"{path} does not decode")
         people.setdefault(path.name[:4], []).extend(single_image_views(image))
     if not people:
-        raise ValueError(f"no .jpg crops in {folder}")
+        raise InputError(f"no .jpg crops in {folder}")
     return people

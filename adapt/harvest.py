@@ -23,9 +23,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import shutil
 import sys
-import tempfile
 from collections import Counter
 from collections.abc import Iterable, Iterator
 from dataclasses import dataclass
@@ -36,6 +34,8 @@ import cv2
 import numpy as np
 
 from carpe.boxes import box_iou
+from carpe.errors import UsageError
+from carpe.files import OutputExistsError, atomic_output
 from carpe.models import sha256_of
 from carpe.perception.extractor import crop_box
 from carpe.targets import TargetError, parse_target
@@ -53,7 +53,7 @@ REASON_FIRST, REASON_BLACKLISTED, REASON_VISIBLE = "first appearance", "blacklis
 JSONL, SUMMARY, CROPS = "harvest.jsonl", "summary.json", "crops"
 
 
-class HarvestError(ValueError):
+class HarvestError(UsageError):
     """A session cannot be harvested, or a harvest cannot be written or read as asked."""
 
 
@@ -449,25 +449,22 @@ def write_harvest(crops: Iterable[Crop], out_dir: str | Path, config: HarvestCon
     out_dir = Path(out_dir)
     _check_out_dir(out_dir)
     quality = (config or HarvestConfig()).jpeg_quality
-    temporary = Path(tempfile.mkdtemp(prefix=f".{out_dir.name}.", suffix=".partial", dir=out_dir.parent))
     try:
-        counts = _write_into(temporary, crops, quality)
-        summary = HarvestSummary(
-            out_dir=out_dir,
-            crops=sum(n for key, n in counts.items() if key[0] == "label"),
-            positives=counts[("label", "target")],
-            distractors=counts[("label", "distractor")],
-            by_reason={key[1]: counts[key] for key in sorted(k for k in counts if k[0] == "reason")},
-            sessions=tuple(sorted(key[1:] for key in counts if key[0] == "session")),
-        )
-        text = json.dumps(summary.to_dict(config), indent=2, sort_keys=True) + "\n"
-        (temporary / SUMMARY).write_text(text, encoding="utf-8")
-        _check_out_dir(out_dir)  # again: it may have appeared while the session was read
-        if out_dir.exists():
-            out_dir.rmdir()  # empty (checked): rename needs the name free
-        temporary.rename(out_dir)
-    except BaseException:
-        shutil.rmtree(temporary, ignore_errors=True)
+        with atomic_output(out_dir, overwrite=False) as temporary:
+            temporary.mkdir()
+            counts = _write_into(temporary, crops, quality)
+            summary = HarvestSummary(
+                out_dir=out_dir,
+                crops=sum(n for key, n in counts.items() if key[0] == "label"),
+                positives=counts[("label", "target")],
+                distractors=counts[("label", "distractor")],
+                by_reason={key[1]: counts[key] for key in sorted(k for k in counts if k[0] == "reason")},
+                sessions=tuple(sorted(key[1:] for key in counts if key[0] == "session")),
+            )
+            text = json.dumps(summary.to_dict(config), indent=2, sort_keys=True) + "\n"
+            (temporary / SUMMARY).write_text(text, encoding="utf-8")
+    except OutputExistsError:  # it appeared while the session was read
+        _check_out_dir(out_dir)
         raise
     return summary
 

@@ -24,6 +24,7 @@ from typing import Any
 import numpy as np
 
 from adapt.harvest import LABELS, Crop
+from carpe.errors import InputError
 
 STATE_VERSION = 1
 
@@ -276,7 +277,7 @@ class Memory:
     @classmethod
     def from_state_dict(cls, state: dict[str, Any]) -> Memory:
         if state.get("version") != STATE_VERSION:
-            raise ValueError(f"memory state version {state.get('version')!r}; this carpe reads {STATE_VERSION}")
+            raise InputError(f"memory state version {state.get('version')!r}; this carpe reads {STATE_VERSION}")
         memory = cls.__new__(cls)
         memory.short_term = ShortTermBuffer.from_state_dict(state["short_term"])
         memory.reservoir = Reservoir.from_state_dict(state["reservoir"])

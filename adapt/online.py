@@ -37,19 +37,11 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
+from adapt.checkpoint import ARCHITECTURE, CHECKPOINT_FORMAT, CHECKPOINT_VERSION, weights_sha256
+from adapt.config import AdaptError, TrainConfig
 from adapt.harvest import Crop, FrameHarvester, HarvestConfig
 from adapt.memory import Memory, crop_from_state, crop_state, generator
-from adapt.trainer import (
-    ARCHITECTURE,
-    CHECKPOINT_FORMAT,
-    CHECKPOINT_VERSION,
-    AdaptError,
-    TrainConfig,
-    Trainer,
-    crops_tensor,
-    deterministic,
-    weights_sha256,
-)
+from adapt.trainer import Trainer, crops_tensor, deterministic
 from carpe.config import ReidConfig
 from carpe.reid import maths
 from carpe.swap import Recalibration, WeightSwap

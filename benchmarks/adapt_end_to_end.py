@@ -21,14 +21,16 @@ import sys
 import tempfile
 from pathlib import Path
 
+from adapt.config import TrainConfig
 from adapt.evaluate import split_harvest
 from adapt.harvest import harvest_session, read_harvest, write_harvest
+from adapt.offline import adapt_offline
 from adapt.online import OnlineConfig, SyncAdapter
-from adapt.trainer import TrainConfig, adapt_offline
 from carpe.config import PipelineConfig, section_overrides
 from recorder.session import Session
 from replay.engine import Replay
-from replay.metrics import evaluate, format_table, load_mot_gt, load_mot_others
+from replay.groundtruth import load_mot_gt, load_mot_others
+from replay.metrics import evaluate, format_table
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from adapt_plasticity import DATA, session  # noqa: E402  (the same sessions and data folder)

@@ -27,6 +27,8 @@ from pathlib import Path
 
 import numpy as np
 
+from adapt.checkpoint import load_adapted
+from adapt.config import TrainConfig
 from adapt.evaluate import (
     PETS_PEOPLE,
     embed,
@@ -39,7 +41,7 @@ from adapt.evaluate import (
     split_harvest,
 )
 from adapt.harvest import harvest_session, read_harvest, write_harvest
-from adapt.trainer import TrainConfig, adapt_offline, load_adapted
+from adapt.offline import adapt_offline
 from carpe import models
 from carpe.perception.osnet import load_osnet_x0_25
 

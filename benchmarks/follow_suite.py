@@ -34,12 +34,14 @@ from pathlib import Path
 
 from tqdm import tqdm
 
+from carpe.boxes import iou
 from carpe.config import PAPER_REID, ConfigError, PipelineConfig, apply_overrides, section_overrides
 from carpe.sources import open_source
 from carpe.targets import TargetError, parse_target
 from recorder.session import Session, SessionError
 from replay.engine import Replay, ReplayError
-from replay.metrics import Box, EvalResult, evaluate, iou, load_mot_gt, load_mot_others
+from replay.groundtruth import Box, load_mot_gt, load_mot_others
+from replay.metrics import EvalResult, evaluate
 from replay.sweep import thread_env
 
 ROOT = Path(__file__).resolve().parents[1]

@@ -2,7 +2,7 @@
 
     python benchmarks/ros2_agreement.py [--frames 795] [--qualities 100,95,90]
 
-Writes each bag with `recorder.ros2.write_image_bag` (raw, then JPEG at each quality), runs `carpe run`'s
+Writes each bag with the tests' `tests/bags.py:write_image_bag` (raw, then JPEG at each quality), runs `carpe run`'s
 pipeline on it, and prints, against the run on the video itself: the frames whose target agrees (the
 same person, box IoU >= 0.5, or no target in both; track ids are the tracker's numbering and may
 differ), and each run's visible-frames-correct on the ground truth (gt persons 1+19). Target (recorder
@@ -23,8 +23,12 @@ import numpy as np
 from carpe.boxes import box_iou
 from carpe.runner import run_pipeline
 from carpe.sources import VideoSource
-from recorder.ros2 import Ros2BagSource, write_image_bag
-from replay.metrics import evaluate, load_mot_gt
+from recorder.ros2 import Ros2BagSource
+from replay.groundtruth import load_mot_gt
+from replay.metrics import evaluate
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # the project root: the tests' bag writer
+from tests.bags import write_image_bag  # noqa: E402
 
 DATA = Path(os.environ.get("CARPE_DATA", Path(__file__).resolve().parents[1].parent / "shared" / "data"))
 VIDEO = DATA / "pets09-s2l1" / "vtest.avi"

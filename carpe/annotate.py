@@ -7,6 +7,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from carpe.errors import EnvironmentProblem
 from carpe.types import Decision, Faces, Tracks
 
 _TARGET = (0, 0, 255)  # BGR red
@@ -49,7 +50,7 @@ class AnnotatedVideoWriter:
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self.writer = cv2.VideoWriter(str(self.path), cv2.VideoWriter_fourcc(*"mp4v"), fps, (width, height))
         if not self.writer.isOpened():
-            raise OSError(f"cannot write video {self.path}")
+            raise EnvironmentProblem(f"cannot write video {self.path}")
 
     def write(self, image: np.ndarray, tracks: Tracks, decision: Decision, faces: Faces | None = None) -> None:
         self.writer.write(draw(image, tracks, decision, faces))

@@ -13,6 +13,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, get_type_hints
 
+from carpe.errors import UsageError
+
 
 @dataclass(frozen=True)
 class DetectorConfig:
@@ -255,7 +257,7 @@ class PipelineConfig:
         return json.dumps(self.to_dict(), sort_keys=True)
 
 
-class ConfigError(ValueError):
+class ConfigError(UsageError):
     """A config file or override names an unknown key or a value of the wrong type."""
 
 

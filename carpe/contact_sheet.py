@@ -8,6 +8,7 @@ import cv2
 import numpy as np
 
 from carpe.config import load_config
+from carpe.errors import EnvironmentProblem, InputError
 from carpe.sources import open_source
 
 _TILE_W, _TILE_H = 96, 192
@@ -42,7 +43,7 @@ def make_contact_sheet(
             if track_id not in best or area > best[track_id][0]:
                 best[track_id] = (area, frame.image[y1:y2, x1:x2].copy())
     if not best:
-        raise ValueError(f"no people tracked in the first {seconds:g} s of {source_spec}")
+        raise InputError(f"no people tracked in the first {seconds:g} s of {source_spec}")
     ids = sorted(best)
     columns = min(8, len(ids))
     rows = (len(ids) + columns - 1) // columns
@@ -58,5 +59,5 @@ def make_contact_sheet(
         )
     Path(out_path).parent.mkdir(parents=True, exist_ok=True)
     if not cv2.imwrite(str(out_path), sheet):
-        raise OSError(f"cannot write {out_path}")
+        raise EnvironmentProblem(f"cannot write {out_path}")
     return [(track_id, len(seen[track_id]), seen[track_id][0]) for track_id in ids]

@@ -22,13 +22,14 @@ from pathlib import Path
 from types import TracebackType
 from typing import IO, Any
 
+from carpe.errors import InputError
 from carpe.types import DECISION_SOURCES, Decision
 
 REQUIRED_KEYS: tuple[str, ...] = ("frame", "stamp_ns", "target_id", "box", "source", "distance", "threshold")
 POSE_KEYS: tuple[str, ...] = ("bearing_rad", "distance_m")
 
 
-class DecisionsFormatError(ValueError):
+class DecisionsFormatError(InputError):
     """A decisions record is malformed; the message names the file and the 1-based line number."""
 
 

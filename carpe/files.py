@@ -15,33 +15,34 @@ from contextlib import contextmanager
 from pathlib import Path
 
 
+class OutputExistsError(FileExistsError):
+    """The output appeared, or was there, when the finished temporary was to take its name (overwrite=False)."""
+
+
 def partial_name(out: Path) -> Path:
     """A hidden name beside `out` that never looks like a finished output."""
     return out.with_name(f".{out.name}.{secrets.token_hex(6)}.partial")
 
 
 @contextmanager
-def atomic_output(out: str | Path, *, overwrite: bool, folder: bool = False) -> Iterator[Path]:
-    """Yield a temporary path beside `out` to write (a file, or with `folder=True` a folder that exists); when the
-    block ends without an error, its data is synced to disk and it is renamed to `out`.
+def atomic_output(out: str | Path, *, overwrite: bool) -> Iterator[Path]:
+    """Yield a temporary path beside `out` (not yet created) for the block to write a file or a folder at; when the
+    block ends without an error, what it wrote is synced to disk and renamed to `out`.
 
     overwrite=False refuses an `out` that exists when the rename comes (it may have appeared while the block ran)
-    with FileExistsError; an empty folder counts as free. overwrite=True replaces a file (never a folder)."""
+    with OutputExistsError; for a folder, an empty one counts as free. overwrite=True replaces a file (a folder is
+    never replaced)."""
     out = Path(out)
     temporary = partial_name(out)
-    if folder:
-        temporary.mkdir()
     try:
         yield temporary
-        if folder:
-            for path in sorted(temporary.rglob("*")):
-                if path.is_file():
-                    _sync(path)
-        else:
-            _sync(temporary)
+        folder = temporary.is_dir()
+        for path in sorted(temporary.rglob("*")) if folder else [temporary]:
+            if path.is_file():
+                _sync(path)
         _publish(temporary, out, overwrite, folder)
     except BaseException:
-        if folder:
+        if temporary.is_dir():
             shutil.rmtree(temporary, ignore_errors=True)
         else:
             temporary.unlink(missing_ok=True)
@@ -53,12 +54,12 @@ def _publish(temporary: Path, out: Path, overwrite: bool, folder: bool) -> None:
     if folder:
         # rename() replaces an empty folder and refuses a non-empty one (and any file) by itself.
         if out.exists() and not out.is_dir():
-            raise FileExistsError(f"{out} exists and is not a folder")
+            raise OutputExistsError(f"{out} exists and is not a folder")
         try:
             os.rename(temporary, out)
         except OSError as error:
             if out.is_dir() and any(out.iterdir()):
-                raise FileExistsError(f"{out} exists and is not empty") from error
+                raise OutputExistsError(f"{out} exists and is not empty") from error
             raise
         return
     if overwrite:
@@ -67,10 +68,10 @@ def _publish(temporary: Path, out: Path, overwrite: bool, folder: bool) -> None:
     try:
         os.link(temporary, out)  # unlike a rename, fails if `out` exists: no window between a check and the rename
     except FileExistsError:
-        raise FileExistsError(f"{out} exists") from None
+        raise OutputExistsError(f"{out} exists") from None
     except OSError:  # a file system without hard links: check, then rename
         if out.exists():
-            raise FileExistsError(f"{out} exists") from None
+            raise OutputExistsError(f"{out} exists") from None
         os.replace(temporary, out)
         return
     temporary.unlink()

@@ -15,6 +15,7 @@ from collections.abc import Sequence
 import numpy as np
 
 from carpe.config import CameraConfig
+from carpe.errors import UsageError
 from carpe.types import TargetPose
 
 # A box whose bottom edge is this close to the image's bottom edge is taken to be cut off there.
@@ -67,7 +68,7 @@ def target_pose(
     if camera.fx == 0:
         return None
     if camera.fx < 0 or camera.fy <= 0:
-        raise ValueError(f"camera: fx and fy must be positive (fx = 0 means not configured), got {camera}")
+        raise UsageError(f"camera: fx and fy must be positive (fx = 0 means not configured), got {camera}")
     width, height = image_size
     x1, _, x2, y2 = (float(v) for v in box)
     # Positive to the right: image u grows to the right of the principal point.

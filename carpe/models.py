@@ -14,12 +14,14 @@ import hashlib
 import importlib.util
 import os
 import shutil
-import tempfile
 import urllib.request
 from collections.abc import Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
+
+from carpe.errors import ModelError
+from carpe.files import atomic_output
 
 
 @dataclass(frozen=True)
@@ -169,10 +171,6 @@ REGISTRY: dict[str, ModelEntry] = {
 }
 
 
-class ModelError(RuntimeError):
-    """A model is unknown, missing, or does not match its registered sha256."""
-
-
 def sha256_of(path: str | Path) -> str:
     digest = hashlib.sha256()
     with open(path, "rb") as handle:
@@ -272,16 +270,13 @@ def pull(name: str) -> Path:
     model = entry(name)
     target = cache_dir() / model.filename
     target.parent.mkdir(parents=True, exist_ok=True)
-    with tempfile.NamedTemporaryFile(dir=target.parent, delete=False, suffix=".part") as part:
+    with atomic_output(target, overwrite=True) as part:  # a cache file that failed its check is replaced
         try:
-            with urllib.request.urlopen(model.url, timeout=60) as response:
-                shutil.copyfileobj(response, part)
+            with urllib.request.urlopen(model.url, timeout=60) as response, open(part, "wb") as handle:
+                shutil.copyfileobj(response, handle)
         except OSError as error:
-            os.unlink(part.name)
             raise ModelError(f"could not download {name!r} from {model.url}: {error}") from None
-    actual = sha256_of(part.name)
-    if actual != model.sha256:
-        os.unlink(part.name)
-        raise ModelError(f"download of {name!r} from {model.url} has sha256 {actual}, expected {model.sha256}")
-    os.replace(part.name, target)
+        actual = sha256_of(part)
+        if actual != model.sha256:
+            raise ModelError(f"download of {name!r} from {model.url} has sha256 {actual}, expected {model.sha256}")
     return target

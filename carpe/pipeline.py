@@ -19,6 +19,7 @@ import numpy as np
 
 from carpe import geometry
 from carpe.config import PipelineConfig
+from carpe.errors import UsageError
 from carpe.fusion import face_evidence
 from carpe.reid.carpe_id import NO_FACES, CarpeId, FaceEvidence, ReidOutcome, ReidState
 from carpe.swap import WeightSwap
@@ -245,7 +246,7 @@ class Pipeline:
         if "extractor" in self.__dict__:  # loaded (cached_property): it computes this run's embeddings
             extractor = self.extractor
             if not hasattr(extractor, "swap_weights"):
-                raise ValueError(f"extractor {self.config.extractor.model}: only the torch backend takes new weights")
+                raise UsageError(f"extractor {self.config.extractor.model}: only the torch backend takes new weights")
             extractor.swap_weights(swap.checkpoint, swap.weights_sha256)
         for follower in (self.follower, self.baseline):
             if follower is not None and swap.recalibration is not None:
@@ -300,10 +301,10 @@ def _build_face_recognizer(config: PipelineConfig, target: TargetSpec):
     from carpe.perception.faces import FaceGallery, FaceRecognizer
 
     if not config.faces.gallery:
-        raise ValueError("face recognition needs a gallery: pass --gallery FILE (made by `carpe faces enroll`)")
+        raise UsageError("face recognition needs a gallery: pass --gallery FILE (made by `carpe faces enroll`)")
     gallery = FaceGallery.load(Path(config.faces.gallery))
     if target.kind == "face" and target.name not in gallery.names:
-        raise ValueError(
+        raise UsageError(
             f"--target face:{target.name}: {target.name!r} is not enrolled in {config.faces.gallery} "
             f"(enrolled: {', '.join(gallery.names) or 'nobody'})"
         )

@@ -1,4 +1,5 @@
-"""Frame sources: video file, MOT-style image sequence (img1/ + seqinfo.ini), camera index.
+"""Frame sources: video file, MOT-style image sequence (img1/ + seqinfo.ini), camera index, and the kinds that
+other layers register (a ROS 2 bag, a LeRobot dataset) under the `carpe.sources` entry-point group.
 
 Time stamps come from the source: frame index / fps (the container's or seqinfo's frame rate), never
 from the wall clock, so that a run is a function of its input.
@@ -7,16 +8,19 @@ from the wall clock, so that a run is a function of its input.
 from __future__ import annotations
 
 import configparser
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator, Mapping
 from dataclasses import dataclass
+from importlib.metadata import entry_points
 from pathlib import Path
+from typing import Any
 
 import cv2
 
+from carpe.errors import InputError, UsageError
 from carpe.types import Frame
 
 
-class SourceError(RuntimeError):
+class SourceError(InputError):
     """The source cannot be opened or read."""
 
 
@@ -132,8 +136,37 @@ def _read_image(path: Path):
     return image
 
 
-def open_source(spec: str, fps: float | None = None) -> Source:
-    """A source from a command-line spec: a camera index (`0`), a sequence folder, or a video file."""
+SOURCE_GROUP = "carpe.sources"
+
+
+@dataclass(frozen=True)
+class SourceKind:
+    """A kind of source that a layer above the core registers (entry-point group `carpe.sources`).
+
+    `claims(spec)` says, cheaply and without opening anything, whether a spec is of this kind; `open(spec, fps,
+    **options)` opens it with the options it names in `options` (e.g. `topic` for a ROS 2 bag)."""
+
+    name: str
+    claims: Callable[[str], bool]
+    open: Callable[..., Any]
+    options: tuple[str, ...] = ()
+
+
+def registered_kinds() -> list[SourceKind]:
+    """The registered source kinds, in entry-point name order (checked before the built-in ones)."""
+    return [point.load() for point in sorted(entry_points(group=SOURCE_GROUP), key=lambda p: p.name)]
+
+
+def open_source(spec: str, fps: float | None = None, **options: Any) -> Any:
+    """A source from a command-line spec: a registered kind that claims it (a ROS 2 bag, a LeRobot dataset),
+    else a camera index (`0`), a sequence folder, or a video file. `options` (None = not given) go to the kind
+    that opens the spec; one it does not take is refused, naming the kinds that do."""
+    given = {name: value for name, value in options.items() if value is not None}
+    kinds = registered_kinds()
+    kind = next((kind for kind in kinds if kind.claims(spec)), None)
+    _check_options(given, kind, kinds)
+    if kind is not None:
+        return kind.open(spec, fps, **given)
     if spec.isdigit():
         return CameraSource(int(spec), fps)
     path = Path(spec)
@@ -142,3 +175,11 @@ def open_source(spec: str, fps: float | None = None) -> Source:
     if not path.exists():
         raise SourceError(f"source not found: {spec}")
     return VideoSource(path, fps)
+
+
+def _check_options(given: Mapping[str, Any], kind: SourceKind | None, kinds: list[SourceKind]) -> None:
+    for name in given:
+        if kind is None or name not in kind.options:
+            takers = [k.name for k in kinds if name in k.options] or ["no kind of source"]
+            flag = "--" + name.replace("_", "-")
+            raise UsageError(f"{flag} is for {' and '.join(takers)} sources")

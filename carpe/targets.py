@@ -14,10 +14,11 @@ from dataclasses import dataclass
 import numpy as np
 
 from carpe.boxes import box_iou
+from carpe.errors import UsageError
 from carpe.types import Tracks
 
 
-class TargetError(ValueError):
+class TargetError(UsageError):
     """A target spec is malformed or cannot be resolved."""
 
 

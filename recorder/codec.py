@@ -9,7 +9,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from carpe.reid.carpe_id import ReidState
+from carpe.errors import InputError
+from carpe.reid.carpe_id import STATE_FIELD_KINDS, ReidState
 from carpe.reid.head import EMPTY_HEAD, HeadState, as_rows
 from carpe.swap import Recalibration, WeightSwap
 from carpe.types import Candidate, Decision, Detections, Embeddings, Faces, TargetPose, Tracks
@@ -189,60 +190,47 @@ def _f64_array(data: bytes) -> np.ndarray | None:
 
 
 def state_to_pb(state: ReidState, selected: bool, frame: int, stamp_ns: int, reason: str) -> pb.ReidState:
-    msg = pb.ReidState(
-        frame=frame,
-        stamp_ns=stamp_ns,
-        reason=reason,
-        selected=selected,
-        mu=_f64_bytes(state.mu),
-        var=_f64_bytes(state.var),
-        mu_d=state.mu_d,
-        var_d=state.var_d,
-        n_f=state.n_f,
-        n_d=state.n_d,
-        updates=state.updates,
-        tenure=state.tenure,
-        blacklist=[
-            pb.BlacklistEntry(track_id=track_id, tenure=tenure, look=_f64_bytes(look))
-            for (track_id, tenure), look in zip(state.blacklist, state.blacklist_looks, strict=True)
-        ],
-        pending_count=state.pending_count,
-        strikes=state.strikes,
-        head=_head_to_pb(state.head),
-        head_strikes=state.head_strikes,
-    )
-    for name, value in (
-        ("tracked_id", state.tracked_id),
-        ("lambda_d", state.lambda_d),
-        ("pending_id", state.pending_id),
-    ):
-        if value is not None:
+    msg = pb.ReidState(frame=frame, stamp_ns=stamp_ns, reason=reason, selected=selected)
+    for name, kind in STATE_FIELD_KINDS.items():  # every field, by the kind it declares
+        value = getattr(state, name)
+        if kind in ("int", "float"):
             setattr(msg, name, value)
+        elif kind in ("optional_int", "optional_float"):
+            if value is not None:
+                setattr(msg, name, value)
+        elif kind == "vector":
+            setattr(msg, name, _f64_bytes(value))
+        elif kind == "blacklist":  # one entry per ID, with its look (the "looks" field)
+            msg.blacklist.extend(
+                pb.BlacklistEntry(track_id=track_id, tenure=tenure, look=_f64_bytes(look))
+                for (track_id, tenure), look in zip(state.blacklist, state.blacklist_looks, strict=True)
+            )
+        elif kind == "head":
+            msg.head.CopyFrom(_head_to_pb(value))
+        elif kind != "looks":
+            raise TypeError(f"ReidState.{name}: no carpe.v1 encoding for a field of kind {kind!r}")
     return msg
 
 
 def state_from_pb(msg: pb.ReidState) -> tuple[ReidState, bool]:
     """The re-identifier state after `msg.frame` and whether the target had been selected."""
-    state = ReidState(
-        tracked_id=_optional(msg, "tracked_id"),
-        mu=_f64_array(msg.mu),
-        var=_f64_array(msg.var),
-        mu_d=msg.mu_d,
-        var_d=msg.var_d,
-        lambda_d=_optional(msg, "lambda_d"),
-        n_f=msg.n_f,
-        n_d=msg.n_d,
-        updates=msg.updates,
-        tenure=msg.tenure,
-        blacklist=tuple((entry.track_id, entry.tenure) for entry in msg.blacklist),
-        blacklist_looks=tuple(_f64_array(entry.look) for entry in msg.blacklist),
-        pending_id=_optional(msg, "pending_id"),
-        pending_count=msg.pending_count,
-        strikes=msg.strikes,
-        head=_head_from_pb(msg.head) if msg.HasField("head") else EMPTY_HEAD,
-        head_strikes=msg.head_strikes,
-    )
-    return state, msg.selected
+    values: dict[str, object] = {}
+    for name, kind in STATE_FIELD_KINDS.items():
+        if kind in ("int", "float"):
+            values[name] = getattr(msg, name)
+        elif kind in ("optional_int", "optional_float"):
+            values[name] = _optional(msg, name)
+        elif kind == "vector":
+            values[name] = _f64_array(getattr(msg, name))
+        elif kind == "blacklist":
+            values[name] = tuple((entry.track_id, entry.tenure) for entry in msg.blacklist)
+        elif kind == "looks":
+            values[name] = tuple(_f64_array(entry.look) for entry in msg.blacklist)
+        elif kind == "head":
+            values[name] = _head_from_pb(msg.head) if msg.HasField("head") else EMPTY_HEAD
+        else:
+            raise TypeError(f"ReidState.{name}: no carpe.v1 decoding for a field of kind {kind!r}")
+    return ReidState(**values), msg.selected
 
 
 def _head_to_pb(head: HeadState) -> pb.LearnedHead:
@@ -311,7 +299,7 @@ def swap_from_pb(msg: pb.WeightSwap, checkpoint: bytes) -> WeightSwap:
         trained_until=msg.trained_until,
     )
     if swap.weights_sha256 != msg.weights_sha256:
-        raise ValueError(
+        raise InputError(
             f"weight swap at frame {msg.frame}: attachment {msg.attachment} has sha256 {swap.weights_sha256[:12]}, "
             f"the swap names {msg.weights_sha256[:12]} (a damaged or substituted attachment)"
         )

@@ -21,7 +21,6 @@ import importlib.util
 import json
 import os
 import re
-import secrets
 import shutil
 import warnings
 from collections.abc import Iterator
@@ -34,11 +33,12 @@ import numpy as np
 from tqdm import tqdm
 
 from carpe import __version__
+from carpe.files import OutputExistsError, atomic_output
 from carpe.sources import SourceError, SourceInfo
 from carpe.types import DECISION_SOURCES, Frame
 from recorder import codec
 from recorder.format import TOPIC_DECISION
-from recorder.ros2 import ExportError
+from recorder.ros2_export import ExportError
 from recorder.session import Session, SessionError, decode_image
 
 CAMERA_KEY = "observation.images.camera"
@@ -124,16 +124,6 @@ def _check_out(out: Path) -> None:
         raise ExportError(f"cannot write {out}: folder {out.parent} does not exist")
 
 
-def _publish(partial: Path, out: Path) -> None:
-    """Give the finished folder its name: rename() replaces an empty folder and refuses a non-empty one."""
-    try:
-        os.rename(partial, out)
-    except OSError as error:
-        raise ExportError(
-            f"cannot write {out}: {error.strerror} (created during the export?); not overwritten"
-        ) from None
-
-
 def export_session(
     session_path: str | Path,
     out_dir: str | Path,
@@ -169,10 +159,28 @@ def export_session(
     repo_id = repo_id or default_repo_id(session_path)
     total = session.count(image_topic) if max_frames is None else min(max_frames, session.count(image_topic))
 
+    try:
+        with atomic_output(out, overwrite=False) as partial:
+            frames, skipped = _write_dataset(session, session_path, partial, repo_id, fps, image_topic, total, progress)
+    except OutputExistsError:
+        raise ExportError(f"cannot write {out}: it was created during the export; not overwritten") from None
+    return {"frames": frames, "episode_index": 0, "skipped_frames": skipped, "repo_id": repo_id, "fps": fps}
+
+
+def _write_dataset(
+    session: Session,
+    session_path: Path,
+    partial: Path,
+    repo_id: str,
+    fps: int,
+    image_topic: str,
+    total: int,
+    progress: bool,
+) -> tuple[int, int]:
+    """The episode written into the (new) folder `partial`: (frames written, frames skipped)."""
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
     from lerobot.utils.utils import SuppressProgressBars
 
-    partial = out.with_name(f".{out.name}.{secrets.token_hex(6)}.partial")
     dataset = None
     frames = skipped = 0
     try:
@@ -221,13 +229,11 @@ def export_session(
         dataset.finalize()
         dataset.stop_image_writer()
         _remove_empty_folders(partial / "images")  # the frames' PNG files are in the parquet data now
-        _publish(partial, out)
     except BaseException:
         if dataset is not None:
-            dataset.stop_image_writer()
-        shutil.rmtree(partial, ignore_errors=True)
+            dataset.stop_image_writer()  # before the folder is removed: its threads write into it
         raise
-    return {"frames": frames, "episode_index": 0, "skipped_frames": skipped, "repo_id": repo_id, "fps": fps}
+    return frames, skipped
 
 
 # -- a LeRobot dataset as a source ----------------------------------------------------------------------
@@ -323,11 +329,21 @@ class LeRobotSource:
 @contextmanager
 def _dataset_errors(root: Path):
     """What lerobot, datasets and pyarrow raise on a broken dataset, as one SourceError naming the folder."""
+    import datasets.exceptions
+    import pyarrow
+
     try:
         yield
     except SourceError:
         raise
-    except Exception as error:
+    except (
+        OSError,
+        ValueError,
+        KeyError,
+        IndexError,
+        pyarrow.ArrowException,
+        datasets.exceptions.DatasetsError,
+    ) as error:
         raise SourceError(
             f"cannot read LeRobot dataset {root}: corrupt or unreadable ({type(error).__name__}: {error})"
         ) from error

@@ -5,7 +5,15 @@ from __future__ import annotations
 import io
 from pathlib import Path
 
+import zstandard
+from mcap.exceptions import McapError
+from mcap.stream_reader import CRCValidationError
+
 MAGIC = b"\x89MCAP0\r\n"  # MCAP spec: a complete file starts and ends with these 8 bytes
+
+# What decoding a damaged chunk raises, and nothing else: mcap's own errors (its CRC check's is a ValueError of
+# its own), zstd's, and lz4's, which is a bare RuntimeError (lz4.frame has no error type of its own).
+DAMAGED_CHUNK_ERRORS: tuple[type[Exception], ...] = (McapError, CRCValidationError, zstandard.ZstdError, RuntimeError)
 
 
 def file_problem(path: Path) -> str | None:

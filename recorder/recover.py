@@ -23,7 +23,6 @@ from __future__ import annotations
 
 import os
 import struct
-import tempfile
 import zlib
 from collections import Counter
 from collections.abc import Callable, Iterator
@@ -57,7 +56,9 @@ from mcap.stream_reader import get_chunk_data_stream
 from mcap.writer import CompressionType, Writer
 from tqdm import tqdm
 
-from recorder.mcap_file import MAGIC
+from carpe.errors import InputError
+from carpe.files import OutputExistsError, atomic_output
+from recorder.mcap_file import DAMAGED_CHUNK_ERRORS, MAGIC
 
 DEFAULT_CHUNK_SIZE = 1024 * 1024
 
@@ -70,7 +71,7 @@ _CHUNK_CONTENT = (Opcode.SCHEMA, Opcode.CHANNEL, Opcode.MESSAGE)  # all a chunk 
 _PARSE_ERRORS = (McapError, struct.error, ValueError)
 
 
-class RecoverError(RuntimeError):
+class RecoverError(InputError):
     """The input cannot be recovered (not MCAP, unreadable) or the output cannot be written."""
 
 
@@ -264,7 +265,7 @@ def _unpack_chunk(chunk: Chunk) -> list[McapRecord]:
     try:
         stream, size = get_chunk_data_stream(chunk, validate_crc=True)
         data = stream.read(size)
-    except Exception as error:  # each decompressor raises its own types on damaged data
+    except DAMAGED_CHUNK_ERRORS as error:
         raise _BadChunk("one corrupt chunk") from error
     if size != chunk.uncompressed_size:
         raise _BadChunk("one corrupt chunk")
@@ -420,24 +421,15 @@ class _Copier:
 def _rewrite(reading: _Reading, fixed: Path, compression: CompressionType, chunk_size: int) -> RecoveryReport:
     """Copy what `reading` yields into a temporary file beside `fixed`, renamed to `fixed` once complete."""
     try:
-        descriptor, temporary = tempfile.mkstemp(dir=fixed.parent, prefix=f".{fixed.name}.", suffix=".partial")
-    except OSError as error:
-        raise RecoverError(f"cannot create {fixed}: {error.strerror}") from None
-    try:
-        with os.fdopen(descriptor, "wb") as output:
+        with atomic_output(fixed, overwrite=False) as temporary, open(temporary, "wb") as output:
             copier = _Copier(Writer(output, chunk_size=chunk_size, compression=compression))
             for record in reading.records():
                 copier.add(record)
             copier.finish()
-            output.flush()
-            os.fsync(output.fileno())  # the data is on disk before the name says the file is complete
-        _refuse_existing(fixed)  # recovery can take minutes: something may have appeared there since
-        os.replace(temporary, fixed)
-    except BaseException as error:
-        Path(temporary).unlink(missing_ok=True)
-        if isinstance(error, OSError):
-            raise RecoverError(f"cannot write {fixed}: {error.strerror or error}") from error
-        raise
+    except OutputExistsError:  # recovery can take minutes: something may have appeared there since
+        raise RecoverError(f"{fixed} exists: recover never overwrites a file, choose another output name") from None
+    except OSError as error:
+        raise RecoverError(f"cannot write {fixed}: {error.strerror or error}") from error
     return RecoveryReport(
         messages=sum(copier.by_topic.values()),
         chunks=reading.chunks,

@@ -1,47 +1,35 @@
-"""ROS 2 camera bags: read sensor_msgs images from a rosbag2 MCAP file as frames, write frames as one, and
-export a recorded carpe session as one (`export_session`) for `ros2 bag play` users.
+"""ROS 2 camera bags as a source: read sensor_msgs images from a rosbag2 MCAP file as frames (`Ros2BagSource`).
 
 - No ROS install needed: mcap + mcap_ros2 decode CDR with the schemas stored in the bag itself.
 - Stamps come from the bag (header.stamp, else log time), never the wall clock, so a run is a function of its input.
-- Message definitions are text constants in rosbag2's concatenated form, so `ros2 bag` and Foxglove read our bags.
-- Every bad bag, topic or image is a SourceError saying what was found, not a traceback from inside mcap.
-- An export refuses a bad session or an existing output with an ExportError (a ValueError), and never leaves
-  a half-written bag: it writes a hidden temporary file and gives it its name once complete.
+- Message definitions are text constants in rosbag2's concatenated form, so `ros2 bag` and Foxglove read our bags
+  (recorder/ros2_export.py writes a session as such a bag with them).
+- Every bad bag, topic or image is a SourceError saying what was found, not a traceback from inside mcap; an error
+  that a damaged file cannot cause (a bug) keeps its traceback (`read_errors`).
 """
 
 from __future__ import annotations
 
-import os
-import secrets
 import struct
-from collections.abc import Callable, Iterable, Iterator
+from collections.abc import Iterable, Iterator
 from contextlib import contextmanager
-from dataclasses import dataclass
 from itertools import islice
 from pathlib import Path
 from typing import Any
 
 import cv2
 import numpy as np
-from foxglove_schemas_protobuf.CompressedImage_pb2 import CompressedImage
-from foxglove_schemas_protobuf.ImageAnnotations_pb2 import ImageAnnotations
-from foxglove_schemas_protobuf.RawImage_pb2 import RawImage
-from google.protobuf.message import DecodeError
 from mcap.exceptions import McapError
 from mcap.reader import McapReader, make_reader
+from mcap.stream_reader import CRCValidationError
 from mcap.summary import Summary
+from mcap_ros2._vendor.rosidl_adapter.parser import InvalidSpecification
 from mcap_ros2.decoder import DecoderFactory
-from mcap_ros2.writer import Writer
-from tqdm import tqdm
 from zstandard import ZstdError  # a dependency of mcap, which decompresses zstd chunks with it
 
-from carpe.decisions_io import encode_record
 from carpe.sources import SourceError, SourceInfo
 from carpe.types import Frame
-from recorder import codec
-from recorder.format import SCHEMA_VERSION, TOPIC_ANNOTATIONS, TOPIC_DECISION, TOPIC_IMAGE, TOPIC_RAW_IMAGE
 from recorder.mcap_file import file_problem
-from recorder.schemas import carpe_v1_pb2
 
 IMAGE_TYPE = "sensor_msgs/msg/Image"
 COMPRESSED_IMAGE_TYPE = "sensor_msgs/msg/CompressedImage"
@@ -61,7 +49,7 @@ _IMAGE_FIELDS = (
 _COMPRESSED_IMAGE_FIELDS = "std_msgs/Header header\nstring format\nuint8[] data\n"
 
 
-def _concatenated(main: str, dependencies: Iterable[tuple[str, str]]) -> str:
+def concatenated_msgdef(main: str, dependencies: Iterable[tuple[str, str]]) -> str:
     """rosbag2's schema text: the main definition, then each dependency after a `=`*80 and `MSG: pkg/Name` line."""
     parts = [main]
     for name, text in dependencies:
@@ -70,58 +58,8 @@ def _concatenated(main: str, dependencies: Iterable[tuple[str, str]]) -> str:
 
 
 _HEADER_DEPENDENCIES = (("std_msgs/Header", HEADER_MSGDEF), ("builtin_interfaces/Time", TIME_MSGDEF))
-IMAGE_MSGDEF = _concatenated(_IMAGE_FIELDS, _HEADER_DEPENDENCIES)
-COMPRESSED_IMAGE_MSGDEF = _concatenated(_COMPRESSED_IMAGE_FIELDS, _HEADER_DEPENDENCIES)
-
-# foxglove_msgs (the ROS 2 package generated from the same schemas as foxglove_schemas_protobuf, fields in the same
-# order), so that Foxglove's Image panel overlays the exported annotations as it does the session's.
-IMAGE_ANNOTATIONS_TYPE = "foxglove_msgs/msg/ImageAnnotations"
-STRING_TYPE = "std_msgs/msg/String"
-POINT2_MSGDEF = "float64 x\nfloat64 y\n"
-COLOR_MSGDEF = "float64 r\nfloat64 g\nfloat64 b\nfloat64 a\n"
-CIRCLE_ANNOTATION_MSGDEF = (
-    "builtin_interfaces/Time timestamp\n"
-    "foxglove_msgs/Point2 position\n"
-    "float64 diameter\n"
-    "float64 thickness\n"
-    "foxglove_msgs/Color fill_color\n"
-    "foxglove_msgs/Color outline_color\n"
-)
-POINTS_ANNOTATION_MSGDEF = (
-    "builtin_interfaces/Time timestamp\n"
-    "uint8 UNKNOWN=0\n"
-    "uint8 POINTS=1\n"
-    "uint8 LINE_LOOP=2\n"
-    "uint8 LINE_STRIP=3\n"
-    "uint8 LINE_LIST=4\n"
-    "uint8 type\n"
-    "foxglove_msgs/Point2[] points\n"
-    "foxglove_msgs/Color outline_color\n"
-    "foxglove_msgs/Color[] outline_colors\n"
-    "foxglove_msgs/Color fill_color\n"
-    "float64 thickness\n"
-)
-TEXT_ANNOTATION_MSGDEF = (
-    "builtin_interfaces/Time timestamp\n"
-    "foxglove_msgs/Point2 position\n"
-    "string text\n"
-    "float64 font_size\n"
-    "foxglove_msgs/Color text_color\n"
-    "foxglove_msgs/Color background_color\n"
-)
-_IMAGE_ANNOTATIONS_FIELDS = "foxglove_msgs/CircleAnnotation[] circles\nfoxglove_msgs/PointsAnnotation[] points\nfoxglove_msgs/TextAnnotation[] texts\n"
-IMAGE_ANNOTATIONS_MSGDEF = _concatenated(
-    _IMAGE_ANNOTATIONS_FIELDS,
-    (
-        ("foxglove_msgs/CircleAnnotation", CIRCLE_ANNOTATION_MSGDEF),
-        ("builtin_interfaces/Time", TIME_MSGDEF),
-        ("foxglove_msgs/Point2", POINT2_MSGDEF),
-        ("foxglove_msgs/Color", COLOR_MSGDEF),
-        ("foxglove_msgs/PointsAnnotation", POINTS_ANNOTATION_MSGDEF),
-        ("foxglove_msgs/TextAnnotation", TEXT_ANNOTATION_MSGDEF),
-    ),
-)
-STRING_MSGDEF = "string data\n"
+IMAGE_MSGDEF = concatenated_msgdef(_IMAGE_FIELDS, _HEADER_DEPENDENCIES)
+COMPRESSED_IMAGE_MSGDEF = concatenated_msgdef(_COMPRESSED_IMAGE_FIELDS, _HEADER_DEPENDENCIES)
 
 # encoding -> (channels, cv2 conversion to BGR or None when the bytes already are BGR)
 _ENCODINGS: dict[str, tuple[int, int | None]] = {
@@ -135,37 +73,71 @@ SUPPORTED_ENCODINGS = tuple(_ENCODINGS)
 
 _FPS_SAMPLE = 50  # frames whose stamps give the frame rate: enough for a robust median, cheap to read
 
-# What mcap and its decompressors raise on a broken file: bad magic, short reads, offsets past the end, bad chunks
-# (lz4 raises RuntimeError, zstandard its own ZstdError). SourceError, itself a RuntimeError, is let through.
-_BAG_ERRORS: tuple[type[Exception], ...] = (
+# What reading a damaged or foreign MCAP file raises (found by damaging bags and sessions byte by byte), in two kinds.
+# Types that only the readers raise, caught wherever they come from: mcap's McapError family (bad magic, a record
+# longer than the file, no decoder for a channel; mcap_ros2's decode error is one), its CRC error (a ValueError),
+# struct.error (a record cut short), zstandard's ZstdError, the ROS 2 schema parser's InvalidSpecification (a message
+# definition it refuses), and OSError (an unreadable file, or a seek to a damaged offset).
+_FILE_ERRORS: tuple[type[Exception], ...] = (
     McapError,
-    ZstdError,
+    CRCValidationError,
     struct.error,
-    EOFError,
+    ZstdError,
+    InvalidSpecification,
     OSError,
+)
+# Built-in types that mean a bug when carpe raises them, caught only when raised inside mcap or mcap_ros2: lz4's
+# decompressor raises a bare RuntimeError (from mcap's chunk reader), as does the CDR reader's bounds check; mcap
+# looks up a damaged channel or schema id unchecked (KeyError) and reads a damaged length (OverflowError); bytes
+# that are not UTF-8 (UnicodeDecodeError), a bad seek or a bad CDR header (ValueError); the schema parser's
+# TypeError and NameError on a bad field or constant.
+_LIBRARY_ERRORS: tuple[type[Exception], ...] = (
+    RuntimeError,
     ValueError,
     KeyError,
-    IndexError,
-    RuntimeError,
+    OverflowError,
+    TypeError,
+    NameError,
 )
+_READERS = ("mcap", "mcap_ros2")  # the packages whose frames raise _LIBRARY_ERRORS on bad bytes
+
+
+def _raised_by_reader(error: BaseException) -> bool:
+    """Whether `error` was raised inside one of _READERS (its innermost frame is theirs), not in carpe."""
+    frame = error.__traceback__
+    if frame is None:
+        return False
+    while frame.tb_next is not None:
+        frame = frame.tb_next
+    return str(frame.tb_frame.f_globals.get("__name__", "")).partition(".")[0] in _READERS
+
+
+def _damaged_file_error(error: Exception, also: tuple[type[Exception], ...]) -> bool:
+    """Whether `error` is what a damaged or foreign file makes the readers raise (or one of `also`)."""
+    if isinstance(error, (*_FILE_ERRORS, *also)):
+        return True
+    return isinstance(error, _LIBRARY_ERRORS) and _raised_by_reader(error)
 
 
 @contextmanager
-def _read_errors(what: str, path: Path, error_type: type[Exception], caught: tuple[type[Exception], ...]):
-    """Turn what mcap and its decoders raise on a broken file into one `error_type` naming the file; errors of
-    our own (already `error_type`) pass through with their plain message."""
+def read_errors(what: str, path: Path, error_type: type[Exception], also: tuple[type[Exception], ...] = ()):
+    """Turn what mcap and its decoders raise on a damaged or foreign file (and `also`, raised anywhere) into one
+    `error_type` naming the file; errors of our own (already `error_type`) pass through with their plain message,
+    and any other error (a bug) propagates as it is, traceback and all."""
     try:
         yield
     except error_type:
         raise
-    except caught as error:
+    except Exception as error:
+        if not _damaged_file_error(error, also):
+            raise
         raise error_type(
             f"cannot read {what} {path}: corrupt or unreadable ({type(error).__name__}: {error})"
         ) from error
 
 
 def _bag_errors(path: Path):
-    return _read_errors("ROS 2 bag", path, SourceError, _BAG_ERRORS)
+    return read_errors("ROS 2 bag", path, SourceError)
 
 
 def _check_magic(path: Path) -> None:
@@ -313,335 +285,3 @@ class Ros2BagSource:
         if step <= 0:
             raise SourceError(f"ROS 2 bag {self.path}:{self.topic}: stamps do not increase; pass fps")
         return round(1e9 / step, 3)
-
-
-def _header(stamp_ns: int, frame_id: str) -> dict[str, Any]:
-    sec, nanosec = divmod(stamp_ns, 1_000_000_000)
-    return {"stamp": {"sec": sec, "nanosec": nanosec}, "frame_id": frame_id}
-
-
-def _image_message(frame: Frame, frame_id: str, compressed: bool, jpeg_quality: int) -> dict[str, Any]:
-    """A frame as an Image (bgr8, rows unpadded) or CompressedImage (jpeg) message dict for mcap_ros2's encoder."""
-    header = _header(frame.stamp_ns, frame_id)
-    if compressed:
-        ok, encoded = cv2.imencode(".jpg", frame.image, [cv2.IMWRITE_JPEG_QUALITY, int(jpeg_quality)])
-        if not ok:
-            raise ValueError(f"frame {frame.index}: JPEG encoding failed")
-        return {"header": header, "format": "jpeg", "data": encoded.tobytes()}
-    return {
-        "header": header,
-        "height": frame.height,
-        "width": frame.width,
-        "encoding": "bgr8",
-        "is_bigendian": 0,
-        "step": frame.width * 3,
-        "data": frame.image.tobytes(),
-    }
-
-
-def write_image_bag(
-    path: str | Path,
-    frames: Iterable[Frame],
-    topic: str = "/camera/image_raw",
-    compressed: bool = False,
-    jpeg_quality: int = 95,
-    frame_id: str = "camera",
-) -> int:
-    """Write frames to a ROS 2 MCAP bag as bgr8 Image (or jpeg CompressedImage); returns the number written.
-
-    log_time, publish_time and header.stamp are all the frame's stamp, so reading the bag back gives the same stamps.
-    """
-    kind, definition = (COMPRESSED_IMAGE_TYPE, COMPRESSED_IMAGE_MSGDEF) if compressed else (IMAGE_TYPE, IMAGE_MSGDEF)
-    count = 0
-    with open(path, "wb") as stream, Writer(stream) as writer:
-        schema = writer.register_msgdef(kind, definition)
-        for frame in frames:
-            if frame.stamp_ns < 0:
-                raise ValueError(f"frame {frame.index}: MCAP log times are unsigned, got stamp {frame.stamp_ns}")
-            message = _image_message(frame, frame_id, compressed, jpeg_quality)
-            writer.write_message(
-                topic, schema, message, log_time=frame.stamp_ns, publish_time=frame.stamp_ns, sequence=count
-            )
-            count += 1
-    return count
-
-
-# -- a carpe session as a ROS 2 bag -------------------------------------------------------------------
-
-EXPORT_IMAGE_TOPIC = "/camera/image_raw/compressed"  # the image_transport name; raw images drop "/compressed"
-EXPORT_ANNOTATIONS_TOPIC = "/camera/annotations"
-EXPORT_DECISION_TOPIC = "/carpe/decision"
-
-
-class ExportError(ValueError):
-    """A session cannot be exported: missing, not a readable carpe session, or the output already exists."""
-
-
-# What mcap, its decompressors and protobuf raise on a broken session (see _BAG_ERRORS).
-_SESSION_ERRORS: tuple[type[Exception], ...] = (*_BAG_ERRORS, DecodeError)
-_INT32_LIMIT = 2**31
-
-
-def _time(stamp: Any) -> dict[str, int]:
-    """google.protobuf.Timestamp -> builtin_interfaces/Time (int32 seconds, as in ROS 2)."""
-    if not -_INT32_LIMIT <= stamp.seconds < _INT32_LIMIT:
-        raise ExportError(f"time stamp {stamp.seconds} s does not fit builtin_interfaces/Time (int32 seconds)")
-    return {"sec": int(stamp.seconds), "nanosec": int(stamp.nanos)}
-
-
-def _image_header(image: CompressedImage | RawImage) -> dict[str, Any]:
-    return {"stamp": _time(image.timestamp), "frame_id": image.frame_id}
-
-
-def _point(point: Any) -> dict[str, float]:
-    return {"x": point.x, "y": point.y}
-
-
-def _color(color: Any) -> dict[str, float]:
-    return {"r": color.r, "g": color.g, "b": color.b, "a": color.a}
-
-
-def _compressed_image_message(image: CompressedImage) -> dict[str, Any]:
-    return {"header": _image_header(image), "format": image.format, "data": image.data}
-
-
-def _raw_image_message(image: RawImage) -> dict[str, Any]:
-    return {
-        "header": _image_header(image),
-        "height": image.height,
-        "width": image.width,
-        "encoding": image.encoding,
-        "is_bigendian": 0,
-        "step": image.step,
-        "data": image.data,
-    }
-
-
-def _annotations_message(annotations: ImageAnnotations) -> dict[str, Any]:
-    """foxglove.ImageAnnotations -> foxglove_msgs/ImageAnnotations, field for field."""
-    circles = [
-        {
-            "timestamp": _time(c.timestamp),
-            "position": _point(c.position),
-            "diameter": c.diameter,
-            "thickness": c.thickness,
-            "fill_color": _color(c.fill_color),
-            "outline_color": _color(c.outline_color),
-        }
-        for c in annotations.circles
-    ]
-    points = [
-        {
-            "timestamp": _time(p.timestamp),
-            "type": int(p.type),
-            "points": [_point(point) for point in p.points],
-            "outline_color": _color(p.outline_color),
-            "outline_colors": [_color(color) for color in p.outline_colors],
-            "fill_color": _color(p.fill_color),
-            "thickness": p.thickness,
-        }
-        for p in annotations.points
-    ]
-    texts = [
-        {
-            "timestamp": _time(t.timestamp),
-            "position": _point(t.position),
-            "text": t.text,
-            "font_size": t.font_size,
-            "text_color": _color(t.text_color),
-            "background_color": _color(t.background_color),
-        }
-        for t in annotations.texts
-    ]
-    return {"circles": circles, "points": points, "texts": texts}
-
-
-def _decision_message(message: Any) -> dict[str, str]:
-    """The frame's decisions-file record (same JSON, same key order, no newline) as std_msgs/String."""
-    decision, _ = codec.decision_from_pb(message)
-    return {"data": encode_record(decision.to_json_dict()).rstrip("\n")}
-
-
-@dataclass(frozen=True)
-class _Export:
-    """How one session topic is exported: its protobuf schema and class, and the ROS 2 topic, type and conversion."""
-
-    schema: str
-    cls: type
-    topic: str
-    ros_type: str
-    msgdef: str
-    convert: Callable[[Any], dict[str, Any]]
-
-
-def _plan(image_topic: str) -> dict[str, _Export]:
-    raw_topic = image_topic.removesuffix("/compressed")
-    return {
-        TOPIC_IMAGE: _Export(
-            "foxglove.CompressedImage",
-            CompressedImage,
-            image_topic,
-            COMPRESSED_IMAGE_TYPE,
-            COMPRESSED_IMAGE_MSGDEF,
-            _compressed_image_message,
-        ),
-        TOPIC_RAW_IMAGE: _Export(
-            "foxglove.RawImage", RawImage, raw_topic, IMAGE_TYPE, IMAGE_MSGDEF, _raw_image_message
-        ),
-        TOPIC_ANNOTATIONS: _Export(
-            "foxglove.ImageAnnotations",
-            ImageAnnotations,
-            EXPORT_ANNOTATIONS_TOPIC,
-            IMAGE_ANNOTATIONS_TYPE,
-            IMAGE_ANNOTATIONS_MSGDEF,
-            _annotations_message,
-        ),
-        TOPIC_DECISION: _Export(
-            "carpe.v1.Decision",
-            carpe_v1_pb2.Decision,
-            EXPORT_DECISION_TOPIC,
-            STRING_TYPE,
-            STRING_MSGDEF,
-            _decision_message,
-        ),
-    }
-
-
-def _session_errors(path: Path):
-    return _read_errors("session", path, ExportError, _SESSION_ERRORS)
-
-
-def _session_topics(path: Path, reader: McapReader, plan: dict[str, _Export]) -> dict[str, int]:
-    """The exported topics the session has, with their message counts; refuses what is not a carpe session."""
-    summary = reader.get_summary()
-    if summary is None or summary.statistics is None:
-        raise ExportError(f"{path} has no summary section; `carpe recover {path} FIXED.mcap` rebuilds one")
-    metadata = {record.name: dict(record.metadata) for record in reader.iter_metadata()}
-    session = metadata.get("carpe.session")
-    if session is None:
-        raise ExportError(f"{path} is an MCAP file but not a carpe session (no carpe.session metadata)")
-    if session.get("schema_version") != str(SCHEMA_VERSION):
-        raise ExportError(
-            f"{path} was recorded with carpe schema version {session.get('schema_version', '?')}; "
-            f"this carpe reads version {SCHEMA_VERSION}"
-        )
-    counts: dict[str, int] = {}
-    for channel in summary.channels.values():
-        export = plan.get(channel.topic)
-        if export is None:
-            continue
-        schema = summary.schemas.get(channel.schema_id)
-        found = schema.name if schema is not None else "(no schema)"
-        if found != export.schema or channel.message_encoding != "protobuf":
-            raise ExportError(
-                f"{path}: topic {channel.topic} has {found} ({channel.message_encoding}), expected {export.schema}"
-            )
-        count = summary.statistics.channel_message_counts.get(channel.id, 0)
-        counts[channel.topic] = counts.get(channel.topic, 0) + count
-    return counts
-
-
-def _session_messages(path: Path, reader: McapReader, plan: dict[str, _Export]) -> Iterator[tuple[Any, Any, Any]]:
-    """(channel, MCAP message, decoded protobuf message) of the exported topics, in log-time order."""
-    with _session_errors(path):
-        for _, channel, record in reader.iter_messages(topics=list(plan), log_time_order=True):
-            yield channel, record, plan[channel.topic].cls.FromString(record.data)
-
-
-def _create_partial(out: Path) -> tuple[Path, int]:
-    """A new hidden file beside `out`, named so that it never looks like a finished bag."""
-    partial = out.with_name(f".{out.name}.{secrets.token_hex(6)}.partial")
-    try:
-        return partial, os.open(partial, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o644)
-    except OSError as error:
-        raise ExportError(f"cannot write {out}: {error.strerror}") from None
-
-
-def _publish(partial: Path, out: Path) -> None:
-    """Give the finished file its name, never replacing a file that appeared at `out` meanwhile."""
-    try:
-        os.link(partial, out)  # fails if `out` exists, unlike a rename
-    except FileExistsError:
-        raise ExportError(f"{out} exists (created during the export); not overwritten") from None
-    except OSError:  # a file system without hard links
-        if out.exists():
-            raise ExportError(f"{out} exists (created during the export); not overwritten") from None
-        os.replace(partial, out)
-        return
-    partial.unlink()
-
-
-def export_session(
-    session: str | Path,
-    out: str | Path,
-    *,
-    image_topic: str = EXPORT_IMAGE_TOPIC,
-    progress: bool = False,
-) -> dict[str, int]:
-    """Write a carpe session as a new ROS 2 MCAP bag that `ros2 bag play` and Foxglove read; returns counts per topic.
-
-    - images: foxglove.CompressedImage -> sensor_msgs/CompressedImage on `image_topic` (the same JPEG bytes),
-      foxglove.RawImage -> sensor_msgs/Image on `image_topic` less "/compressed" (the same pixel bytes);
-      header.stamp and frame_id are the image's;
-    - /camera/annotations: foxglove_msgs/ImageAnnotations, field for field;
-    - /carpe/decision: std_msgs/String holding the frame's decisions-file JSON record.
-
-    log_time and publish_time are the session message's log time. The counts always name the image topic (0 for a
-    session recorded without images), /camera/annotations and /carpe/decision. An existing `out` is refused; the bag
-    is written beside it under a hidden temporary name and renamed when complete, so a failure leaves nothing behind.
-    Raises ExportError (a ValueError) for a missing, non-MCAP, truncated or non-carpe session and an existing `out`.
-    """
-    session, out = Path(session), Path(out)
-    problem = file_problem(session)
-    if problem is not None:
-        raise ExportError(problem)
-    if out.exists() or out.is_symlink():
-        raise ExportError(f"{out} exists: remove it or choose another name (export never overwrites)")
-    if not out.parent.is_dir():
-        raise ExportError(f"cannot write {out}: folder {out.parent} does not exist")
-    plan = _plan(image_topic)
-    with open(session, "rb") as stream:
-        reader = make_reader(stream, validate_crcs=True)  # a damaged chunk is an error, not a bad frame
-        with _session_errors(session):
-            present = _session_topics(session, reader, plan)
-        plan = {topic: export for topic, export in plan.items() if topic in present}
-        topics = [export.topic for export in plan.values()]
-        if not image_topic.startswith("/") or len(set(topics)) != len(topics):
-            raise ExportError(
-                f"image topic {image_topic!r}: need a topic name starting with '/' that no other exported topic "
-                f"has (exported topics: {', '.join(topics)})"
-            )
-        counts = {export.topic: 0 for export in plan.values() if export.ros_type in IMAGE_TYPES} or {image_topic: 0}
-        counts.update({EXPORT_ANNOTATIONS_TOPIC: 0, EXPORT_DECISION_TOPIC: 0})
-        partial, fd = _create_partial(out)
-        try:
-            with os.fdopen(fd, "wb") as output:
-                writer = Writer(output)
-                schemas = {topic: writer.register_msgdef(e.ros_type, e.msgdef) for topic, e in plan.items()}
-                bar = tqdm(
-                    total=sum(present[t] for t in plan),
-                    unit="msg",
-                    desc=f"exporting {session.name}",
-                    disable=not progress,
-                )
-                with bar:
-                    for channel, record, message in _session_messages(session, reader, plan):
-                        export = plan[channel.topic]
-                        writer.write_message(
-                            export.topic,
-                            schemas[channel.topic],
-                            export.convert(message),
-                            log_time=record.log_time,
-                            publish_time=record.log_time,
-                            sequence=record.sequence,
-                        )
-                        counts[export.topic] += 1
-                        bar.update()
-                writer.finish()
-                output.flush()
-                os.fsync(output.fileno())
-            _publish(partial, out)
-        except BaseException:
-            partial.unlink(missing_ok=True)
-            raise
-    return counts

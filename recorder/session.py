@@ -25,6 +25,7 @@ from mcap.records import Attachment
 from mcap.stream_reader import StreamReader
 
 from carpe.config import PipelineConfig, recorded_config_from_dict
+from carpe.errors import InputError
 from carpe.swap import WeightSwap
 from carpe.types import Decision
 from recorder import codec
@@ -33,7 +34,7 @@ from recorder.mcap_file import file_problem
 from recorder.schemas import carpe_v1_pb2
 
 
-class SessionError(RuntimeError):
+class SessionError(InputError):
     """The file is not a session this version of carpe can read."""
 
 

@@ -30,6 +30,7 @@ from mcap_protobuf.schema import register_schema
 
 from carpe import __version__
 from carpe.config import PipelineConfig, RecordConfig
+from carpe.errors import EnvironmentProblem
 from carpe.models import sha256_of
 from carpe.pipeline import FrameResult
 from carpe.sources import SourceInfo
@@ -61,7 +62,7 @@ SNAPSHOT_EVENTS = frozenset({"init", "reid", "face-switch", "drop"})
 _COMPRESSION = {"zstd": CompressionType.ZSTD, "lz4": CompressionType.LZ4, "none": CompressionType.NONE}
 
 
-class RecorderError(RuntimeError):
+class RecorderError(EnvironmentProblem):
     """The session cannot be written (unwritable path, full disk, ...)."""
 
 

@@ -12,10 +12,10 @@ from __future__ import annotations
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 
+from carpe.boxes import iou
 from carpe.types import Decision
 from recorder.session import Session
 from replay.engine import config_changes
-from replay.metrics import iou
 
 IDENTITY_EVENTS = frozenset({"init", "reid", "face-switch", "drop"})
 

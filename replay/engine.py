@@ -27,6 +27,8 @@ import numpy as np
 
 from carpe import models
 from carpe.config import PipelineConfig, apply_overrides, load_config
+from carpe.errors import UsageError
+from carpe.files import OutputExistsError, atomic_output
 from carpe.pipeline import COMPUTE, FrameResult, Pipeline
 from carpe.swap import WeightSwap
 from carpe.targets import parse_target
@@ -67,7 +69,7 @@ _FACE_MATCHING = frozenset({"tolerance", "gallery"})
 _NO_STAGE = frozenset({"detector.prefetch"})
 
 
-class ReplayError(RuntimeError):
+class ReplayError(UsageError):
     """The replay cannot be done as asked (a stage the recording lacks, a bad variant)."""
 
 
@@ -347,34 +349,38 @@ class Replay:
 
         summary = ReplaySummary(self.plan)
         recorded = {d.frame: (d, event) for d, event in self.session.decisions()} if verify else None
-        with ExitStack() as stack:
-            pipeline = self.build_pipeline(stack)
-            writer = self._writer(Path(out), stack, pipeline) if out is not None else None
-            total = self.session.count(TOPIC_DECISION)
-            if max_frames is not None:
-                total = min(total, max_frames)
-            bar = stack.enter_context(tqdm(total=total, unit="frame", disable=not progress, desc="carpe replay"))
-            adapter = stack.enter_context(self.adapter_factory(pipeline)) if self.adapter_factory else None
-            results = self.results(
-                pipeline, with_output=writer is not None, incomplete=summary.incomplete_frames, adapter=adapter
-            )
-            for result, image_message in itertools.islice(results, max_frames):
-                record = result.decision.to_json_dict()
-                summary.decisions.append(record)
-                summary.events[result.event] = summary.events.get(result.event, 0) + 1
-                summary.frames += 1
-                if result.swap is not None:
-                    summary.swaps.append((result.frame.index, result.swap.weights_sha256))
+        try:
+            with ExitStack() as stack:
+                pipeline = self.build_pipeline(stack)
+                writer = self._writer(Path(out), stack, pipeline) if out is not None else None
+                total = self.session.count(TOPIC_DECISION)
+                if max_frames is not None:
+                    total = min(total, max_frames)
+                bar = stack.enter_context(tqdm(total=total, unit="frame", disable=not progress, desc="carpe replay"))
+                adapter = stack.enter_context(self.adapter_factory(pipeline)) if self.adapter_factory else None
+                results = self.results(
+                    pipeline, with_output=writer is not None, incomplete=summary.incomplete_frames, adapter=adapter
+                )
+                for result, image_message in itertools.islice(results, max_frames):
+                    record = result.decision.to_json_dict()
+                    summary.decisions.append(record)
+                    summary.events[result.event] = summary.events.get(result.event, 0) + 1
+                    summary.frames += 1
+                    if result.swap is not None:
+                        summary.swaps.append((result.frame.index, result.swap.weights_sha256))
+                    if writer is not None:
+                        writer.write_frame(result, image=image_message)
+                    if recorded is not None:
+                        self._compare(summary, recorded[result.frame.index], result)
+                    bar.update(1)
                 if writer is not None:
-                    writer.write_frame(result, image=image_message)
-                if recorded is not None:
-                    self._compare(summary, recorded[result.frame.index], result)
-                bar.update(1)
-            if writer is not None:
-                writer.close("end of session")
-                temporary = writer.summary.paths[0]
-                temporary.replace(out)  # the temporary file's clean-up (registered on the stack) now finds nothing
-                summary.out = Path(out)
+                    writer.close("end of session")
+        except OutputExistsError:
+            raise ReplayError(
+                f"{out} was created during the replay: not overwritten (a replay never overwrites)"
+            ) from None
+        if writer is not None:
+            summary.out = Path(out)
         return summary
 
     @staticmethod
@@ -415,8 +421,7 @@ class Replay:
         if not out.parent.is_dir():
             raise ReplayError(f"cannot write {out}: folder {out.parent} does not exist")
         info = self.session.session
-        temporary = out.with_name(f".{out.name}.partial")
-        temporary.unlink(missing_ok=True)
+        temporary = stack.enter_context(atomic_output(out, overwrite=False))  # named `out` when the replay is done
         session = SessionInfo(
             source=info["source"],
             fps=self.session.fps,
@@ -431,9 +436,7 @@ class Replay:
             model_hashes=self._reused_model_hashes(),
             lineage=self.lineage(),
         )
-        writer = SessionWriter(temporary, session, started_at=info.get("started_at", ""))
-        stack.callback(temporary.unlink, missing_ok=True)  # a failed replay leaves nothing that looks complete
-        return writer
+        return SessionWriter(temporary, session, started_at=info.get("started_at", ""))
 
     def _reused_model_hashes(self) -> dict[str, str]:
         """The recorded models whose outputs this replay reads from the recording (by name: sha256)."""

@@ -13,132 +13,13 @@ See `evaluate` for the sequence-level figures (switches, re-ID delay, tracking l
 
 from __future__ import annotations
 
-import re
-import warnings
 from collections.abc import Mapping, Sequence
 from dataclasses import asdict, dataclass
-from pathlib import Path
 from typing import Any, Literal
 
+from carpe.boxes import iou
+from carpe.errors import InputError, UsageError
 from carpe.types import Decision
-
-Box = tuple[float, float, float, float]  # x1 y1 x2 y2, pixels
-
-
-def iou(a: Sequence[float], b: Sequence[float]) -> float:
-    """Intersection over union of two x1y1x2y2 boxes; 0 when either has no area (or is inverted)."""
-    area_a = (a[2] - a[0]) * (a[3] - a[1])
-    area_b = (b[2] - b[0]) * (b[3] - b[1])
-    if a[2] <= a[0] or a[3] <= a[1] or b[2] <= b[0] or b[3] <= b[1]:
-        return 0.0
-    inter_w = min(a[2], b[2]) - max(a[0], b[0])
-    inter_h = min(a[3], b[3]) - max(a[1], b[1])
-    if inter_w <= 0 or inter_h <= 0:
-        return 0.0
-    inter = inter_w * inter_h
-    return float(inter / (area_a + area_b - inter))
-
-
-# --- ground truth -------------------------------------------------------------------------------------
-
-
-def load_mot_gt(path: str | Path, target_ids: Sequence[int]) -> dict[int, Box]:
-    """The target's boxes from a MOT gt file (`frame,id,x,y,w,h,...`, frames 1-based).
-
-    Returns {0-based frame: (x1, y1, x2, y2)}: MOT frame f is decision frame f - 1. Several ids are
-    one person (MOT gt gives a person who leaves and comes back a new id). If two of them are in
-    the same frame, the first in `target_ids` order wins and a warning lists those frames. Rows are
-    not filtered by the conf column: the ids are chosen by hand. Coordinates are used as written
-    (no 1-pixel shift; it changes IoU by well under 0.5 %).
-    """
-    order = {int(track_id): rank for rank, track_id in enumerate(target_ids)}
-    if not order:
-        raise ValueError("load_mot_gt: target_ids is empty")
-    best: dict[int, tuple[int, Box]] = {}  # frame -> (rank of the id, box)
-    seen: set[tuple[int, int]] = set()
-    clashes: set[int] = set()
-    with Path(path).open(encoding="utf-8") as handle:
-        for line_number, line in enumerate(handle, start=1):
-            fields = line.strip().split(",")
-            if len(fields) < 6:
-                if line.strip():
-                    raise ValueError(f"{path}:{line_number}: expected frame,id,x,y,w,h,..., got {line.strip()!r}")
-                continue
-            track_id = int(float(fields[1]))
-            if track_id not in order:
-                continue
-            mot_frame = int(float(fields[0]))
-            if mot_frame < 1:
-                raise ValueError(f"{path}:{line_number}: MOT frames are 1-based, got {mot_frame}")
-            if (mot_frame, track_id) in seen:
-                raise ValueError(f"{path}:{line_number}: id {track_id} appears twice in frame {mot_frame}")
-            seen.add((mot_frame, track_id))
-            x, y, w, h = (float(v) for v in fields[2:6])
-            frame, rank = mot_frame - 1, order[track_id]
-            if frame in best:
-                clashes.add(frame)
-                if best[frame][0] < rank:
-                    continue
-            best[frame] = (rank, (x, y, x + w, y + h))
-    found = {track_id for _, track_id in seen}
-    missing = [track_id for track_id in order if track_id not in found]
-    if missing:
-        raise ValueError(f"{path}: target id(s) {missing} do not occur in the file")
-    if clashes:
-        shown = sorted(clashes)[:10]
-        warnings.warn(
-            f"{path}: {len(clashes)} frame(s) hold more than one of the ids {list(order)}; the first listed id "
-            f"was used (0-based frames {shown}{' ...' if len(clashes) > 10 else ''})",
-            stacklevel=2,
-        )
-    return {frame: best[frame][1] for frame in sorted(best)}
-
-
-def load_mot_others(path: str | Path, target_ids: Sequence[int]) -> dict[int, list[Box]]:
-    """Everybody but the target in a MOT gt file: {0-based frame: [x1y1x2y2, ...]} (rows in file order)."""
-    excluded = {int(track_id) for track_id in target_ids}
-    others: dict[int, list[Box]] = {}
-    with Path(path).open(encoding="utf-8") as handle:
-        for number, line in enumerate(handle, 1):
-            fields = line.strip().split(",")
-            if len(fields) < 6:
-                continue
-            try:
-                frame, track_id = int(float(fields[0])), int(float(fields[1]))
-                x, y, w, h = (float(v) for v in fields[2:6])
-            except ValueError:
-                raise ValueError(f"{path}:{number}: not a MOT row") from None
-            if track_id not in excluded:
-                others.setdefault(frame - 1, []).append((x, y, x + w, y + h))
-    return others
-
-
-def load_gt_boxes(path: str | Path) -> dict[int, Box]:
-    """Per-frame target boxes, one line per frame: `frame x y w h` (spaces or commas).
-
-    `frame` is 0-based, like the decisions file. A line with w <= 0 or h <= 0 (the file writes zeros)
-    means the target is not visible; such frames are absent from the result. Blank lines and lines
-    starting with '#' are skipped.
-    """
-    boxes: dict[int, Box] = {}
-    seen: set[int] = set()
-    with Path(path).open(encoding="utf-8") as handle:
-        for line_number, line in enumerate(handle, start=1):
-            text = line.strip()
-            if not text or text.startswith("#"):
-                continue
-            fields = [f for f in re.split(r"[,\s]+", text) if f]
-            if len(fields) != 5:
-                raise ValueError(f"{path}:{line_number}: expected 'frame x y w h', got {text!r}")
-            frame = int(fields[0])
-            if frame < 0 or frame in seen:
-                raise ValueError(f"{path}:{line_number}: frame {frame} is negative or repeated")
-            seen.add(frame)
-            x, y, w, h = (float(v) for v in fields[1:])
-            if w > 0 and h > 0:
-                boxes[frame] = (x, y, x + w, y + h)
-    return boxes
-
 
 # --- evaluation -----------------------------------------------------------------------------------------
 
@@ -268,19 +149,19 @@ def evaluate(
       box on the target that overlaps its gt box too little (occlusion) or a box on nobody annotated.
     """
     if not fps > 0:
-        raise ValueError(f"evaluate: fps must be positive, got {fps}")
+        raise UsageError(f"evaluate: fps must be positive, got {fps}")
     by_frame: dict[int, Mapping[str, Any]] = {}
     for decision in decisions:
         record = _record(decision)
         frame = int(record["frame"])
         if frame < 0 or frame in by_frame:
-            raise ValueError(f"evaluate: frame {frame} is negative or has two decisions")
+            raise InputError(f"evaluate: frame {frame} is negative or has two decisions")
         by_frame[frame] = record
     if num_frames is None:
         num_frames = 1 + max([*by_frame, *gt], default=-1)
     beyond = [frame for frame in by_frame if frame >= num_frames]
     if beyond:
-        raise ValueError(f"evaluate: decisions for frames {sorted(beyond)[:5]} lie beyond num_frames={num_frames}")
+        raise InputError(f"evaluate: decisions for frames {sorted(beyond)[:5]} lie beyond num_frames={num_frames}")
 
     visible: list[bool] = []
     tp: list[bool] = []

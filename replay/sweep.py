@@ -35,9 +35,11 @@ from pathlib import Path
 from typing import Any
 
 from carpe.config import ConfigError, PipelineConfig, apply_overrides, read_toml
+from carpe.errors import UsageError
+from carpe.files import atomic_output
 
 
-class SweepError(ValueError):
+class SweepError(UsageError):
     """The sweep cannot run as asked: a bad grid file, an unknown key or metric, a missing file."""
 
 
@@ -45,8 +47,9 @@ class SweepError(ValueError):
 
 
 @dataclass(frozen=True)
-class GroundTruth:
-    """A MOT gt file and the gt ids that are the target person (several ids = one person)."""
+class GroundTruthFile:
+    """A MOT gt file and the gt ids that are the target person (several ids = one person), read in each worker
+    (`replay.groundtruth.load_mot_gt`)."""
 
     file: str
     target_ids: tuple[int, ...]
@@ -56,7 +59,7 @@ class GroundTruth:
 class Grid:
     path: str  # the grid file, for messages
     variants: tuple[tuple[str, ...], ...]  # each variant's "key=value" overrides, keys sorted
-    gt: Mapping[str, GroundTruth]  # session file name -> its ground truth
+    gt: Mapping[str, GroundTruthFile]  # session file name -> its ground truth
 
 
 _TOP_LEVEL = frozenset({"grid", "variant", "gt"})
@@ -91,7 +94,7 @@ def _extra_variants(tables: Any, path: Path) -> list[tuple[str, ...]]:
     return [tuple(f"{k}={_value_text(t[k], f'{path}: [[variant]] {k!r}')}" for k in sorted(t)) for t in tables]
 
 
-def _ground_truths(table: Any, path: Path) -> dict[str, GroundTruth]:
+def _ground_truths(table: Any, path: Path) -> dict[str, GroundTruthFile]:
     if not isinstance(table, dict):
         raise SweepError(f'{path}: [gt."SESSION.mcap"] tables expected')
     gts = {}
@@ -105,7 +108,7 @@ def _ground_truths(table: Any, path: Path) -> dict[str, GroundTruth]:
         file = (path.parent / str(entry["file"])).resolve()  # relative to the grid file, not the cwd
         if not file.is_file():
             raise SweepError(f"{where}: gt file {file} not found")
-        gts[name] = GroundTruth(str(file), tuple(ids))
+        gts[name] = GroundTruthFile(str(file), tuple(ids))
     return gts
 
 
@@ -147,7 +150,7 @@ class Job:
 
     session: str
     overrides: tuple[str, ...]
-    gt: GroundTruth | None = None
+    gt: GroundTruthFile | None = None
 
 
 # (column, cell format in the text table); the CSV writes them in this order.
@@ -185,8 +188,8 @@ def _recorded_boxes(path: str, size: int, mtime_ns: int) -> dict[int, Any]:
 
 
 @lru_cache(maxsize=8)
-def _gt_boxes(gt: GroundTruth) -> dict[int, Any]:
-    from replay.metrics import load_mot_gt
+def _gt_boxes(gt: GroundTruthFile) -> dict[int, Any]:
+    from replay.groundtruth import load_mot_gt
 
     return load_mot_gt(gt.file, gt.target_ids)
 
@@ -265,7 +268,7 @@ def make_jobs(sessions: Sequence[str | Path], grid: Grid) -> list[Job]:
     """Variants outer, sessions inner; checks the sessions and their ground truth before any replay."""
     from recorder.session import Session, SessionError
     from replay.engine import Replay, ReplayError
-    from replay.metrics import load_mot_gt
+    from replay.groundtruth import load_mot_gt
 
     names = [Path(s).name for s in sessions]
     if not names:
@@ -425,15 +428,11 @@ def _csv_text(value: Any) -> str:
 def write_csv(rows: Sequence[dict], path: str | Path) -> Path:
     """The rows in job order, columns in COLUMNS order; written to a temporary name, then renamed."""
     path = Path(path)
-    temporary = path.with_name(f".{path.name}.partial")
-    try:
+    with atomic_output(path, overwrite=True) as temporary:  # a reader never sees half a table
         with temporary.open("w", newline="", encoding="utf-8") as handle:
             writer = csv.writer(handle)
             writer.writerow([name for name, _ in COLUMNS])
             writer.writerows([_csv_text(row[name]) for name, _ in COLUMNS] for row in rows)
-        temporary.replace(path)  # a reader never sees half a table
-    finally:
-        temporary.unlink(missing_ok=True)
     return path
 
 

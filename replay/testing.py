@@ -24,10 +24,12 @@ from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
+from carpe.errors import UsageError
 from recorder.session import Session
 from replay.diff import same_target
 from replay.engine import Replay, ReplaySummary
-from replay.metrics import EvalResult, evaluate, load_mot_gt, load_mot_others
+from replay.groundtruth import load_mot_gt, load_mot_others
+from replay.metrics import EvalResult, evaluate
 
 
 @dataclass(frozen=True)
@@ -53,7 +55,7 @@ def check_variant(
     metrics = recorded_metrics = None
     if gt is not None:
         if not target_ids:
-            raise ValueError("gt needs target_ids (the gt ids that are the target person)")
+            raise UsageError("gt needs target_ids (the gt ids that are the target person)")
         boxes, others = load_mot_gt(gt, target_ids), load_mot_others(gt, target_ids)
         fps, frames = recorded_session.fps, len(recorded)
         metrics = evaluate(summary.decisions, boxes, fps, frames, others=others)
@@ -90,7 +92,7 @@ def assert_variant(
     if min_agreement_pct is not None and check.agreement_pct < min_agreement_pct:
         failures.append(f"agreement with the recording {check.agreement_pct:.1f} % < {min_agreement_pct} %")
     if (min_metrics or max_metrics) and check.metrics is None:
-        raise ValueError("min_metrics / max_metrics need gt and target_ids")
+        raise UsageError("min_metrics / max_metrics need gt and target_ids")
     for name, bound in (min_metrics or {}).items():
         value = getattr(check.metrics, name)
         if value is None or value < bound:

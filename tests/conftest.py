@@ -8,20 +8,28 @@ from pathlib import Path
 import pytest
 
 DATA = Path(os.environ.get("CARPE_DATA", Path(__file__).resolve().parents[1].parent / "shared" / "data"))
-PETS_VIDEO = DATA / "pets09-s2l1" / "vtest.avi"
-PETS_GT = DATA / "pets09-s2l1" / "gt" / "gt.txt"
-TUD_VIDEO = DATA / "tud-stadtmitte" / "TUD-Stadtmitte.mp4"
+PETS_DIR = DATA / "pets09-s2l1"
+PETS_VIDEO = PETS_DIR / "vtest.avi"
+PETS_GT = PETS_DIR / "gt" / "gt.txt"
+TUD_DIR = DATA / "tud-stadtmitte"
+TUD_VIDEO = TUD_DIR / "TUD-Stadtmitte.mp4"
+TUD_GT = TUD_DIR / "gt" / "gt.txt"
 FACES = DATA / "faces"
 
+# A data set is there when its video and its ground truth are (the tests use one, the other or both).
 needs_pets = pytest.mark.skipif(
-    not PETS_VIDEO.exists(), reason=f"PETS09 data not found at {PETS_VIDEO} (set CARPE_DATA)"
+    not (PETS_VIDEO.exists() and PETS_GT.exists()),
+    reason=f"PETS09-S2L1 video or ground truth not found in {PETS_DIR} (set CARPE_DATA)",
+)
+needs_tud = pytest.mark.skipif(
+    not (TUD_VIDEO.exists() and TUD_GT.exists()),
+    reason=f"TUD-Stadtmitte video or ground truth not found in {TUD_DIR} (set CARPE_DATA)",
 )
 needs_faces = pytest.mark.skipif(not FACES.is_dir(), reason=f"face data not found at {FACES} (set CARPE_DATA)")
 
-PETS_TARGET = "box:633,242,42,81@0"  # gt persons 1 + 19, picked at first appearance
-TUD_GT = DATA / "tud-stadtmitte" / "gt" / "gt.txt"
+PETS_BOX = "box:633,242,42,81"  # gt person 19 in frame 0, x y w h; gt person 1 is the same person later
+PETS_TARGET = f"{PETS_BOX}@0"  # gt persons 1 + 19, picked at first appearance
 TUD_TARGET = "box:181,95,76,227@0"  # gt person 2
-needs_tud = pytest.mark.skipif(not TUD_VIDEO.exists(), reason=f"TUD-Stadtmitte not found at {TUD_VIDEO}")
 
 
 def record_session(video: Path, target: str, path: Path, frames: int | None, overrides=()) -> Path:
@@ -54,3 +62,14 @@ def tud_session(tmp_path_factory) -> Path:
     if not TUD_VIDEO.exists():
         pytest.skip(f"TUD-Stadtmitte not found at {TUD_VIDEO}")
     return record_session(TUD_VIDEO, TUD_TARGET, tmp_path_factory.mktemp("sessions") / "tud.mcap", None)
+
+
+@pytest.fixture(scope="module")
+def harvest_dir(pets_session, tmp_path_factory) -> Path:
+    """The harvest of `pets_session` (one per test module), with enough of both kinds of crop to train on."""
+    from adapt.harvest import harvest_session
+
+    out = tmp_path_factory.mktemp("harvest") / "harvest"
+    summary = harvest_session(pets_session, out)
+    assert summary.positives >= 8 and summary.distractors >= 8, summary.describe()
+    return out

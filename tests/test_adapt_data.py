@@ -13,22 +13,17 @@ import pytest
 import torch
 from click.testing import CliRunner
 
-import adapt.trainer as trainer_module
+import adapt.offline as offline_module
+from adapt.checkpoint import read_checkpoint
+from adapt.config import AdaptError, TrainConfig
 from adapt.data import CropRef, loaded_batches, plan_batches, read_index
-from adapt.harvest import HarvestError, harvest_session, read_harvest
+from adapt.harvest import HarvestError, read_harvest
 from adapt.memory import Memory, generator
-from adapt.trainer import AdaptError, TrainConfig, adapt_offline, read_checkpoint
+from adapt.offline import adapt_offline
 from carpe.cli import main
 from tests.conftest import needs_pets
 
 pytestmark = needs_pets
-
-
-@pytest.fixture(scope="module")
-def harvest_dir(pets_session, tmp_path_factory) -> Path:
-    out = tmp_path_factory.mktemp("data") / "harvest"
-    harvest_session(pets_session, out)
-    return out
 
 
 def _memory(items) -> Memory:
@@ -83,14 +78,14 @@ def test_loaded_batches_are_the_decoded_crops_in_plan_order(harvest_dir, workers
 def runs(harvest_dir, tmp_path_factory):
     """4 steps with workers 0 and 2, checkpoints every 2 steps, each checkpoint also copied to OUT.stepN."""
     folder = tmp_path_factory.mktemp("runs")
-    save = trainer_module._save_atomically
+    save = offline_module.save_checkpoint
 
     def save_and_keep(checkpoint, out):
         save(checkpoint, out)
         shutil.copyfile(out, out.with_name(f"{out.name}.step{checkpoint['step']}"))
 
     with pytest.MonkeyPatch.context() as patch:
-        patch.setattr(trainer_module, "_save_atomically", save_and_keep)
+        patch.setattr(offline_module, "save_checkpoint", save_and_keep)
         return {
             workers: adapt_offline(
                 [harvest_dir],

@@ -51,11 +51,17 @@ def test_malformed_target_specs(text):
         parse_target(text)
 
 
-def test_empty_gallery_is_a_clear_error(tmp_path):
+def test_empty_gallery_is_a_clear_error():
     from carpe.perception.faces import FaceGallery, GalleryError
 
     with pytest.raises(GalleryError):
         FaceGallery().match(np.zeros((1, 128)))
+
+
+@needs_pets
+def test_a_run_with_an_empty_gallery_is_a_clear_error(tmp_path):
+    from carpe.perception.faces import FaceGallery
+
     empty = tmp_path / "empty.json"
     FaceGallery().save(empty)
     result = CliRunner().invoke(

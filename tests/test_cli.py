@@ -11,7 +11,7 @@ from click.testing import CliRunner
 
 from carpe import models
 from carpe.cli import main
-from tests.conftest import PETS_GT, PETS_VIDEO, needs_pets
+from tests.conftest import PETS_GT, PETS_TARGET, PETS_VIDEO, needs_pets
 
 COMMANDS = [
     [],
@@ -46,7 +46,7 @@ def run_pets(frames: int, *args: str):
 
 def run_pets_source(source: str, frames: int, *args: str):
     """`carpe run` on SOURCE (PETS frames from a video, a bag, ...), following gt person 1+19."""
-    target = ["--target", "box:633,242,42,81@0", "--max-frames", str(frames), "--quiet"]
+    target = ["--target", PETS_TARGET, "--max-frames", str(frames), "--quiet"]
     return CliRunner().invoke(main, ["run", source, *target, *args])
 
 
@@ -65,7 +65,8 @@ def test_models_verify_checks_every_registered_file():
     assert result.output.count("OK ") == len(models.REGISTRY)
 
 
-def test_corrupt_model_is_a_clear_error_naming_file_and_hash(tmp_path, monkeypatch):
+def _corrupt_yolox(tmp_path, monkeypatch):
+    """A copy of the YOLOX model with 16 bytes zeroed, first in the model search path (CARPE_MODELS)."""
     source = models.find("yolox_nano_416x416")
     if source is None:
         pytest.skip("YOLOX model not present")
@@ -75,9 +76,19 @@ def test_corrupt_model_is_a_clear_error_naming_file_and_hash(tmp_path, monkeypat
         handle.seek(1000)
         handle.write(b"\x00" * 16)
     monkeypatch.setenv("CARPE_MODELS", str(tmp_path))
+    return broken
+
+
+def test_corrupt_model_is_a_clear_error_naming_file_and_hash(tmp_path, monkeypatch):
+    broken = _corrupt_yolox(tmp_path, monkeypatch)
     result = CliRunner().invoke(main, ["models", "verify", "yolox_nano_416x416"])
     assert result.exit_code == 1
     assert str(broken) in result.output and models.entry("yolox_nano_416x416").sha256 in result.output
+
+
+@needs_pets
+def test_a_run_with_a_corrupt_model_is_a_clear_error(tmp_path, monkeypatch):
+    broken = _corrupt_yolox(tmp_path, monkeypatch)
     run = CliRunner().invoke(main, ["run", str(PETS_VIDEO), "--quiet", "--max-frames", "1"])
     assert run.exit_code == 1 and "corrupted" in run.output and str(broken) in run.output
 
@@ -196,7 +207,7 @@ def test_target_auto_and_by_id(tmp_path):
         assert result.exit_code == 0, result.output
     first = read_decisions(auto)[0]
     # in frame 0 the largest person is gt id 19, at 633,242 (42 x 81)
-    from replay.metrics import iou
+    from carpe.boxes import iou
 
     assert iou(first["box"], (633, 242, 675, 323)) >= 0.5
     assert all(r["target_id"] == 2 for r in read_decisions(by_id))
@@ -205,7 +216,7 @@ def test_target_auto_and_by_id(tmp_path):
 @needs_pets
 def test_eval_with_gt_boxes_file_matches_mot_gt(tmp_path):
     """The same target written as a per-frame box file (zeros when absent) scores exactly as --gt does."""
-    from replay.metrics import load_mot_gt
+    from replay.groundtruth import load_mot_gt
 
     decisions = tmp_path / "d.jsonl"
     result = run_pets(30, "--decisions", str(decisions))

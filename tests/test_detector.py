@@ -12,9 +12,7 @@ from carpe.boxes import box_iou
 from carpe.config import DetectorConfig
 from carpe.perception.detector import YoloxDetector, decode, letterbox, make_grid, nms, postprocess
 from carpe.types import Frame
-from tests.conftest import DATA
-
-PETS = DATA / "pets09-s2l1"
+from tests.conftest import PETS_DIR, PETS_GT, PETS_VIDEO
 
 # Measured: recall 0.957 (111 of 116 gt boxes) on every 40th PETS frame, 0.910 over all 795 frames
 # (default config: score 0.3, NMS 0.45). The floor leaves room for onnxruntime/OpenCV version drift.
@@ -123,9 +121,9 @@ def detector() -> YoloxDetector:
 @pytest.fixture(scope="module")
 def pets() -> tuple[dict[int, np.ndarray], np.ndarray]:
     """Every 40th PETS S2L1 frame (0-based index -> BGR image) and the gt rows (MOT, 1-based frames)."""
-    video, gt_file = PETS / "vtest.avi", PETS / "gt" / "gt.txt"
+    video, gt_file = PETS_VIDEO, PETS_GT
     if not (video.is_file() and gt_file.is_file()):
-        pytest.skip(f"PETS 2009 S2L1 not found under {PETS} (set CARPE_DATA to the shared data folder)")
+        pytest.skip(f"PETS 2009 S2L1 not found under {PETS_DIR} (set CARPE_DATA to the shared data folder)")
     capture = cv2.VideoCapture(str(video))
     frames: dict[int, np.ndarray] = {}
     index = 0

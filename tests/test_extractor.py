@@ -13,6 +13,7 @@ from scipy.stats import rankdata
 from carpe import models
 from carpe.boxes import box_iou
 from carpe.config import ExtractorConfig
+from carpe.errors import ModelError
 from carpe.perception.extractor import (
     OnnxReidExtractor,
     TorchReidExtractor,
@@ -23,9 +24,8 @@ from carpe.perception.extractor import (
 )
 from carpe.perception.osnet import OSBlock, OSNet, load_osnet_x0_25, osnet_x0_25
 from carpe.types import Frame, Tracks
-from tests.conftest import DATA
+from tests.conftest import PETS_DIR, PETS_GT, PETS_VIDEO
 
-PETS = DATA / "pets09-s2l1"
 PETS_FRAMES = tuple(range(0, 795, 50))  # 16 frames spread over the whole sequence
 # PETS gt gives a person who leaves and re-enters a new id; these are the same people (shared/data/README).
 SAME_PERSON = {11: 3, 12: 4, 10: 6, 19: 1, 13: 2, 9: 5, 14: 8, 18: 8}
@@ -46,9 +46,9 @@ def require(name: str) -> Path:
 @pytest.fixture(scope="module")
 def pets() -> dict[int, tuple[np.ndarray, np.ndarray]]:
     """PETS_FRAMES: 0-based index -> (BGR image, gt rows of that frame)."""
-    video, gt_file = PETS / "vtest.avi", PETS / "gt" / "gt.txt"
+    video, gt_file = PETS_VIDEO, PETS_GT
     if not (video.is_file() and gt_file.is_file()):
-        pytest.skip(f"PETS 2009 S2L1 not found under {PETS} (set CARPE_DATA to the shared data folder)")
+        pytest.skip(f"PETS 2009 S2L1 not found under {PETS_DIR} (set CARPE_DATA to the shared data folder)")
     gt = np.loadtxt(gt_file, delimiter=",")
     capture = cv2.VideoCapture(str(video))
     out: dict[int, tuple[np.ndarray, np.ndarray]] = {}
@@ -349,7 +349,7 @@ def test_non_finite_embedding_raises(frame_and_tracks: tuple[Frame, Tracks]) -> 
     extractor = TorchReidExtractor(ExtractorConfig())
     with torch.no_grad():
         extractor.model.fc[0].bias[5] = float("nan")
-    with pytest.raises(ValueError, match=rf"frame 150: the embedding of track {int(tracks.ids[0])} is not finite"):
+    with pytest.raises(ModelError, match=rf"frame 150: the embedding of track {int(tracks.ids[0])} is not finite"):
         extractor.extract(frame, tracks)
     bad_box = Tracks(frame.index, [4], [[np.nan, 0, 10, 10]], [1.0])
     with pytest.raises(ValueError, match="frame 150: track 4 has a non-finite box"):

@@ -28,14 +28,12 @@ from carpe.perception.faces import (
     read_image,
 )
 from carpe.types import Frame
-from tests.conftest import DATA
+from tests.conftest import FACES, needs_faces
 
-FACES = DATA / "faces"
 KNN = FACES / "knn_examples"
 CLIP = FACES / "short_hamilton_clip.mp4"
 LIN, ALEX = "lin-manuel-miranda", "alex-lacamoire"
 
-needs_data = pytest.mark.skipif(not FACES.is_dir(), reason=f"face data not found at {FACES} (set CARPE_DATA)")
 needs_yunet = pytest.mark.skipif(
     models.find(FaceConfig().detector_model) is None,
     reason=f"YuNet model {FaceConfig().detector_model} not found (set CARPE_MODELS)",
@@ -158,7 +156,7 @@ def _recognize(recognizer: FaceRecognizer, path: Path):
     return recognizer.recognize(Frame(0, 0, read_image(path)))
 
 
-@needs_data
+@needs_faces
 @needs_yunet
 def test_same_person_across_enrolment_images_is_well_under_tolerance(knn_recognizer: FaceRecognizer) -> None:
     for name in ("obama", "biden", "rose_leslie"):
@@ -168,7 +166,7 @@ def test_same_person_across_enrolment_images_is_well_under_tolerance(knn_recogni
     assert np.linalg.norm(obama - biden) > 0.7
 
 
-@needs_data
+@needs_faces
 @needs_yunet
 @pytest.mark.parametrize(
     ("image", "expected"),
@@ -189,14 +187,14 @@ def test_knn_test_images_are_recognised(knn_recognizer: FaceRecognizer, image: s
         assert (distance <= 0.6) == (name is not None)
 
 
-@needs_data
+@needs_faces
 @needs_yunet
 def test_unknown_person_is_not_matched(knn_recognizer: FaceRecognizer) -> None:
     faces = _recognize(knn_recognizer, KNN / "test" / "johnsnow_test1.jpg")
     assert len(faces) == 1 and faces.names == (None,) and faces.distances[0] > 0.6
 
 
-@needs_data
+@needs_faces
 @needs_yunet
 def test_two_people_gives_two_faces(config: FaceConfig) -> None:
     boxes, scores, landmarks = YuNetFaceDetector(config).detect(read_image(FACES / "two_people.jpg"))
@@ -205,7 +203,7 @@ def test_two_people_gives_two_faces(config: FaceConfig) -> None:
     assert np.all(boxes[:, 2] > boxes[:, 0]) and np.all(boxes[:, 3] > boxes[:, 1])
 
 
-@needs_data
+@needs_faces
 @needs_yunet
 def test_min_face_size_and_clipping(config: FaceConfig) -> None:
     image = read_image(FACES / "two_people.jpg")
@@ -220,7 +218,7 @@ def test_min_face_size_and_clipping(config: FaceConfig) -> None:
     )
 
 
-@needs_data
+@needs_faces
 @needs_yunet
 def test_embeddings_are_deterministic(knn_recognizer: FaceRecognizer, config: FaceConfig) -> None:
     image = read_image(KNN / "test" / "obama_and_biden.jpg")
@@ -232,7 +230,7 @@ def test_embeddings_are_deterministic(knn_recognizer: FaceRecognizer, config: Fa
         assert first.names == other.names and np.array_equal(first.distances, other.distances)
 
 
-@needs_data
+@needs_faces
 @needs_yunet
 def test_enrolment_errors_name_the_file(config: FaceConfig, tmp_path: Path) -> None:
     recognizer = FaceRecognizer(config)
@@ -257,7 +255,7 @@ def test_enrolment_errors_name_the_file(config: FaceConfig, tmp_path: Path) -> N
     assert np.array_equal(vectors[0], expected)
 
 
-@needs_data
+@needs_faces
 @needs_yunet
 def test_empty_gallery_gives_unnamed_faces(config: FaceConfig) -> None:
     faces = FaceRecognizer(config).recognize(Frame(3, 0, read_image(FACES / "two_people.jpg")))
@@ -319,7 +317,7 @@ def hamilton(config: FaceConfig) -> list:
     return results
 
 
-@needs_data
+@needs_faces
 @needs_yunet
 @pytest.mark.slow
 def test_hamilton_both_names_recognised(hamilton: list) -> None:
@@ -334,7 +332,7 @@ def test_hamilton_both_names_recognised(hamilton: list) -> None:
     assert not any(n for f in hamilton[215:] for n in f.names)
 
 
-@needs_data
+@needs_faces
 @needs_yunet
 @pytest.mark.slow
 def test_hamilton_never_two_names_on_one_face(hamilton: list) -> None:

@@ -25,7 +25,7 @@ from carpe.perception.extractor import crop_box
 from recorder import codec
 from recorder.format import TOPIC_DECISION, TOPIC_IMAGE, TOPIC_TRACKS
 from recorder.session import Session
-from replay.metrics import load_mot_gt
+from replay.groundtruth import load_mot_gt
 from tests.conftest import PETS_GT, PETS_TARGET, PETS_VIDEO, needs_pets, record_session
 
 pytestmark = needs_pets

@@ -27,7 +27,7 @@ from recorder.lerobot import (
     LeRobotSource,
     export_session,
 )
-from recorder.ros2 import ExportError
+from recorder.ros2_export import ExportError
 from recorder.session import Session, decode_image
 from tests.conftest import PETS_TARGET, PETS_VIDEO, needs_pets, record_session
 

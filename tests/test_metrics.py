@@ -8,15 +8,12 @@ import math
 import numpy as np
 import pytest
 
+from carpe.boxes import iou
 from carpe.decisions_io import DecisionsFormatError, DecisionsWriter, read_decisions, write_decisions
 from carpe.types import Decision, TargetPose
-from replay.metrics import EvalResult, Wait, evaluate, format_table, iou, load_gt_boxes, load_mot_gt
-from tests.conftest import DATA
-
-PETS = DATA / "pets09-s2l1"
-TUD = DATA / "tud-stadtmitte"
-needs_pets = pytest.mark.skipif(not (PETS / "gt" / "gt.txt").exists(), reason=f"PETS09-S2L1 data not found in {PETS}")
-needs_tud = pytest.mark.skipif(not (TUD / "gt" / "gt.txt").exists(), reason=f"TUD-Stadtmitte data not found in {TUD}")
+from replay.groundtruth import load_gt_boxes, load_mot_gt
+from replay.metrics import EvalResult, Wait, evaluate, format_table
+from tests.conftest import PETS_DIR, PETS_GT, TUD_GT, needs_pets, needs_tud
 
 T = (0.0, 0.0, 10.0, 10.0)  # the target's gt box in the hand-made sequences
 P = (100.0, 0.0, 110.0, 10.0)  # somebody else
@@ -216,7 +213,7 @@ def test_to_dict_is_json_and_table_lists_every_result():
 
 @needs_pets
 def test_load_mot_gt_pets_ids_1_and_19_are_one_person():
-    gt_path = PETS / "gt" / "gt.txt"
+    gt_path = PETS_GT
     only_1 = load_mot_gt(gt_path, [1])
     only_19 = load_mot_gt(gt_path, [19])
     assert (len(only_1), len(only_19)) == (572, 147)
@@ -231,7 +228,7 @@ def test_load_mot_gt_pets_ids_1_and_19_are_one_person():
 
 @needs_tud
 def test_load_mot_gt_tud():
-    gt = load_mot_gt(TUD / "gt" / "gt.txt", [1])
+    gt = load_mot_gt(TUD_GT, [1])
     assert sorted(gt) == list(range(22))  # id 1 is in MOT frames 1..22
     assert gt[0] == pytest.approx((88.0, 99.0, 88.0 + 61.08, 99.0 + 218.56))
 
@@ -337,8 +334,8 @@ def _iou_xywh(a: np.ndarray, b: np.ndarray) -> float:
 @needs_pets
 def test_mot_only_on_real_tracker_results(tmp_path):
     fps, num_frames = 7.0, 795  # seqinfo.ini: frameRate=7, seqLength=795
-    gt_rows = np.loadtxt(PETS / "gt" / "gt.txt", delimiter=",")
-    tracks = np.loadtxt(PETS / "tracker_results" / "PETS09-S2L1_masa.txt", delimiter=",")
+    gt_rows = np.loadtxt(PETS_GT, delimiter=",")
+    tracks = np.loadtxt(PETS_DIR / "tracker_results" / "PETS09-S2L1_masa.txt", delimiter=",")
     target_rows = gt_rows[np.isin(gt_rows[:, 1], [1, 19])]
     target = {int(r[0]) - 1: r[2:6] for r in target_rows}  # 0-based frame -> x y w h
 
@@ -356,7 +353,7 @@ def test_mot_only_on_real_tracker_results(tmp_path):
             decisions.append(Decision(t, round(t * 1e9 / fps), None, None, "none", None, None))
     path = tmp_path / "mot_only.jsonl"
     write_decisions(path, decisions)
-    result = evaluate(read_decisions(path), load_mot_gt(PETS / "gt" / "gt.txt", [1, 19]), fps, num_frames)
+    result = evaluate(read_decisions(path), load_mot_gt(PETS_GT, [1, 19]), fps, num_frames)
 
     # Independent count, frame by frame, on the raw rows.
     hits = sum(1 for t in mine if t in target and _iou_xywh(mine[t], target[t]) >= 0.5)
@@ -405,7 +402,7 @@ def test_wrong_frames_on_another_person_by_hand():
 
 
 def test_load_mot_others_excludes_the_target(tmp_path):
-    from replay.metrics import load_mot_others
+    from replay.groundtruth import load_mot_others
 
     gt = tmp_path / "gt.txt"
     gt.write_text("1,1,0,0,10,10,1,-1,-1,-1\n1,2,50,0,10,10,1,-1,-1,-1\n2,3,5,5,1,1,1,-1,-1,-1\n")

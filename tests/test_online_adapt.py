@@ -10,8 +10,8 @@ import numpy as np
 import pytest
 from click.testing import CliRunner
 
+from adapt.config import AdaptError
 from adapt.online import BackgroundAdapter, OnlineConfig, SyncAdapter
-from adapt.trainer import AdaptError
 from carpe.cli import main
 from carpe.config import ReidConfig
 from carpe.perception.osnet import load_osnet_x0_25
@@ -161,6 +161,7 @@ def test_a_damaged_swap_attachment_is_refused(tud_session, tmp_path):
         Replay(broken).run()
 
 
+@needs_pets
 def test_adapt_options_are_checked_before_any_model_loads():
     with pytest.raises(AdaptError, match="every_frames"):
         OnlineConfig(every_frames=0)

@@ -9,7 +9,7 @@ from click.testing import CliRunner
 from carpe.cli import main
 from carpe.targets import TargetError, TargetResolver, parse_target
 from carpe.types import Tracks
-from tests.conftest import PETS_VIDEO, needs_pets
+from tests.conftest import PETS_BOX, PETS_VIDEO, needs_pets
 
 
 def tracks(frame: int, boxes: dict[int, list[float]]) -> Tracks:
@@ -52,7 +52,7 @@ def test_a_box_that_overlaps_nothing_is_an_error():
 def test_a_pick_on_the_last_frame_is_reported_as_never_picked():
     # person 1's gt box at frame 0, asked for at the last frame of a 5-frame run: a new track needs two frames
     result = CliRunner().invoke(
-        main, ["run", str(PETS_VIDEO), "--target", "box:633,242,42,81@4", "--max-frames", "5", "--quiet"]
+        main, ["run", str(PETS_VIDEO), "--target", f"{PETS_BOX}@4", "--max-frames", "5", "--quiet"]
     )
     assert result.exit_code == 0, result.output
     assert "WARNING: the target was never picked" in result.output and "the source ended at frame 4" in result.output
@@ -61,5 +61,5 @@ def test_a_pick_on_the_last_frame_is_reported_as_never_picked():
 
 @needs_pets
 def test_a_pick_past_the_end_of_the_source_is_refused_before_any_frame():
-    result = CliRunner().invoke(main, ["run", str(PETS_VIDEO), "--target", "box:633,242,42,81@5000", "--quiet"])
+    result = CliRunner().invoke(main, ["run", str(PETS_VIDEO), "--target", f"{PETS_BOX}@5000", "--quiet"])
     assert result.exit_code == 1 and "past the source's last frame (794)" in result.output

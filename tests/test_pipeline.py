@@ -11,10 +11,9 @@ from carpe.pipeline import Follower
 from carpe.runner import run_pipeline
 from carpe.targets import parse_target
 from carpe.types import Embeddings, Frame, Tracks
-from replay.metrics import evaluate, load_mot_gt
-from tests.conftest import PETS_GT, PETS_VIDEO, needs_pets
-
-pytestmark = [needs_pets, pytest.mark.slow]
+from replay.groundtruth import load_mot_gt
+from replay.metrics import evaluate
+from tests.conftest import PETS_GT, PETS_TARGET, PETS_VIDEO, needs_pets
 
 
 @pytest.fixture(scope="module")
@@ -23,7 +22,7 @@ def pets_run(tmp_path_factory):
     out = tmp_path_factory.mktemp("pets")
     summary = run_pipeline(
         str(PETS_VIDEO),
-        "box:633,242,42,81@0",
+        PETS_TARGET,
         decisions_path=str(out / "decisions.jsonl"),
         baseline_path=str(out / "mot_only.jsonl"),
         progress=False,
@@ -31,6 +30,8 @@ def pets_run(tmp_path_factory):
     return summary, out
 
 
+@needs_pets
+@pytest.mark.slow
 def test_carpe_id_follows_the_person_through_exits_and_reentries(pets_run):
     summary, out = pets_run
     gt = load_mot_gt(PETS_GT, [1, 19])
@@ -44,6 +45,8 @@ def test_carpe_id_follows_the_person_through_exits_and_reentries(pets_run):
     assert carpe.visible_correct_pct > mot.visible_correct_pct + 50.0
 
 
+@needs_pets
+@pytest.mark.slow
 def test_decisions_file_matches_the_summary(pets_run):
     summary, out = pets_run
     records = read_decisions(out / "decisions.jsonl")
@@ -58,6 +61,8 @@ def test_decisions_file_matches_the_summary(pets_run):
     assert records[10]["stamp_ns"] == 1_000_000_000  # 10 fps from the container, never the wall clock
 
 
+@needs_pets
+@pytest.mark.slow
 def test_two_runs_give_byte_identical_decision_files(tmp_path):
     for name in ("a", "b"):
         run_pipeline(
@@ -70,6 +75,8 @@ def test_two_runs_give_byte_identical_decision_files(tmp_path):
     assert (tmp_path / "a.jsonl").read_bytes() == (tmp_path / "b.jsonl").read_bytes()
 
 
+@needs_pets
+@pytest.mark.slow
 def test_prefetching_the_detector_changes_nothing(tmp_path):
     for name, prefetch in (("on", "true"), ("off", "false")):
         run_pipeline(

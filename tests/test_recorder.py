@@ -34,12 +34,11 @@ from recorder.format import (
 )
 from recorder.session import Session, SessionError, message_class
 from recorder.writer import Recorder, RecorderError, SessionInfo, SessionWriter, recorder_factory
-from tests.conftest import FACES, PETS_VIDEO, needs_faces, needs_pets
+from tests.conftest import FACES, PETS_TARGET, PETS_VIDEO, needs_faces, needs_pets
 
 pytestmark = needs_pets
 
 FRAMES = 120  # includes the target's first re-identifications (frames 60-80)
-TARGET = "box:633,242,42,81@0"
 
 
 @pytest.fixture(scope="module")
@@ -50,13 +49,13 @@ def live(tmp_path_factory):
     results = []
     summary = run_pipeline(
         str(PETS_VIDEO),
-        target_text=TARGET,
+        target_text=PETS_TARGET,
         decisions_path=str(decisions),
         baseline_path=str(folder / "baseline.jsonl"),
         max_frames=FRAMES,
         progress=False,
         on_frame=results.append,
-        recorder_factory=recorder_factory(session, TARGET, overwrite=False, attach_models=True),
+        recorder_factory=recorder_factory(session, PETS_TARGET, overwrite=False, attach_models=True),
     )
     return {"session": session, "decisions": decisions, "results": results, "summary": summary}
 
@@ -147,7 +146,7 @@ def test_state_snapshots_restore_the_reidentifier_exactly(live):
 def test_metadata_says_how_it_was_made(live):
     session = Session(live["session"])
     assert session.session["schema_version"] == "1" and session.session["source"] == "video:vtest.avi"
-    assert session.session["target"] == TARGET and float(session.session["fps"]) == 10.0
+    assert session.session["target"] == PETS_TARGET and float(session.session["fps"]) == 10.0
     assert session.config == load_config()
     assert session.recording["ended"] == "max frames" and session.recording["frames"] == str(FRAMES)
     assert session.recording["dropped_frames"] == "0"
@@ -200,7 +199,7 @@ def test_info_prints_counts_target_summary_and_models(live):
 
 def _info(record: RecordConfig) -> SessionInfo:
     config = replace(load_config(), record=record)
-    return SessionInfo("video:vtest.avi", 10.0, 768, 576, FRAMES, TARGET, config, models={})
+    return SessionInfo("video:vtest.avi", 10.0, 768, 576, FRAMES, PETS_TARGET, config, models={})
 
 
 def _write(path: Path, results, record: RecordConfig) -> SessionWriter:
@@ -328,11 +327,11 @@ def test_pose_channel_when_the_camera_is_configured(tmp_path):
     ]
     run_pipeline(
         str(PETS_VIDEO),
-        target_text=TARGET,
+        target_text=PETS_TARGET,
         overrides=camera,
         max_frames=10,
         progress=False,
-        recorder_factory=recorder_factory(path, TARGET, overwrite=False, attach_models=False),
+        recorder_factory=recorder_factory(path, PETS_TARGET, overwrite=False, attach_models=False),
     )
     session = Session(path)
     poses = [message for *_, message in _messages_by_topic(path)["/carpe/target_pose"]]

@@ -20,7 +20,7 @@ from recorder.format import PER_FRAME_TOPICS, TOPIC_DECISION, TOPIC_IMAGE
 from recorder.recover import recover
 from recorder.session import Session
 from replay.engine import Replay
-from tests.conftest import PETS_VIDEO, needs_pets
+from tests.conftest import PETS_TARGET, PETS_VIDEO, needs_pets
 
 pytestmark = needs_pets
 
@@ -29,7 +29,7 @@ CARPE = [sys.executable, "-m", "carpe.cli"]
 
 
 def _start(record: Path, *extra: str, preexec=None) -> subprocess.Popen:
-    command = [*CARPE, "run", str(PETS_VIDEO), "--target", "box:633,242,42,81@0", "--quiet"]
+    command = [*CARPE, "run", str(PETS_VIDEO), "--target", PETS_TARGET, "--quiet"]
     command += ["--record", str(record), "--set", f"record.chunk_size={CHUNK}", *extra]
     return subprocess.Popen(
         command, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, preexec_fn=preexec, cwd=Path.cwd()

@@ -108,7 +108,7 @@ def test_a_raw_image_session_replays_from_frames_exactly(tmp_path):
     assert list(again.messages(["/carpe/embeddings"])) == list(live.messages(["/carpe/embeddings"]))
 
 
-def _attached_session(path: Path) -> Path:
+def _attached_session(path: Path, overrides: list[str] | None = None) -> Path:
     """6 PETS frames recorded with `--attach-models`: the session carries its weights."""
     from carpe.runner import run_pipeline
     from recorder.writer import recorder_factory
@@ -116,6 +116,7 @@ def _attached_session(path: Path) -> Path:
     run_pipeline(
         str(PETS_VIDEO),
         PETS_TARGET,
+        overrides=overrides,
         max_frames=6,
         progress=False,
         recorder_factory=recorder_factory(path, PETS_TARGET, attach_models=True),
@@ -124,10 +125,11 @@ def _attached_session(path: Path) -> Path:
 
 
 def test_attached_weights_are_used_when_the_model_store_has_none(tmp_path, monkeypatch):
-    session = _attached_session(tmp_path / "attached.mcap")
+    # raw images: the embeddings recomputed from them are the live run's, so the replay verifies exactly
+    session = _attached_session(tmp_path / "attached.mcap", ["record.image_format=raw"])
     monkeypatch.setattr(models, "search_dirs", lambda: list(models._PREFERRED))  # no model store at all
     summary = Replay(session, from_stage="extractor").run(verify=True)
-    assert summary.frames == 6
+    assert summary.frames == 6 and summary.verified, summary.first_difference
 
 
 def test_a_replay_with_attachments_and_out_cleans_up_everything(tmp_path, monkeypatch):

@@ -12,8 +12,10 @@ import numpy as np
 import pytest
 
 from recorder.session import Session, SessionError
-from replay.metrics import evaluate, load_mot_gt, load_mot_others
-from replay.report import MAX_CROPS, SECTIONS, write_report
+from replay.groundtruth import load_mot_gt, load_mot_others
+from replay.metrics import evaluate
+from replay.report import SECTIONS, write_report
+from replay.report_data import MAX_CROPS
 from tests.conftest import PETS_GT
 
 PETS_IDS = [1, 19]

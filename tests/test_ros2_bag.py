@@ -16,14 +16,8 @@ from mcap_ros2.writer import Writer
 
 from carpe.sources import SourceError, VideoSource
 from carpe.types import Frame
-from recorder.ros2 import (
-    COMPRESSED_IMAGE_MSGDEF,
-    COMPRESSED_IMAGE_TYPE,
-    IMAGE_MSGDEF,
-    IMAGE_TYPE,
-    Ros2BagSource,
-    write_image_bag,
-)
+from recorder.ros2 import COMPRESSED_IMAGE_MSGDEF, COMPRESSED_IMAGE_TYPE, IMAGE_MSGDEF, IMAGE_TYPE, Ros2BagSource
+from tests.bags import write_image_bag
 from tests.conftest import PETS_VIDEO, needs_pets
 
 NUM_FRAMES = 40
@@ -264,6 +258,23 @@ def test_bag_without_summary_or_image_topics(tmp_path):
         r"/chatter \(std_msgs/msg/String\)",
     ):
         Ros2BagSource(strings)
+
+
+def test_a_bug_is_not_reported_as_a_bad_bag(tmp_path, monkeypatch):
+    """Only what a damaged file raises becomes "corrupt or unreadable": the same error types from carpe's own code
+    (here a KeyError and a RuntimeError, which mcap and lz4 also raise on bad bytes) keep their traceback."""
+    import recorder.ros2 as ros2
+
+    path = tmp_path / "good.mcap"
+    write_image_bag(path, _small_frames(3))
+    for error in (KeyError("bug"), RuntimeError("bug")):
+
+        def broken(*args, error=error):
+            raise error
+
+        monkeypatch.setattr(ros2, "_to_bgr", broken)
+        with pytest.raises(type(error), match="bug"):
+            Ros2BagSource(path)
 
 
 # -- end to end: `carpe run BAG.mcap --topic ...` -------------------------------------------------

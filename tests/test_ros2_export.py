@@ -18,16 +18,16 @@ from mcap_ros2.decoder import DecoderFactory
 
 from carpe.runner import run_pipeline
 from carpe.sources import SourceError, VideoSource
-from recorder import codec, ros2
+from recorder import codec, ros2_export
 from recorder.format import TOPIC_ANNOTATIONS, TOPIC_DECISION, TOPIC_IMAGE, TOPIC_RAW_IMAGE
-from recorder.ros2 import ExportError, Ros2BagSource, export_session
+from recorder.ros2 import Ros2BagSource
+from recorder.ros2_export import ExportError, export_session
 from recorder.schemas.carpe_v1_pb2 import Decision
 from recorder.writer import recorder_factory
-from tests.conftest import PETS_VIDEO, needs_pets
+from tests.conftest import PETS_TARGET, PETS_VIDEO, needs_pets
 
 pytestmark = needs_pets
 
-TARGET = "box:633,242,42,81@0"
 FRAMES = 25
 IMAGE_TOPIC = "/camera/image_raw/compressed"
 RAW_TOPIC = "/camera/image_raw"
@@ -44,11 +44,11 @@ _CLASSES = {
 def _record(path: Path, frames: int, overrides: list[str] | None = None) -> Path:
     run_pipeline(
         str(PETS_VIDEO),
-        target_text=TARGET,
+        target_text=PETS_TARGET,
         overrides=overrides,
         max_frames=frames,
         progress=False,
-        recorder_factory=recorder_factory(path, TARGET, False, False),
+        recorder_factory=recorder_factory(path, PETS_TARGET, False, False),
     )
     return path
 
@@ -267,9 +267,22 @@ def test_damaged_chunk_is_an_error_and_leaves_nothing(session, tmp_path):
     assert _others(tmp_path, damaged) == []
 
 
+def test_a_bug_is_not_reported_as_a_bad_session(session, tmp_path, monkeypatch):
+    """A KeyError raised by carpe's own code while reading is a bug and keeps its traceback: only one raised by
+    mcap on a damaged file becomes "corrupt or unreadable"."""
+
+    def broken(*args):
+        raise KeyError("bug")
+
+    monkeypatch.setattr(ros2_export, "_session_topics", broken)
+    with pytest.raises(KeyError, match="bug"):
+        export_session(session, tmp_path / "out.mcap")
+    assert _others(tmp_path) == []
+
+
 def test_failure_while_writing_leaves_nothing(session, tmp_path, monkeypatch):
     written = 0
-    convert = ros2._decision_message
+    convert = ros2_export._decision_message
 
     def failing(message):
         nonlocal written
@@ -278,7 +291,7 @@ def test_failure_while_writing_leaves_nothing(session, tmp_path, monkeypatch):
             raise OSError(28, "No space left on device")
         return convert(message)
 
-    monkeypatch.setattr(ros2, "_decision_message", failing)
+    monkeypatch.setattr(ros2_export, "_decision_message", failing)
     with pytest.raises(OSError, match="No space left"):
         export_session(session, tmp_path / "out.mcap", progress=True)
     assert written == 11

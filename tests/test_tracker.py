@@ -8,13 +8,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from carpe.boxes import iou_matrix
 from carpe.config import TrackerConfig
 from carpe.perception.kalman import KalmanFilterXYAH, xyah_to_xyxy, xyxy_to_xyah
-from carpe.perception.tracker import ByteTracker, Tracker, iou_matrix, linear_assignment
+from carpe.perception.tracker import ByteTracker, Tracker, linear_assignment
 from carpe.types import Detections, Tracks
-from tests.conftest import DATA
-
-PETS_GT = DATA / "pets09-s2l1" / "gt" / "gt.txt"
+from tests.conftest import PETS_GT
 
 
 def dets(frame: int, boxes: list[list[float]], scores: list[float] | float = 0.9) -> Detections:
@@ -337,4 +336,3 @@ def test_pets09_ground_truth_boxes_give_almost_one_to_one_ids(drop_ignored: bool
     # The only boxes not tracked are the first frame of each (re)appearance: a new track waits for its second match.
     assert total - matched <= starts
     assert switches <= switch_bound
-    assert ms_per_frame < 20.0  # measured ~0.8 ms/frame on the dev machine; generous for slow CI

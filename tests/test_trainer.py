@@ -1,14 +1,16 @@
-"""adapt.trainer and adapt.evaluate: deterministic fine-tuning on a real PETS09 harvest, resume, checkpoints, AUC."""
+"""adapt.trainer, .offline, .checkpoint and adapt.evaluate: deterministic fine-tuning on a real PETS09 harvest,
+resume, checkpoints, AUC."""
 
 from __future__ import annotations
 
 import shutil
-from pathlib import Path
 
 import numpy as np
 import pytest
 import torch
 
+from adapt.checkpoint import ARCHITECTURE, load_adapted, read_checkpoint, weights_sha256
+from adapt.config import TRAIN_BLOCKS, AdaptError, TrainConfig
 from adapt.evaluate import (
     auc,
     embedding_auc,
@@ -18,20 +20,11 @@ from adapt.evaluate import (
     separation_auc,
     split_harvest,
 )
-from adapt.harvest import harvest_session, read_harvest, write_harvest
+from adapt.harvest import read_harvest, write_harvest
+from adapt.loss import soft_triplet_loss
 from adapt.memory import Memory, generator
-from adapt.trainer import (
-    ARCHITECTURE,
-    TRAIN_BLOCKS,
-    AdaptError,
-    TrainConfig,
-    Trainer,
-    adapt_offline,
-    load_adapted,
-    read_checkpoint,
-    soft_triplet_loss,
-    weights_sha256,
-)
+from adapt.offline import adapt_offline
+from adapt.trainer import Trainer
 from carpe import models
 from carpe.models import sha256_of
 from carpe.perception.osnet import OSNet, load_osnet_x0_25
@@ -83,14 +76,6 @@ def test_config_is_validated(field, value):
 
 
 # -- on a real harvest --------------------------------------------------------------------------------------
-
-
-@pytest.fixture(scope="module")
-def harvest_dir(pets_session, tmp_path_factory) -> Path:
-    out = tmp_path_factory.mktemp("adapt") / "harvest"
-    summary = harvest_session(pets_session, out)
-    assert summary.positives >= 8 and summary.distractors >= 8, summary.describe()
-    return out
 
 
 @pytest.fixture(scope="module")

@@ -19,6 +19,7 @@ import numpy as np
 from carpe import models
 from carpe.boxes import box_iou
 from carpe.config import DetectorConfig
+from carpe.errors import ModelError
 from carpe.perception.onnx import cpu_session
 from carpe.types import Detections, Frame
 
@@ -115,7 +116,7 @@ class YoloxDetector:
         self.input_name = model_input.name
         expected = [1, 3, config.input_size, config.input_size]
         if list(model_input.shape) != expected:
-            raise ValueError(f"{self.model_path}: input shape {model_input.shape}, config expects {expected}")
+            raise ModelError(f"{self.model_path}: input shape {model_input.shape}, config expects {expected}")
 
     def detect(self, frame: Frame) -> Detections:
         blob, scale = letterbox(frame.image, self.config.input_size)

@@ -20,6 +20,7 @@ import torch
 
 from carpe import models
 from carpe.config import ExtractorConfig
+from carpe.errors import ModelError, UsageError
 from carpe.perception.onnx import cpu_session
 from carpe.perception.osnet import load_osnet_x0_25
 from carpe.types import Embeddings, Frame, Tracks
@@ -91,7 +92,7 @@ class _Extractor:
         finite = np.isfinite(vectors).all(axis=1)
         if not finite.all():
             bad = int(tracks.ids[np.flatnonzero(~finite)[0]])
-            raise ValueError(
+            raise ModelError(
                 f"frame {frame.index}: the embedding of track {bad} is not finite (model {self.model_path})"
             )
         if self.config.normalize:
@@ -148,13 +149,13 @@ class OnnxReidExtractor(_Extractor):
         self.input_name = model_input.name
         shape = list(model_input.shape)
         if len(shape) != 4 or 3 not in (shape[1], shape[3]):
-            raise ValueError(f"{self.model_path}: input shape {shape} is neither N x 3 x H x W nor N x H x W x 3")
+            raise ModelError(f"{self.model_path}: input shape {shape} is neither N x 3 x H x W nor N x H x W x 3")
         self.layout = "nchw" if shape[1] == 3 else "nhwc"
         size = shape[2:4] if self.layout == "nchw" else shape[1:3]
         if size != [CROP_HEIGHT, CROP_WIDTH]:
-            raise ValueError(f"{self.model_path}: input size {size}, expected [{CROP_HEIGHT}, {CROP_WIDTH}]")
+            raise ModelError(f"{self.model_path}: input size {size}, expected [{CROP_HEIGHT}, {CROP_WIDTH}]")
         if isinstance(shape[0], int) and shape[0] != 1:
-            raise ValueError(f"{self.model_path}: batch dimension fixed to {shape[0]}; only 1 or dynamic is supported")
+            raise ModelError(f"{self.model_path}: batch dimension fixed to {shape[0]}; only 1 or dynamic is supported")
         self.batch = 1 if isinstance(shape[0], int) else max(1, config.batch_size)
         out_dim = self.session.get_outputs()[0].shape[-1]
         if not isinstance(out_dim, int):  # symbolic in the file: ask the model
@@ -179,16 +180,16 @@ def build_extractor(config: ExtractorConfig) -> TorchReidExtractor | OnnxReidExt
     backends are not interchangeable; `weights_hash` tells their embeddings apart.
     """
     if config.backend not in ("torch", "onnx"):
-        raise ValueError(f"ExtractorConfig.backend must be 'torch' or 'onnx', got {config.backend!r}")
+        raise UsageError(f"ExtractorConfig.backend must be 'torch' or 'onnx', got {config.backend!r}")
     if config.weights and not Path(config.weights).is_file():
-        raise ValueError(f"extractor.weights: no file {config.weights}")
+        raise UsageError(f"extractor.weights: no file {config.weights}")
     if config.weights and config.backend != "torch":
-        raise ValueError("extractor.weights is an OSNet checkpoint for the torch backend")
+        raise UsageError("extractor.weights is an OSNet checkpoint for the torch backend")
     model = models.entry(config.model)
     if model.filename.endswith(".onnx"):
         return OnnxReidExtractor(config)
     if not model.filename.endswith(".pth"):
-        raise ValueError(f"re-ID model {config.model!r} ({model.filename}) is neither .pth nor .onnx")
+        raise ModelError(f"re-ID model {config.model!r} ({model.filename}) is neither .pth nor .onnx")
     if config.backend == "torch":
         return TorchReidExtractor(config, Path(config.weights) if config.weights else None)
     onnx_name = f"{config.model}_onnx"

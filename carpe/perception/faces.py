@@ -21,6 +21,7 @@ import numpy as np
 
 from carpe import models
 from carpe.config import FaceConfig
+from carpe.errors import InputError
 from carpe.types import Faces, Frame
 
 FACE_VECTOR_DIM = 128
@@ -48,7 +49,7 @@ _PREDICTOR_MODEL = "dlib_shape_predictor_5"
 _ENCODER_MODEL = "dlib_face_recognition_resnet_v1"
 
 
-class FaceError(ValueError):
+class FaceError(InputError):
     """A face image, model file or enrolment cannot be used."""
 
 

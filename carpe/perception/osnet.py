@@ -11,11 +11,14 @@ in eval mode and the classifier logits in train mode, so the module can be fine-
 from __future__ import annotations
 
 import io
+import pickle
 from collections.abc import Mapping
 from pathlib import Path
 
 import torch
 from torch import nn
+
+from carpe.errors import ModelError
 
 
 class ConvLayer(nn.Module):
@@ -171,9 +174,22 @@ def unwrap_state_dict(checkpoint: Mapping[str, object]) -> dict[str, torch.Tenso
     out: dict[str, torch.Tensor] = {}
     for name, value in state.items():
         if not isinstance(value, torch.Tensor):
-            raise ValueError(f"checkpoint entry {name!r} is {type(value).__name__}, not a tensor")
+            raise ModelError(f"checkpoint entry {name!r} is {type(value).__name__}, not a tensor")
         out[name.removeprefix("module.")] = value
     return out
+
+
+# What torch.load raises on a file that is not a readable checkpoint, and nothing else: a truncated zip
+# (RuntimeError), an empty file (EOFError), a foreign pickle that weights_only refuses (UnpicklingError), bytes
+# that are neither (KeyError, UnicodeDecodeError: a ValueError), and the file system's errors.
+TORCH_LOAD_ERRORS: tuple[type[Exception], ...] = (
+    pickle.UnpicklingError,
+    RuntimeError,
+    EOFError,
+    ValueError,
+    KeyError,
+    OSError,
+)
 
 
 def load_osnet_x0_25(path: str | Path | bytes) -> OSNet:
@@ -187,19 +203,25 @@ def load_osnet_x0_25(path: str | Path | bytes) -> OSNet:
     source = io.BytesIO(path) if isinstance(path, bytes) else Path(path)
     if isinstance(path, bytes):
         path = "checkpoint bytes"
-    checkpoint = torch.load(source, map_location="cpu", weights_only=True)
+    try:
+        checkpoint = torch.load(source, map_location="cpu", weights_only=True)
+    except TORCH_LOAD_ERRORS as error:
+        raise ModelError(f"{path}: not a readable torch checkpoint ({type(error).__name__}: {error})") from None
     if not isinstance(checkpoint, Mapping):
-        raise ValueError(f"{path}: expected a state_dict, got {type(checkpoint).__name__}")
+        raise ModelError(f"{path}: expected a state_dict, got {type(checkpoint).__name__}")
     state = unwrap_state_dict(checkpoint)
     classifier = state.get("classifier.weight")
     model = osnet_x0_25(num_classes=int(classifier.shape[0]) if classifier is not None else 1000)
     if classifier is not None:
-        model.load_state_dict(state, strict=True)
+        try:
+            model.load_state_dict(state, strict=True)
+        except RuntimeError as error:  # missing, unexpected or mis-shaped keys
+            raise ModelError(f"{path}: not an OSNet x0.25 checkpoint: {' '.join(str(error).split())}") from None
     else:
         result = model.load_state_dict(state, strict=False)
         missing = [k for k in result.missing_keys if not k.startswith("classifier.")]
         if missing or result.unexpected_keys:
-            raise ValueError(
+            raise ModelError(
                 f"{path}: not an OSNet x0.25 checkpoint: missing {missing}, unexpected {result.unexpected_keys}"
             )
     return model.eval()

@@ -16,7 +16,9 @@ from typing import Protocol, runtime_checkable
 import numpy as np
 from scipy.optimize import linear_sum_assignment
 
+from carpe.boxes import iou_matrix
 from carpe.config import TrackerConfig
+from carpe.errors import UsageError
 from carpe.perception.kalman import KalmanFilterXYAH, xyah_to_xyxy, xyxy_to_xyah
 from carpe.types import Detections, Tracks
 
@@ -58,22 +60,6 @@ class _Track:
         return xyah_to_xyxy(self.mean[:4])
 
 
-def iou_matrix(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Pairwise IoU of x1 y1 x2 y2 boxes, (N, 4) x (M, 4) -> (N, M); empty boxes overlap nothing."""
-    a = np.asarray(a, dtype=np.float64).reshape(-1, 4)
-    b = np.asarray(b, dtype=np.float64).reshape(-1, 4)
-    if len(a) == 0 or len(b) == 0:
-        return np.zeros((len(a), len(b)))
-    top_left = np.maximum(a[:, None, :2], b[None, :, :2])
-    bottom_right = np.minimum(a[:, None, 2:], b[None, :, 2:])
-    wh = np.clip(bottom_right - top_left, 0.0, None)
-    inter = wh[..., 0] * wh[..., 1]
-    area_a = np.prod(np.clip(a[:, 2:] - a[:, :2], 0.0, None), axis=1)
-    area_b = np.prod(np.clip(b[:, 2:] - b[:, :2], 0.0, None), axis=1)
-    union = area_a[:, None] + area_b[None, :] - inter
-    return np.divide(inter, union, out=np.zeros_like(inter), where=union > 0)
-
-
 def linear_assignment(cost: np.ndarray, limit: float) -> tuple[list[tuple[int, int]], list[int], list[int]]:
     """Minimum-cost matching in which a pair is matched only when its cost is below `limit`.
 
@@ -103,7 +89,7 @@ class ByteTracker:
 
     def __init__(self, config: TrackerConfig, frame_rate: float = 30.0) -> None:
         if not frame_rate > 0:
-            raise ValueError(f"ByteTracker: frame_rate must be positive, got {frame_rate}")
+            raise UsageError(f"ByteTracker: frame_rate must be positive, got {frame_rate}")
         self.config = config
         self.frame_rate = float(frame_rate)
         # The buffer is given in frames at 30 fps; the reference scales it to keep the same duration in seconds.

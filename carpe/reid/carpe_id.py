@@ -26,11 +26,47 @@ import numpy as np
 
 from carpe.boxes import box_iou
 from carpe.config import ReidConfig
+from carpe.errors import InputError, UsageError
 from carpe.reid import head as learned
 from carpe.reid import maths
 from carpe.reid.head import EMPTY_HEAD, HeadState
 from carpe.swap import Recalibration
 from carpe.types import Candidate, DecisionSource
+
+
+def _field(kind: str, default: Any, later: bool = False) -> Any:
+    """A ReidState field and how it travels: `kind` is one of STATE_KINDS; `later` marks a field added after
+    sessions were first recorded (absent from their snapshots)."""
+    return field(default=default, metadata={"kind": kind, "later": later})
+
+
+def _floats(value: Any) -> np.ndarray:
+    return _readonly(np.asarray(value, dtype=np.float64))
+
+
+# How each kind of ReidState field is written to and read from JSON (to_dict / from_dict); recorder.codec reads
+# the same kinds for the session file, so a new field is written everywhere or the codec refuses it.
+_TO_JSON: dict[str, Any] = {
+    "int": lambda v: v,
+    "float": lambda v: v,
+    "optional_int": lambda v: v,
+    "optional_float": lambda v: v,
+    "vector": lambda v: None if v is None else v.tolist(),
+    "blacklist": lambda v: [list(item) for item in v],
+    "looks": lambda v: [look.tolist() for look in v],
+    "head": lambda v: v.to_dict(),
+}
+_FROM_JSON: dict[str, Any] = {
+    "int": int,
+    "float": float,
+    "optional_int": lambda v: None if v is None else int(v),
+    "optional_float": lambda v: None if v is None else float(v),
+    "vector": lambda v: None if v is None else _floats(v),
+    "blacklist": lambda v: tuple((int(a), int(b)) for a, b in v),
+    "looks": lambda v: tuple(_floats(look) for look in v),
+    "head": HeadState.from_dict,
+}
+STATE_KINDS = tuple(_TO_JSON)
 
 
 @dataclass(frozen=True, eq=False)
@@ -43,24 +79,24 @@ class ReidState:
     that the entries gathered while following a wrong person can be forgotten when that is found out.
     """
 
-    tracked_id: int | None = None
-    mu: np.ndarray | None = None  # D float64, target model mean
-    var: np.ndarray | None = None  # D float64, target model variance (the paper's sigma)
-    mu_d: float = 0.0  # mean of the target's statistical distances
-    var_d: float = 0.0  # variance of the target's statistical distances (the paper's sigma_d)
-    lambda_d: float | None = None  # adaptive threshold, None before the first threshold update
-    n_f: int = 0  # DEMA update counter for mu / var, capped at n_max
-    n_d: int = 0  # DEMA update counter for mu_d / var_d, capped at n_max
-    updates: int = 0  # target-model updates so far (for the warm-up gap)
-    tenure: int = 0  # incremented whenever the followed identity is replaced or dropped
-    blacklist: tuple[tuple[int, int], ...] = ()  # (track id, tenure it was added in), sorted by id
+    tracked_id: int | None = _field("optional_int", None)
+    mu: np.ndarray | None = _field("vector", None)  # D float64, target model mean
+    var: np.ndarray | None = _field("vector", None)  # D float64, target model variance (the paper's sigma)
+    mu_d: float = _field("float", 0.0)  # mean of the target's statistical distances
+    var_d: float = _field("float", 0.0)  # variance of the target's statistical distances (the paper's sigma_d)
+    lambda_d: float | None = _field("optional_float", None)  # adaptive threshold, None before the first update
+    n_f: int = _field("int", 0)  # DEMA update counter for mu / var, capped at n_max
+    n_d: int = _field("int", 0)  # DEMA update counter for mu_d / var_d, capped at n_max
+    updates: int = _field("int", 0)  # target-model updates so far (for the warm-up gap)
+    tenure: int = _field("int", 0)  # incremented whenever the followed identity is replaced or dropped
+    blacklist: tuple[tuple[int, int], ...] = _field("blacklist", ())  # (track id, tenure it was added in), by id
     # unit appearance vector of each blacklisted ID as last seen beside the target (aligned with blacklist)
-    blacklist_looks: tuple[np.ndarray, ...] = ()
-    pending_id: int | None = None  # candidate waiting for confirmation (confirm_frames > 1)
-    pending_count: int = 0
-    strikes: int = 0  # consecutive frames the kept target was above the drop gate
-    head: HeadState = EMPTY_HEAD  # the learned target model (carpe/reid/head.py)
-    head_strikes: int = 0  # consecutive frames the kept target scored below reid.head_drop
+    blacklist_looks: tuple[np.ndarray, ...] = _field("looks", ())
+    pending_id: int | None = _field("optional_int", None)  # candidate waiting for confirmation (confirm_frames > 1)
+    pending_count: int = _field("int", 0)
+    strikes: int = _field("int", 0)  # consecutive frames the kept target was above the drop gate
+    head: HeadState = _field("head", EMPTY_HEAD, later=True)  # the learned target model (carpe/reid/head.py)
+    head_strikes: int = _field("int", 0, later=True)  # consecutive frames the kept target scored below reid.head_drop
 
     @property
     def blacklisted_ids(self) -> frozenset[int]:
@@ -72,50 +108,16 @@ class ReidState:
 
     def to_dict(self) -> dict[str, Any]:
         """A JSON-serialisable snapshot; floats survive a JSON round trip exactly."""
-        return {
-            "tracked_id": self.tracked_id,
-            "mu": None if self.mu is None else self.mu.tolist(),
-            "var": None if self.var is None else self.var.tolist(),
-            "mu_d": self.mu_d,
-            "var_d": self.var_d,
-            "lambda_d": self.lambda_d,
-            "n_f": self.n_f,
-            "n_d": self.n_d,
-            "updates": self.updates,
-            "tenure": self.tenure,
-            "blacklist": [list(item) for item in self.blacklist],
-            "blacklist_looks": [look.tolist() for look in self.blacklist_looks],
-            "pending_id": self.pending_id,
-            "pending_count": self.pending_count,
-            "strikes": self.strikes,
-            "head": self.head.to_dict(),
-            "head_strikes": self.head_strikes,
-        }
+        return {name: _TO_JSON[kind](getattr(self, name)) for name, kind in STATE_FIELD_KINDS.items()}
 
     @staticmethod
     def from_dict(values: dict[str, Any]) -> ReidState:
-        def array(value):
-            return None if value is None else _readonly(np.asarray(value, dtype=np.float64))
-
-        return ReidState(
-            tracked_id=values["tracked_id"],
-            mu=array(values["mu"]),
-            var=array(values["var"]),
-            mu_d=float(values["mu_d"]),
-            var_d=float(values["var_d"]),
-            lambda_d=None if values["lambda_d"] is None else float(values["lambda_d"]),
-            n_f=int(values["n_f"]),
-            n_d=int(values["n_d"]),
-            updates=int(values["updates"]),
-            tenure=int(values["tenure"]),
-            blacklist=tuple((int(a), int(b)) for a, b in values["blacklist"]),
-            blacklist_looks=tuple(_readonly(np.asarray(v, dtype=np.float64)) for v in values["blacklist_looks"]),
-            pending_id=values["pending_id"],
-            pending_count=int(values["pending_count"]),
-            strikes=int(values["strikes"]),
-            head=HeadState.from_dict(values.get("head")),
-            head_strikes=int(values.get("head_strikes", 0)),
-        )
+        """The state of a `to_dict()` snapshot; a field added after a snapshot was written takes its default."""
+        changes = {}
+        for item in dataclasses.fields(ReidState):
+            if item.name in values or not item.metadata["later"]:
+                changes[item.name] = _FROM_JSON[item.metadata["kind"]](values[item.name])
+        return ReidState(**changes)
 
     def __eq__(self, other: object) -> bool:
         if not isinstance(other, ReidState):
@@ -125,7 +127,8 @@ class ReidState:
     __hash__ = None  # type: ignore[assignment]
 
 
-_STATE_FIELDS = frozenset(f.name for f in dataclasses.fields(ReidState))
+STATE_FIELD_KINDS: dict[str, str] = {item.name: item.metadata["kind"] for item in dataclasses.fields(ReidState)}
+_STATE_FIELDS = frozenset(STATE_FIELD_KINDS)
 
 
 def replace(state: ReidState, **changes: Any) -> ReidState:
@@ -174,19 +177,19 @@ class CarpeId:
 
     def __init__(self, config: ReidConfig) -> None:
         if config.distance_scale not in ("std", "variance"):
-            raise ValueError(f"reid.distance_scale must be 'std' or 'variance', got {config.distance_scale!r}")
+            raise UsageError(f"reid.distance_scale must be 'std' or 'variance', got {config.distance_scale!r}")
         if config.threshold_scale not in ("std", "variance"):
-            raise ValueError(f"reid.threshold_scale must be 'std' or 'variance', got {config.threshold_scale!r}")
+            raise UsageError(f"reid.threshold_scale must be 'std' or 'variance', got {config.threshold_scale!r}")
         if config.target_distance not in ("own", "paper"):
-            raise ValueError(f"reid.target_distance must be 'own' or 'paper', got {config.target_distance!r}")
+            raise UsageError(f"reid.target_distance must be 'own' or 'paper', got {config.target_distance!r}")
         if config.sigma_floor <= 0:
-            raise ValueError("reid.sigma_floor must be > 0 (eq. 1 divides by sigma)")
+            raise UsageError("reid.sigma_floor must be > 0 (eq. 1 divides by sigma)")
         if config.head_short < 1 or config.head_long < 0 or config.head_min_samples < 1:
-            raise ValueError("reid.head_short and reid.head_min_samples must be >= 1, reid.head_long >= 0")
+            raise UsageError("reid.head_short and reid.head_min_samples must be >= 1, reid.head_long >= 0")
         if config.head_alpha <= 0:
-            raise ValueError("reid.head_alpha must be > 0 (the ridge system is singular without it)")
+            raise UsageError("reid.head_alpha must be > 0 (the ridge system is singular without it)")
         if config.head_drop_frames < 0 or config.sure_confirm_frames < 1:
-            raise ValueError("reid.head_drop_frames must be >= 0 (0 = off), reid.sure_confirm_frames >= 1")
+            raise UsageError("reid.head_drop_frames must be >= 0 (0 = off), reid.sure_confirm_frames >= 1")
         self.config = config
 
     # -- public API ---------------------------------------------------------------------------------
@@ -246,7 +249,7 @@ class CarpeId:
         ids = [int(i) for i in ids]
         if len(vectors) and not np.all(np.isfinite(vectors)):
             bad = [ids[i] for i in range(len(ids)) if not np.all(np.isfinite(vectors[i]))]
-            raise ValueError(f"re-identifier: non-finite embedding for track(s) {bad}")
+            raise InputError(f"re-identifier: non-finite embedding for track(s) {bad}")
         row = {track_id: index for index, track_id in enumerate(ids)}
         dists = self.distances(state, vectors)
         threshold_used = state.lambda_d

@@ -1,0 +1,5 @@
+"""`python -m carpe`: the `carpe` command."""
+
+from carpe.cli import main
+
+main()

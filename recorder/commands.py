@@ -1,0 +1,121 @@
+"""The recorder's commands (`carpe info`, `carpe recover`, `carpe export ...`) and its options of `carpe run`
+(`--record`, and the options of the source kinds it registers), as one `carpe.cli.Plugin`."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from collections.abc import Mapping
+from pathlib import Path
+from typing import Any
+
+import click
+
+from carpe.cli import Extension, Plugin, RunParts, one_line_errors
+
+
+@click.command()
+@click.argument("session", type=click.Path(dir_okay=False))
+@click.option("--json", "as_json", is_flag=True, help="Print machine-readable JSON (with the full config).")
+@one_line_errors
+def info(session, as_json):
+    """What a recorded SESSION holds: source, duration, frames, channels, target summary, models, config."""
+    from recorder.info import format_info, session_info
+    from recorder.session import Session
+
+    summary = session_info(Session(session))
+    click.echo(json.dumps(summary, indent=2) if as_json else format_info(summary))
+
+
+@click.command()
+@click.argument("broken", type=click.Path(dir_okay=False))
+@click.argument("fixed", type=click.Path(dir_okay=False))
+@click.option("--quiet", is_flag=True, help="No progress bar.")
+@one_line_errors
+def recover(broken, fixed, quiet):
+    """Rebuild a valid, indexed FIXED session from a BROKEN one (killed recorder, full disk): every complete chunk."""
+    from recorder.recover import recover as rebuild
+
+    report = rebuild(broken, fixed, progress=not quiet)
+    click.echo(report.describe())
+
+
+@click.group()
+def export() -> None:
+    """Convert a recorded session for other tools."""
+
+
+@export.command("ros2")
+@click.argument("session", type=click.Path(dir_okay=False))
+@click.option("--out", "out_path", type=click.Path(dir_okay=False), required=True, help="ROS 2 bag (.mcap) to write.")
+@click.option("--image-topic", default="/camera/image_raw/compressed", show_default=True)
+@click.option("--quiet", is_flag=True, help="No progress bar.")
+@one_line_errors
+def export_ros2(session, out_path, image_topic, quiet):
+    """SESSION's images (sensor_msgs), annotations (foxglove_msgs) and decisions (std_msgs/String JSON) as a
+    ROS 2 bag, for `ros2 bag play`."""
+    from recorder.ros2_export import export_session
+
+    counts = export_session(session, out_path, image_topic=image_topic, progress=not quiet)
+    click.echo(f"wrote {out_path}: " + ", ".join(f"{topic} {n}" for topic, n in counts.items()))
+
+
+@export.command("lerobot")
+@click.argument("session", type=click.Path(dir_okay=False))
+@click.option(
+    "--out", "out_dir", type=click.Path(file_okay=False), required=True, help="Dataset folder to write (new)."
+)
+@click.option("--repo-id", default=None, help="The dataset's repo id (default: carpe/<SESSION file stem>).")
+@click.option("--quiet", is_flag=True, help="No progress bar.")
+@one_line_errors
+def export_lerobot(session, out_dir, repo_id, quiet):
+    """SESSION as a LeRobot dataset (one episode): the camera frames as an image feature, with the target's box,
+    presence, id, distance, lambda_d and decision source per frame. `carpe run OUT` reads it back."""
+    from recorder.lerobot import export_session
+
+    result = export_session(session, out_dir, repo_id=repo_id, progress=not quiet)
+    skipped = f", {result['skipped_frames']} skipped (no image or decision)" if result["skipped_frames"] else ""
+    click.echo(
+        f"wrote {out_dir}: {result['repo_id']}, episode {result['episode_index']}, "
+        f"{result['frames']} frames at {result['fps']} fps{skipped}"
+    )
+
+
+# -- carpe run: --record and the source kinds' options ---------------------------------------------------
+
+_RUN_OPTIONS = (
+    click.Option(
+        ["--record", "record_path"],
+        type=click.Path(dir_okay=False),
+        help="Record the session to this MCAP file (options: the [record] config section, see `carpe config`).",
+    ),
+    click.Option(["--overwrite"], is_flag=True, help="With --record: replace an existing file."),
+    click.Option(
+        ["--attach-models"], is_flag=True, help="With --record: attach the weights files used to the session."
+    ),
+    click.Option(["--topic"], default=None, help="For a ROS 2 bag SOURCE: the image topic (default: its only one)."),
+    click.Option(
+        ["--camera-key"], default=None, help="For a LeRobot dataset SOURCE: the image feature (default: its only one)."
+    ),
+    click.Option(
+        ["--episode"], type=int, default=None, help="For a LeRobot dataset SOURCE: the episode (default: its only one)."
+    ),
+)
+
+
+def _apply_run_options(values: Mapping[str, Any], parts: RunParts) -> RunParts:
+    sources = {**parts.source_options, **{name: values[name] for name in ("topic", "camera_key", "episode")}}
+    factory = parts.recorder_factory
+    if values["record_path"]:
+        from recorder.writer import recorder_factory
+
+        factory = recorder_factory(
+            Path(values["record_path"]), values["target_text"], values["overwrite"], values["attach_models"]
+        )
+    return dataclasses.replace(parts, recorder_factory=factory, source_options=sources)
+
+
+PLUGIN = Plugin(
+    commands=(info, recover, export),
+    extensions=(Extension("run", _RUN_OPTIONS, _apply_run_options),),
+)
