@@ -23,7 +23,7 @@ import numpy as np
 from carpe.boxes import box_iou
 from carpe.runner import run_pipeline
 from carpe.sources import VideoSource
-from recorder.ros2 import Ros2BagSource
+from recorder.ros2 import RosBagSource
 from replay.groundtruth import load_mot_gt
 from replay.metrics import evaluate
 
@@ -68,7 +68,7 @@ def main() -> int:
             bag = Path(folder) / f"{name.replace(' ', '_')}.mcap"
             frames = itertools.islice(VideoSource(VIDEO), args.frames)
             write_image_bag(bag, frames, compressed=compressed, jpeg_quality=quality or 95)
-            decisions = run(Ros2BagSource(bag))
+            decisions = run(RosBagSource(bag))
             agree = sum(same_target(a, b) for a, b in zip(decisions, video, strict=True))
             label = f"{name} bag"
             print(

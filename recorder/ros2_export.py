@@ -1,7 +1,8 @@
 """A recorded carpe session as a ROS 2 MCAP bag (`export_session`), for `ros2 bag play` and Foxglove users.
 
-- Images, annotations and decisions become sensor_msgs, foxglove_msgs and std_msgs messages, with the message
-  definitions of recorder/ros2.py (rosbag2's concatenated form) and the session's time stamps.
+- Images, annotations and decisions become sensor_msgs, foxglove_msgs and std_msgs messages, with the session's time
+  stamps and the message definitions written here as text in rosbag2's concatenated form (mcap-ros2-support needs
+  the `.msg` text to write a bag, and ROS is not installed to provide it).
 - A bad session or an existing output is refused with an ExportError (a ValueError), and a half-written bag is never
   left behind: the bag is written through carpe.files.atomic_output, under a hidden temporary name beside the
   output, and only given its name once complete.
@@ -10,7 +11,9 @@
 from __future__ import annotations
 
 import os
-from collections.abc import Callable, Iterator
+import struct
+from collections.abc import Callable, Iterable, Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, BinaryIO
@@ -19,9 +22,13 @@ from foxglove_schemas_protobuf.CompressedImage_pb2 import CompressedImage
 from foxglove_schemas_protobuf.ImageAnnotations_pb2 import ImageAnnotations
 from foxglove_schemas_protobuf.RawImage_pb2 import RawImage
 from google.protobuf.message import DecodeError
+from mcap.exceptions import McapError
 from mcap.reader import McapReader, make_reader
+from mcap.stream_reader import CRCValidationError
+from mcap_ros2._vendor.rosidl_adapter.parser import InvalidSpecification
 from mcap_ros2.writer import Writer
 from tqdm import tqdm
+from zstandard import ZstdError  # a dependency of mcap, which decompresses zstd chunks with it
 
 from carpe.decisions_io import encode_record
 from carpe.errors import UsageError
@@ -29,17 +36,97 @@ from carpe.files import atomic_output
 from recorder import codec
 from recorder.format import SCHEMA_VERSION, TOPIC_ANNOTATIONS, TOPIC_DECISION, TOPIC_IMAGE, TOPIC_RAW_IMAGE
 from recorder.mcap_file import file_problem
-from recorder.ros2 import (
-    COMPRESSED_IMAGE_MSGDEF,
-    COMPRESSED_IMAGE_TYPE,
-    IMAGE_MSGDEF,
-    IMAGE_TYPE,
-    IMAGE_TYPES,
-    TIME_MSGDEF,
-    concatenated_msgdef,
-    read_errors,
-)
+from recorder.ros2 import COMPRESSED_IMAGE_TYPE, IMAGE_TYPE, IMAGE_TYPES
 from recorder.schemas import carpe_v1_pb2
+
+TIME_MSGDEF = "int32 sec\nuint32 nanosec\n"
+HEADER_MSGDEF = "builtin_interfaces/Time stamp\nstring frame_id\n"
+_IMAGE_FIELDS = (
+    "std_msgs/Header header\n"
+    "uint32 height\n"
+    "uint32 width\n"
+    "string encoding\n"
+    "uint8 is_bigendian\n"
+    "uint32 step\n"
+    "uint8[] data\n"
+)
+_COMPRESSED_IMAGE_FIELDS = "std_msgs/Header header\nstring format\nuint8[] data\n"
+
+
+def concatenated_msgdef(main: str, dependencies: Iterable[tuple[str, str]]) -> str:
+    """rosbag2's schema text: the main definition, then each dependency after a `=`*80 and `MSG: pkg/Name` line."""
+    parts = [main]
+    for name, text in dependencies:
+        parts.append(f"{'=' * 80}\nMSG: {name}\n{text}")
+    return "".join(parts)
+
+
+_HEADER_DEPENDENCIES = (("std_msgs/Header", HEADER_MSGDEF), ("builtin_interfaces/Time", TIME_MSGDEF))
+IMAGE_MSGDEF = concatenated_msgdef(_IMAGE_FIELDS, _HEADER_DEPENDENCIES)
+COMPRESSED_IMAGE_MSGDEF = concatenated_msgdef(_COMPRESSED_IMAGE_FIELDS, _HEADER_DEPENDENCIES)
+
+# What reading a damaged or foreign MCAP file raises (found by damaging bags and sessions byte by byte), in two kinds.
+# Types that only the readers raise, caught wherever they come from: mcap's McapError family (bad magic, a record
+# longer than the file, no decoder for a channel; mcap_ros2's decode error is one), its CRC error (a ValueError),
+# struct.error (a record cut short), zstandard's ZstdError, the ROS 2 schema parser's InvalidSpecification (a message
+# definition it refuses), and OSError (an unreadable file, or a seek to a damaged offset).
+_FILE_ERRORS: tuple[type[Exception], ...] = (
+    McapError,
+    CRCValidationError,
+    struct.error,
+    ZstdError,
+    InvalidSpecification,
+    OSError,
+)
+# Built-in types that mean a bug when carpe raises them, caught only when raised inside mcap or mcap_ros2: lz4's
+# decompressor raises a bare RuntimeError (from mcap's chunk reader), as does the CDR reader's bounds check; mcap
+# looks up a damaged channel or schema id unchecked (KeyError) and reads a damaged length (OverflowError); bytes
+# that are not UTF-8 (UnicodeDecodeError), a bad seek or a bad CDR header (ValueError); the schema parser's
+# TypeError and NameError on a bad field or constant.
+_LIBRARY_ERRORS: tuple[type[Exception], ...] = (
+    RuntimeError,
+    ValueError,
+    KeyError,
+    OverflowError,
+    TypeError,
+    NameError,
+)
+_READERS = ("mcap", "mcap_ros2")  # the packages whose frames raise _LIBRARY_ERRORS on bad bytes
+
+
+def _raised_by_reader(error: BaseException) -> bool:
+    """Whether `error` was raised inside one of _READERS (its innermost frame is theirs), not in carpe."""
+    frame = error.__traceback__
+    if frame is None:
+        return False
+    while frame.tb_next is not None:
+        frame = frame.tb_next
+    return str(frame.tb_frame.f_globals.get("__name__", "")).partition(".")[0] in _READERS
+
+
+def _damaged_file_error(error: Exception, also: tuple[type[Exception], ...]) -> bool:
+    """Whether `error` is what a damaged or foreign file makes the readers raise (or one of `also`)."""
+    if isinstance(error, (*_FILE_ERRORS, *also)):
+        return True
+    return isinstance(error, _LIBRARY_ERRORS) and _raised_by_reader(error)
+
+
+@contextmanager
+def read_errors(what: str, path: Path, error_type: type[Exception], also: tuple[type[Exception], ...] = ()):
+    """Turn what mcap and its decoders raise on a damaged or foreign file (and `also`, raised anywhere) into one
+    `error_type` naming the file; errors of our own (already `error_type`) pass through with their plain message,
+    and any other error (a bug) propagates as it is, traceback and all."""
+    try:
+        yield
+    except error_type:
+        raise
+    except Exception as error:
+        if not _damaged_file_error(error, also):
+            raise
+        raise error_type(
+            f"cannot read {what} {path}: corrupt or unreadable ({type(error).__name__}: {error})"
+        ) from error
+
 
 # foxglove_msgs (the ROS 2 package generated from the same schemas as foxglove_schemas_protobuf, fields in the same
 # order), so that Foxglove's Image panel overlays the exported annotations as it does the session's.
@@ -229,7 +316,7 @@ def _plan(image_topic: str) -> dict[str, _Export]:
 
 
 def _session_errors(path: Path):
-    """What a damaged session raises (see recorder.ros2.read_errors; protobuf's DecodeError besides) as an
+    """What a damaged session raises (see read_errors; protobuf's DecodeError besides) as an
     ExportError."""
     return read_errors("session", path, ExportError, also=(DecodeError,))
 

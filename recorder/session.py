@@ -19,7 +19,6 @@ import cv2
 import lz4.frame
 import numpy as np
 import zstandard
-from mcap.exceptions import McapError
 from mcap.reader import make_reader
 from mcap.records import Attachment
 from mcap.stream_reader import StreamReader
@@ -30,7 +29,7 @@ from carpe.swap import WeightSwap
 from carpe.types import Decision
 from recorder import codec
 from recorder.format import SCHEMA_PACKAGE, SCHEMA_VERSION, TOPIC_DECISION, TOPIC_IMAGE, TOPIC_RAW_IMAGE, TOPIC_SWAP
-from recorder.mcap_file import file_problem
+from recorder.mcap_file import DAMAGED_FILE_ERRORS, damaged_file, file_problem
 from recorder.schemas import carpe_v1_pb2
 
 
@@ -89,8 +88,8 @@ class Session:
                 ordered = sorted(indexes, key=lambda a: a.offset)
                 self.attachments = tuple(AttachmentInfo(a.name, a.media_type, a.data_size) for a in ordered)
                 self._attachment_offsets = {a.name: a.offset for a in ordered}
-        except (McapError, ValueError, OSError, EOFError) as error:
-            raise SessionError(f"{self.path} is not a readable MCAP file ({type(error).__name__}: {error})") from None
+        except (*DAMAGED_FILE_ERRORS, ValueError, OSError) as error:
+            raise SessionError(damaged_file(self.path, error)) from None
         if summary is None or summary.statistics is None:
             raise SessionError(f"{self.path} has no summary section; `carpe recover` rebuilds one")
         self.statistics = summary.statistics
@@ -160,13 +159,16 @@ class Session:
                     if cls is None:
                         cls = classes[channel.id] = message_class(schema.name)
                     yield channel.topic, message.log_time, cls.FromString(message.data)
-            except McapError as error:
-                raise SessionError(f"{self.path}: cannot read messages ({error})") from None
+            except DAMAGED_FILE_ERRORS as error:
+                raise SessionError(damaged_file(self.path, error)) from None
 
-    def raw_messages(self, topics: Iterable[str]) -> Iterator[tuple[str, int, int, object]]:
+    def raw_messages(
+        self, topics: Iterable[str], since_ns: int | None = None
+    ) -> Iterator[tuple[str, int, int, object]]:
         """(topic, sequence = frame index, log time, decoded message) in file order: the order the recorder
         wrote them, frame by frame. Chunks are read by the summary's index, checked against their CRC, and
-        only the wanted messages are decoded (see `_chunk_messages`)."""
+        only the wanted messages are decoded (see `_chunk_messages`). `since_ns`: skip the chunks whose
+        messages all precede this log time (a replay that starts mid-way reads from there)."""
         topics = set(topics)
         if self.statistics.message_count and not self._chunk_indexes:
             # not written by carpe's recorder (no chunks): mcap's reader, in file order
@@ -175,23 +177,31 @@ class Session:
             return
         wanted = {c.id: (c.topic, message_class(self._schema_names[c.id])) for c in self._channels if c.topic in topics}
         with open(self.path, "rb") as stream:
-            for chunk in self._chunk_indexes:
-                stream.seek(chunk.chunk_start_offset)
-                records = _chunk_records(stream.read(chunk.chunk_length), self.path)
-                for channel_id, sequence, log_time, data in _chunk_messages(records, wanted):
-                    topic, cls = wanted[channel_id]
-                    yield topic, sequence, log_time, cls.FromString(data)
+            try:
+                for chunk in self._chunk_indexes:
+                    if since_ns is not None and chunk.message_end_time < since_ns:
+                        continue
+                    stream.seek(chunk.chunk_start_offset)
+                    records = _chunk_records(stream.read(chunk.chunk_length), self.path)
+                    for channel_id, sequence, log_time, data in _chunk_messages(records, wanted):
+                        topic, cls = wanted[channel_id]
+                        yield topic, sequence, log_time, cls.FromString(data)
+            except DAMAGED_FILE_ERRORS as error:  # raised here, in this generator: not the caller's errors
+                raise SessionError(damaged_file(self.path, error)) from None
 
     def _unchunked_messages(self, topics: set[str]) -> Iterator[tuple[str, int, int, object]]:
         with open(self.path, "rb") as stream:
             reader = make_reader(stream)
-            for schema, channel, message in reader.iter_messages(topics=list(topics), log_time_order=False):
-                yield (
-                    channel.topic,
-                    message.log_time,
-                    message.sequence,
-                    message_class(schema.name).FromString(message.data),
-                )
+            try:
+                for schema, channel, message in reader.iter_messages(topics=list(topics), log_time_order=False):
+                    yield (
+                        channel.topic,
+                        message.log_time,
+                        message.sequence,
+                        message_class(schema.name).FromString(message.data),
+                    )
+            except DAMAGED_FILE_ERRORS as error:
+                raise SessionError(damaged_file(self.path, error)) from None
 
     def image_topic(self) -> str | None:
         """The topic the session's images are on (JPEG or raw), or None when it was recorded without them."""
@@ -200,11 +210,17 @@ class Session:
                 return topic
         return None
 
-    def frames(self, topics: Iterable[str]) -> Iterator[tuple[int, int, dict[str, object]]]:
+    def frames(
+        self, topics: Iterable[str], since_ns: int | None = None, first_frame: int | None = None
+    ) -> Iterator[tuple[int, int, dict[str, object]]]:
         """(frame index, stamp, {topic: decoded message}) per recorded frame, in file order: the recorder
-        writes a frame's messages together, all with the frame index as their sequence number."""
+        writes a frame's messages together, all with the frame index as their sequence number.
+        `first_frame`: only the frames from this index on; `since_ns` (a log time no later than that frame's
+        stamp): where to start reading (see `raw_messages`)."""
         current, stamp, bundle = None, 0, {}
-        for topic, sequence, log_time, message in self.raw_messages(topics):
+        for topic, sequence, log_time, message in self.raw_messages(topics, since_ns):
+            if first_frame is not None and sequence < first_frame:
+                continue
             if sequence != current:
                 if bundle:
                     yield current, stamp, bundle
@@ -223,7 +239,10 @@ class Session:
         with open(self.path, "rb") as stream:
             for name in sorted(set(wanted), key=self._attachment_offsets.__getitem__):
                 stream.seek(self._attachment_offsets[name])
-                record = next(StreamReader(stream, skip_magic=True).records)
+                try:
+                    record = next(StreamReader(stream, skip_magic=True, validate_crcs=True).records)
+                except (*DAMAGED_FILE_ERRORS, StopIteration) as error:
+                    raise SessionError(damaged_file(self.path, error)) from None
                 if not isinstance(record, Attachment):
                     raise SessionError(
                         f"{self.path}: the index of attachment {name} points at a {type(record).__name__}"
@@ -260,6 +279,131 @@ class Session:
         return [decision.to_json_dict() for decision, _ in self.decisions(topic)]
 
 
+# -- split sessions: the parts read as one -------------------------------------------------------------
+
+# carpe.session values every part of one recording shares (only "part" differs)
+_SAME_IN_EVERY_PART = ("schema_version", "carpe_version", "source", "fps", "width", "height", "target", "started_at")
+
+
+class SplitSession(Session):
+    """A session split into parts (SESSION_000.mcap, SESSION_001.mcap, ... as `recorder.writer.part_paths`
+    names them) read as one: counts summed, messages and frames part after part (the writer splits between
+    frames, so no frame spans two parts), weight swaps and attachments of every part. `path` is part 0's,
+    `paths` every part's; `metadata` is part 0's, with the last part's `carpe.recording` (how it ended)."""
+
+    def __init__(self, parts: list[Session]) -> None:  # no Session.__init__: each part was opened and checked
+        self.parts = tuple(parts)
+        first = self.parts[0]
+        self.path = first.path
+        self.paths = tuple(part.path for part in self.parts)
+        self.header = first.header
+        self.metadata = dict(first.metadata)
+        if "carpe.recording" in self.parts[-1].metadata:
+            self.metadata["carpe.recording"] = self.parts[-1].metadata["carpe.recording"]
+        self.statistics = first.statistics
+        seen: dict[str, AttachmentInfo] = {}
+        for part in self.parts:
+            for attachment in part.attachments:
+                seen.setdefault(attachment.name, attachment)
+        self.attachments = tuple(seen.values())
+        counts: dict[tuple[str, str, str], int] = {}
+        for part in self.parts:
+            for channel in part.channels:
+                key = (channel.topic, channel.schema, channel.encoding)
+                counts[key] = counts.get(key, 0) + channel.messages
+        self.channels = tuple(ChannelInfo(*key, count) for key, count in sorted(counts.items()))
+
+    def messages(self, topics: Iterable[str] | None = None) -> Iterator[tuple[str, int, object]]:
+        wanted = None if topics is None else list(topics)
+        for part in self.parts:
+            yield from part.messages(wanted)
+
+    def raw_messages(
+        self, topics: Iterable[str], since_ns: int | None = None
+    ) -> Iterator[tuple[str, int, int, object]]:
+        topics = list(topics)
+        for part in self.parts:
+            if since_ns is not None and part.statistics.message_end_time < since_ns:
+                continue  # the whole part precedes where the replay starts
+            yield from part.raw_messages(topics, since_ns)
+
+    def attachment_data(self, names: Iterable[str] | None = None) -> dict[str, bytes]:
+        wanted = [a.name for a in self.attachments] if names is None else list(names)
+        data: dict[str, bytes] = {}
+        for part in self.parts:
+            missing = [name for name in wanted if name not in data]
+            if not missing:
+                break
+            data.update(part.attachment_data(missing))
+        return data
+
+    def swaps(self) -> dict[int, WeightSwap]:
+        swaps: dict[int, WeightSwap] = {}
+        for part in self.parts:
+            swaps.update(part.swaps())
+        return swaps
+
+
+def open_session(path: str | Path) -> Session:
+    """A session file, or a split session as one (`SplitSession`) when `path` is its first part
+    (SESSION_000.mcap) or its stem (SESSION.mcap, which the writer does not create when it splits).
+    Naming a later part alone, a missing part or a part of another recording is a SessionError."""
+    from recorder.writer import part_paths
+
+    path = Path(path)
+    if not path.exists() and part_paths(path, 0, True).exists():
+        path = part_paths(path, 0, True)
+    first = Session(path)
+    part = first.session.get("part", "0")
+    if part != "0":
+        raise SessionError(
+            f"{path} is part {part} of a split session: replay its first part (NAME_000.mcap, every part is "
+            "read as one session) with --start FRAME to begin at this part's frames"
+        )
+    if first.recording.get("ended") != "split":
+        return first  # a whole session (or the only part of one)
+    stem = path.stem
+    if not stem.endswith("_000"):
+        raise SessionError(
+            f"{path} is part 0 of a split session but is not named NAME_000{path.suffix}: its parts cannot be found"
+        )
+    base = path.with_name(f"{stem[: -len('_000')]}{path.suffix}")
+    parts = [first]
+    while parts[-1].recording.get("ended") == "split":
+        number = len(parts)
+        next_path = part_paths(base, number, True)
+        if not next_path.exists():
+            raise SessionError(
+                f"{next_path} is missing: {parts[-1].path.name} ended with a split, so the session has a part "
+                f"{number} (a split session replays with all its parts side by side)"
+            )
+        candidate = Session(next_path)
+        _check_part(first, candidate, number, parts[-1])
+        parts.append(candidate)
+    return SplitSession(parts)
+
+
+def _check_part(first: Session, part: Session, number: int, previous: Session) -> None:
+    """`part` is part `number` of `first`'s recording, and follows `previous`."""
+    problem = None
+    if part.session.get("part") != str(number):
+        problem = f"it says it is part {part.session.get('part')!r}, not {number}"
+    else:
+        for key in _SAME_IN_EVERY_PART:
+            if part.session.get(key) != first.session.get(key):
+                problem = f"its {key} is {part.session.get(key)!r}, part 0's {first.session.get(key)!r}"
+                break
+        else:
+            if part.metadata.get("carpe.config", {}).get("json") != first.metadata.get("carpe.config", {}).get("json"):
+                problem = "its config differs from part 0's"
+            elif previous.statistics.message_count and part.statistics.message_start_time < (
+                previous.statistics.message_end_time
+            ):
+                problem = f"its messages do not follow {previous.path.name}'s in time"
+    if problem is not None:
+        raise SessionError(f"{part.path} is not part {number} of the session of {first.path} ({problem}): mixed parts")
+
+
 # -- the chunk reader behind raw_messages -------------------------------------------------------------
 # mcap's own reader parses every record of a chunk field by field in Python, images included; a replay
 # wants a few small messages per frame out of chunks that are mostly JPEG. Reading the record headers
@@ -275,7 +419,10 @@ def _chunk_records(record: bytes, path: Path) -> memoryview:
     """The decompressed, CRC-checked records of one chunk record."""
     opcode, _ = _RECORD.unpack_from(record, 0)
     if opcode != _OPCODE_CHUNK:
-        raise SessionError(f"{path}: the summary points at a record that is not a chunk (a damaged file?)")
+        raise SessionError(
+            f"{path}: the summary points at a record that is not a chunk (a damaged file: `carpe recover` "
+            "keeps the rest)"
+        )
     _, _, size, crc = _CHUNK_HEAD.unpack_from(record, 9)
     (name_length,) = struct.unpack_from("<I", record, 37)
     compression = bytes(record[41 : 41 + name_length]).decode()

@@ -37,7 +37,9 @@ class ReplayParts:
 @click.option(
     "--verify", is_flag=True, help="Compare with the recorded decisions: OK, or the first frame that differs."
 )
-@click.option("--max-frames", type=int, default=None, help="Stop after this many frames.")
+@click.option("--max-frames", type=int, default=None, help="Stop after this many frames (of the range).")
+@click.option("--start", type=int, default=None, help="First frame to replay (from the state snapshot before it).")
+@click.option("--end", type=int, default=None, help="Stop before this frame (exclusive, as --max-frames counts).")
 @click.option(
     "--target",
     "target_text",
@@ -46,21 +48,32 @@ class ReplayParts:
 )
 @click.option("--quiet", is_flag=True, help="No progress bar.")
 @one_line_errors
-def replay(session, out_path, config_path, overrides, from_stage, verify, max_frames, target_text, quiet, **extra):
+def replay(
+    session, out_path, config_path, overrides, from_stage, verify, max_frames, start, end, target_text, quiet, **extra
+):
     """Replay SESSION through a variant, from the earliest stage the variant changes.
 
-    A session recorded with `carpe run --adapt` replays with its recorded weight swaps; --adapt trains anew."""
+    A session recorded with `carpe run --adapt` replays with its recorded weight swaps; --adapt trains anew.
+    --start/--end replay the frames START <= index < END, exactly as a full replay decides them. A split
+    session (SESSION_000.mcap, SESSION_001.mcap, ...) replays as one: name its first part or its stem."""
     from replay.engine import Replay
 
     parts = extended("replay", extra, ReplayParts())
     job = Replay(
-        session, list(overrides), config_path, from_stage, adapter_factory=parts.adapter_factory, target=target_text
+        session,
+        list(overrides),
+        config_path,
+        from_stage,
+        adapter_factory=parts.adapter_factory,
+        target=target_text,
+        start=start,
+        end=end,
     )
     if verify and job.target_changed:
         raise UsageError(
             "--verify compares with the recorded decisions, which follow the recorded target: drop --target"
         )
-    click.echo(job.plan.describe())
+    click.echo(job.describe())
     summary = job.run(out_path, verify=verify, progress=not quiet, max_frames=max_frames)
     with_target = sum(record["target_id"] is not None for record in summary.decisions)
     events = ", ".join(f"{k} {v}" for k, v in sorted(summary.events.items()) if k) or "none"

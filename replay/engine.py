@@ -9,12 +9,19 @@ re-matches the recorded face vectors.
 
 A replay is a function of (session, variant): it reads no clock and no RNG, and its output session
 (written to a temporary name, renamed at the end) is byte-identical for the same inputs.
+
+A range (`start`, `end`: frame indices, END exclusive, as `max_frames` counts) gives the decisions a full
+replay gives over it. When the recorded state snapshots are this replay's state (the recorded variant from the
+decision or extractor stage), it restores the last snapshot of a frame before START (the follower's ReidState,
+whether the target was picked, the weights in force) and replays the few frames between unreported; otherwise
+(a variant, another target, --adapt, the tracker or detector stage, whose state is not recorded) it replays
+from the session's first frame and reports only the range. A split session (`recorder.session.open_session`)
+replays as one.
 """
 
 from __future__ import annotations
 
 import dataclasses
-import itertools
 import json
 import tempfile
 from collections.abc import Callable, Iterator
@@ -29,7 +36,9 @@ from carpe import models
 from carpe.config import PipelineConfig, apply_overrides, load_config
 from carpe.errors import UsageError
 from carpe.files import OutputExistsError, atomic_output
+from carpe.fusion import face_evidence
 from carpe.pipeline import COMPUTE, FrameResult, Pipeline
+from carpe.reid.carpe_id import NO_FACES, CarpeId
 from carpe.swap import WeightSwap
 from carpe.targets import parse_target
 from carpe.types import Decision, Faces, Frame
@@ -42,9 +51,11 @@ from recorder.format import (
     TOPIC_FACES,
     TOPIC_IMAGE,
     TOPIC_RAW_IMAGE,
+    TOPIC_STATE,
+    TOPIC_SWAP,
     TOPIC_TRACKS,
 )
-from recorder.session import Session, decode_image
+from recorder.session import Session, decode_image, open_session
 from recorder.writer import SessionInfo, SessionWriter
 
 
@@ -154,6 +165,28 @@ class ReplaySummary:
         return self.first_difference is None
 
 
+@dataclass(frozen=True)
+class _Snapshot:
+    """A recorded /carpe/reid_state message: the follower's state after `frame`."""
+
+    frame: int
+    stamp_ns: int
+    reason: str
+    message: Any  # carpe.v1.ReidState
+
+
+def check_range(start: int | None, end: int | None) -> tuple[int | None, int | None]:
+    """`start`, `end` (frame indices, END exclusive), or a ReplayError that says what is wrong."""
+    if start is not None and start < 0:
+        raise ReplayError(f"--start {start}: a frame index is >= 0")
+    if end is not None and end <= (start or 0):
+        raise ReplayError(
+            f"--start {start or 0} --end {end}: an empty range (END is exclusive: --start {start or 0} "
+            f"--end {(start or 0) + 1} is frame {start or 0} alone)"
+        )
+    return start, end
+
+
 class _Placeholders:
     """One shared, read-only black image per size: the decision stage reads a frame's index, stamp and size,
     never its pixels, so a replay from embeddings decodes no image."""
@@ -180,14 +213,18 @@ class Replay:
         from_stage: str | None = None,
         adapter_factory: Callable[[Pipeline], Adapter] | None = None,
         target: str | None = None,
+        start: int | None = None,
+        end: int | None = None,
     ) -> None:
         """`adapter_factory(pipeline)`: re-run online adaptation during the replay (`carpe replay --adapt`,
         e.g. `adapt.online.SyncAdapter`) instead of applying the recorded weight swaps. Without one, the recorded
         swaps are applied at their frames, unless the variant changes the extractor (they were trained from
         the recorded extractor's weights). `target`: follow someone else than the recorded target (a --target
         spec); the decisions are recomputed from the recorded embeddings (a follow suite picks many people in
-        one recording this way)."""
-        self.session = session if isinstance(session, Session) else Session(session)
+        one recording this way). `start`, `end`: replay only the frames START <= index < END (see the module's
+        docstring); `session` may name a split session's first part or stem (`open_session`)."""
+        self.start, self.end = check_range(start, end)
+        self.session = session if isinstance(session, Session) else open_session(session)
         recorded_target = str(self.session.session["target"])
         # compared as specs, so that the recorded target written another way ("7" or "box:1,2,3.0,4@0") is no change
         self.target_changed = target is not None and parse_target(target) != parse_target(recorded_target)
@@ -206,6 +243,90 @@ class Replay:
             key.startswith("extractor.") for key in self.plan.changes
         )
         self._check_inputs()
+        self._all_snapshots: list[_Snapshot] | None = None
+        self.origin = self._range_origin()  # the snapshot a range restores (None: from the first frame)
+        self._run_origin: _Snapshot | None = None  # the one the current replay started from
+
+    # -- where a range starts ----------------------------------------------------------------------
+
+    @property
+    def restores_snapshots(self) -> bool:
+        """Whether the recorded state snapshots are this replay's state: it makes the recorded decisions from the
+        recorded inputs (no change with an output, the recorded target, the recorded faces, no new adaptation) and
+        its stage carries nothing else between frames (the tracker's tracks are not recorded). From the extractor
+        stage the snapshots are its state as far as re-embedding reproduces the recorded embeddings (raw
+        images, the recording's machine and thread counts: what --verify from the extractor needs too)."""
+        return (
+            self.adapter_factory is None
+            and not self.target_changed
+            and self.plan.faces == "recorded"
+            and self.plan.from_stage in ("decision", "extractor")
+            and all(stage_of(key) is None for key in self.plan.changes)
+        )
+
+    def snapshots(self) -> list[_Snapshot]:
+        """Every recorded state snapshot, in file order (parts in order)."""
+        if self._all_snapshots is None:
+            self._all_snapshots = [
+                _Snapshot(int(m.frame), int(m.stamp_ns), m.reason, m)
+                for _, _, m in self.session.messages([TOPIC_STATE])
+            ]
+        return self._all_snapshots
+
+    def _first_snapshot(self) -> _Snapshot | None:
+        for _, _, message in self.session.messages([TOPIC_STATE]):  # the first one only: one chunk read
+            return _Snapshot(int(message.frame), int(message.stamp_ns), message.reason, message)
+        return None
+
+    def _range_origin(self) -> _Snapshot | None:
+        """Check the range against the session's frames (as its snapshots know them) and find the snapshot a
+        range replay restores: the last of a frame before START (a snapshot is the state after its frame)."""
+        if self.start is None and self.end is None:
+            return None
+        snapshots = self.snapshots()
+        starts = [s.frame for s in snapshots if s.reason == "start"]
+        first = min(starts) if starts else None
+        finals = [s.frame for s in snapshots if s.reason == "final"]  # a session closed properly ends with one
+        last = max(finals) if finals else None
+        span = f"{first if first is not None else '?'}..{last if last is not None else '?'}"
+        if self.start is not None and first is not None and self.start < first:
+            raise ReplayError(f"--start {self.start}: before the session, whose frames are {span}")
+        if self.start is not None and last is not None and self.start > last:
+            raise ReplayError(f"--start {self.start}: beyond the session, whose frames are {span}")
+        if self.end is not None and last is not None and self.end > last + 1:
+            raise ReplayError(
+                f"--end {self.end}: beyond the session, whose frames are {span} "
+                f"(END is exclusive: --end {last + 1} replays to the last frame)"
+            )
+        if self.start is None or not self.restores_snapshots:
+            return None
+        before = [s for s in snapshots if s.frame < self.start]
+        return max(before, key=lambda s: s.frame) if before else None
+
+    def describe(self) -> str:
+        """The plan, and with a range, how it starts."""
+        text = self.plan.describe()
+        if self.start is None and self.end is None:
+            return text
+        start = self.start or 0
+        text += f"; frames {start} to {'the end' if self.end is None else self.end - 1}"
+        if start == 0:
+            return text
+        if self.origin is not None:
+            between = start - self.origin.frame - 1
+            return text + (
+                f", from the state snapshot of frame {self.origin.frame}"
+                + (f" and {between} frame(s) replayed unreported" if between else "")
+            )
+        if self.restores_snapshots:
+            return text + ", from the session's first frame (no state snapshot before it)"
+        if self.plan.from_stage in ("detector", "tracker"):
+            why = f"stage {self.plan.from_stage} cannot start mid-way (the tracker's state is not recorded)"
+        elif self.adapter_factory is not None:
+            why = "--adapt trains from the first frame"
+        else:
+            why = "the recorded state snapshots are not this variant's"
+        return text + f": {why}, so the frames before {start} are replayed first, unreported"
 
     # -- what is read ------------------------------------------------------------------------------
 
@@ -289,9 +410,22 @@ class Replay:
         incomplete: list[int] | None = None,
         adapter: Adapter | None = None,
     ) -> Iterator[tuple[FrameResult, Any]]:
-        """(replayed FrameResult, the recorded image message or None) per recorded frame. A frame that lacks a
-        stage output the replay reads (the last frame of a recovered file, cut mid-frame) is skipped and its
-        index appended to `incomplete`."""
+        """(replayed FrameResult, the recorded image message or None) per recorded frame of the range. A frame
+        that lacks a stage output the replay reads (the last frame of a recovered file, cut mid-frame) is skipped
+        and its index appended to `incomplete`."""
+        for result, image_message, _, reported in self._replay(pipeline, with_output, incomplete, adapter):
+            if reported:
+                yield result, image_message
+
+    def _replay(
+        self,
+        pipeline: Pipeline,
+        with_output: bool,
+        incomplete: list[int] | None,
+        adapter: Adapter | None,
+    ) -> Iterator[tuple[FrameResult, Any, Any, bool]]:
+        """(result, recorded image message, recorded decision message, in the range) per replayed frame: the
+        frames before the range that must be replayed to reach its state too, flagged False."""
         info = self.session.session
         width, height = int(info["width"]), int(info["height"])
         start = STAGES.index(self.plan.from_stage)
@@ -301,9 +435,29 @@ class Replay:
         required = {t for t in topics if t != TOPIC_FACES}
         needs_images = self._needs_images()
         swaps = self.session.swaps() if self.applies_recorded_swaps and adapter is None else {}
-        for index, stamp, bundle in self.session.frames(topics):
+        origin = self._run_origin = self.origin
+        if origin is not None:
+            if pipeline.baseline is not None:
+                self._warm_baseline(pipeline, origin.frame, swaps)
+            self._restore(pipeline, origin, swaps)
+        decided = origin is not None  # else: the session's own first snapshot, if it precedes its first frame
+        first_frame = None if origin is None else origin.frame + 1
+        since_ns = None if origin is None else origin.stamp_ns
+        last_seen, reported_any, exhausted = None, False, True
+        for index, stamp, bundle in self.session.frames(topics, since_ns=since_ns, first_frame=first_frame):
+            if not decided:
+                decided = True
+                first = self._first_snapshot()
+                if first is not None and first.frame < index:  # a range's output, or a session cut like one
+                    self._run_origin = first
+                    self._restore(pipeline, first, swaps)
+            if self.end is not None and index >= self.end:
+                exhausted = False
+                break
+            last_seen = index
+            reported = self.start is None or index >= self.start
             if not required <= bundle.keys():
-                if incomplete is not None:
+                if incomplete is not None and reported:
                     incomplete.append(index)
                 continue
             image_message = bundle.get(image_topic) if image_topic else None
@@ -319,7 +473,52 @@ class Replay:
             result = pipeline.process(frame, detections, tracks, embeddings, faces, swap=swap)
             if adapter is not None:
                 adapter.observe(result)
-            yield result, image_message
+            reported_any = reported_any or reported
+            yield result, image_message, bundle[TOPIC_DECISION], reported
+        if self.start is not None and not reported_any and exhausted:
+            raise ReplayError(
+                f"--start {self.start}: beyond the session, whose last frame is {last_seen}"
+                if last_seen is not None
+                else f"--start {self.start}: no recorded frame from there on"
+            )
+        if self.end is not None and exhausted and last_seen is not None and last_seen < self.end - 1:
+            raise ReplayError(f"--end {self.end}: beyond the session, whose last frame is {last_seen}")
+
+    def _restore(self, pipeline: Pipeline, origin: _Snapshot, swaps: dict[int, WeightSwap]) -> None:
+        """The follower's state after `origin.frame`, and the weights in force then (the last recorded swap at or
+        before it: its re-calibration is in the snapshot already, its weights go to an extractor that runs)."""
+        pipeline.follower.state, pipeline.follower.selected = codec.state_from_pb(origin.message)
+        in_force = [swaps[frame] for frame in sorted(swaps) if frame <= origin.frame]
+        if in_force and "extractor" in pipeline.__dict__:  # loaded: this replay computes the embeddings
+            extractor = pipeline.extractor
+            if not hasattr(extractor, "swap_weights"):
+                raise ReplayError(
+                    f"extractor {pipeline.config.extractor.model}: only the torch backend takes new weights"
+                )
+            extractor.swap_weights(in_force[-1].checkpoint, in_force[-1].weights_sha256)
+
+    def _warm_baseline(self, pipeline: Pipeline, last: int, swaps: dict[int, WeightSwap]) -> None:
+        """The MOT-only baseline's state after frame `last`: no snapshot holds it, so it is stepped over the recorded
+        tracks, embeddings and faces from the session's first frame (a decision stage's work only)."""
+        baseline = pipeline.baseline
+        assert baseline is not None
+        info = self.session.session
+        width, height = int(info["width"]), int(info["height"])
+        placeholders = _Placeholders()
+        topics = [TOPIC_TRACKS, TOPIC_EMBEDDINGS] + ([TOPIC_FACES] if self.session.count(TOPIC_FACES) else [])
+        for index, stamp, bundle in self.session.frames(topics):
+            if index > last:
+                break
+            if TOPIC_TRACKS not in bundle or TOPIC_EMBEDDINGS not in bundle:
+                continue
+            swap = swaps.get(index)
+            if swap is not None and swap.recalibration is not None:
+                baseline.state = CarpeId.recalibrate(baseline.state, swap.recalibration)
+            tracks = codec.tracks_from_pb(bundle[TOPIC_TRACKS])
+            faces = self._faces(bundle, pipeline)
+            evidence = NO_FACES if faces is None else face_evidence(faces, tracks, pipeline.target_name)
+            frame = placeholders.frame(index, stamp, width, height)
+            baseline.step(frame, tracks, codec.embeddings_from_pb(bundle[TOPIC_EMBEDDINGS]), evidence)
 
     def _faces(self, bundle: dict[str, Any], pipeline: Pipeline) -> Faces | None | object:
         if self.plan.faces == "recompute":
@@ -343,25 +542,39 @@ class Replay:
         progress: bool = False,
         max_frames: int | None = None,
     ) -> ReplaySummary:
-        """Replay every frame (or the first `max_frames`); write the output session to `out` (renamed into
-        place at the end), compare with the recorded decisions when `verify`."""
+        """Replay every frame of the range (or its first `max_frames`); write the output session to `out` (renamed
+        into place at the end), compare with the recorded decisions when `verify`."""
         from tqdm import tqdm
 
         summary = ReplaySummary(self.plan)
-        recorded = {d.frame: (d, event) for d, event in self.session.decisions()} if verify else None
         try:
             with ExitStack() as stack:
                 pipeline = self.build_pipeline(stack)
                 writer = self._writer(Path(out), stack, pipeline) if out is not None else None
+                if writer is None and self.start is not None:
+                    pipeline.baseline = None  # only an output shows it: a range without one need not rebuild it
                 total = self.session.count(TOPIC_DECISION)
+                if self.end is not None:
+                    total = min(total, self.end)
+                total = max(0, total - (self.start or 0))
                 if max_frames is not None:
                     total = min(total, max_frames)
                 bar = stack.enter_context(tqdm(total=total, unit="frame", disable=not progress, desc="carpe replay"))
                 adapter = stack.enter_context(self.adapter_factory(pipeline)) if self.adapter_factory else None
-                results = self.results(
-                    pipeline, with_output=writer is not None, incomplete=summary.incomplete_frames, adapter=adapter
-                )
-                for result, image_message in itertools.islice(results, max_frames):
+                replayed = self._replay(pipeline, writer is not None, summary.incomplete_frames, adapter)
+                before = None  # (frame, stamp, state, selected) after the last frame before the range
+                for result, image_message, recorded, reported in replayed:
+                    if not reported:
+                        frame = result.frame
+                        before = (frame.index, frame.stamp_ns, result.state, result.selected)
+                        continue
+                    if max_frames is not None and summary.frames >= max_frames:
+                        break
+                    if writer is not None and summary.frames == 0:
+                        origin = self._run_origin  # the snapshot the replay started from, if any
+                        if before is None and origin is not None:
+                            before = (origin.frame, origin.stamp_ns, *codec.state_from_pb(origin.message))
+                        self._write_start(writer, result.frame.index, before)
                     record = result.decision.to_json_dict()
                     summary.decisions.append(record)
                     summary.events[result.event] = summary.events.get(result.event, 0) + 1
@@ -370,9 +583,10 @@ class Replay:
                         summary.swaps.append((result.frame.index, result.swap.weights_sha256))
                     if writer is not None:
                         writer.write_frame(result, image=image_message)
-                    if recorded is not None:
-                        self._compare(summary, recorded[result.frame.index], result)
+                    if verify:
+                        self._compare(summary, codec.decision_from_pb(recorded), result)
                     bar.update(1)
+                replayed.close()
                 if writer is not None:
                     writer.close("end of session")
         except OutputExistsError:
@@ -382,6 +596,20 @@ class Replay:
         if writer is not None:
             summary.out = Path(out)
         return summary
+
+    def _write_start(self, writer: SessionWriter, first: int, before: tuple | None) -> None:
+        """Before a range's first frame in its output: the weights in force (the last recorded swap before it) and
+        the state snapshot after the frame before it (reason "resume"), so that the output replays on its own."""
+        if self.applies_recorded_swaps and self.adapter_factory is None:
+            earlier = {frame: swap for frame, swap in self.session.swaps().items() if frame < first}
+            if earlier:
+                stamps = {int(m.frame): int(m.stamp_ns) for _, _, m in self.session.messages([TOPIC_SWAP])}
+                frame = max(earlier)
+                writer.write_swap(earlier[frame], stamps[frame])
+        if before is not None:
+            frame, stamp, state, selected = before
+            message = codec.state_to_pb(state, selected, frame, stamp, "resume")
+            writer.write_message(TOPIC_STATE, message, stamp, frame)
 
     @staticmethod
     def _compare(summary: ReplaySummary, recorded: tuple[Decision, str], result: FrameResult) -> None:
@@ -399,9 +627,26 @@ class Replay:
             }
 
     def lineage(self) -> dict[str, str]:
+        paths = getattr(self.session, "paths", (self.session.path,))  # a split session's every part
         return {
             "input": self.session.path.name,
             "input_sha256": models.sha256_of(self.session.path),
+            **(
+                {
+                    "input_parts": json.dumps([p.name for p in paths]),
+                    "input_parts_sha256": json.dumps([models.sha256_of(p) for p in paths]),
+                }
+                if len(paths) > 1
+                else {}
+            ),
+            **(
+                {
+                    "start": "" if self.start is None else str(self.start),
+                    "end": "" if self.end is None else str(self.end),
+                }
+                if self.start is not None or self.end is not None
+                else {}
+            ),
             "overrides": json.dumps(self.overrides),
             "changes": json.dumps({k: [a, b] for k, (a, b) in self.plan.changes.items()}, sort_keys=True),
             "replayed_from": self.plan.from_stage,
@@ -416,7 +661,7 @@ class Replay:
     def _writer(self, out: Path, stack: ExitStack, pipeline: Pipeline) -> SessionWriter:
         if out.exists():
             raise ReplayError(f"{out} exists: choose another name (a replay never overwrites)")
-        if out.resolve() == self.session.path.resolve():
+        if any(out.resolve() == path.resolve() for path in getattr(self.session, "paths", (self.session.path,))):
             raise ReplayError("--out must not be the input session")
         if not out.parent.is_dir():
             raise ReplayError(f"cannot write {out}: folder {out.parent} does not exist")

@@ -335,29 +335,57 @@ def test_a_killed_writer_leaves_a_prefix_that_recovers(session: Session, tmp_pat
     assert report.bytes_read == len(data) and not report.complete_input
 
 
-def test_a_corrupt_chunk_is_dropped_and_reading_stops_there(session: Session, tmp_path: Path) -> None:
+def all_but(session: Session, lost: int) -> list[MessageTuple]:
+    """The session's messages in file order, without those of chunk `lost`."""
+    topics = {channel.id: channel.topic for channel in session.full.summary.channels.values()}
+    return [
+        (topics[m.channel_id], m.log_time, m.publish_time, m.sequence, m.data)
+        for k, (_, records) in enumerate(session.chunks)
+        if k != lost
+        for m in records
+        if isinstance(m, Message)
+    ]
+
+
+@pytest.mark.parametrize("summary", ["intact", "cut"])
+def test_a_corrupt_chunk_is_skipped_and_reading_carries_on(session: Session, tmp_path: Path, summary: str) -> None:
     index = session.chunks[2][0]
     # Inside the compressed data: record prefix (9), times, size, CRC (28), compression name, data length (8).
     data_start = index.chunk_start_offset + 9 + 28 + 4 + len(index.compression) + 8
     damaged = bytearray(session.data)
     damaged[data_start + index.compressed_size // 2] ^= 0xFF
+    if summary == "cut":  # no summary to find the next chunk by: its own length says where it ends
+        damaged = damaged[: session.footer_start]
     report, got = recover_bytes(bytes(damaged), tmp_path, "corrupt")
-    want = expected(session, index.chunk_start_offset)
-    assert_recovered(report, got, want, session, "corrupt chunk")
-    assert (report.chunks, report.chunks_dropped) == (2, 1)
-    assert report.bytes_read == index.chunk_start_offset and not report.complete_input
-    assert "carpe.halfway" not in [name for name, _ in got.metadata]  # after the damage: not trusted
-    assert report.damage == "one corrupt chunk and everything after it"
+    assert got.messages == all_but(session, 2)
+    assert got.metadata == session.full.metadata and got.attachments == session.full.attachments
+    assert (report.chunks, report.chunks_dropped) == (len(session.chunks) - 1, 1)
+    assert (report.schemas, report.channels, report.messages) == (2, 3, len(got.messages))
+    assert report.skipped == ((index.chunk_start_offset, session.chunk_end(index), "chunk"),)
+    assert report.complete_input == (summary == "intact") and report.bytes_read == len(damaged)
+    assert report.damage == "" and report.frames_lost == ()  # not a carpe session: no decision channel
+    assert "; skipped 1 damaged chunk (" in report.describe()
 
 
-def test_a_corrupt_attachment_stops_reading(session: Session, tmp_path: Path) -> None:
+def test_a_corrupt_attachment_is_skipped(session: Session, tmp_path: Path) -> None:
     attachment = session.full.summary.attachment_indexes[0]
     damaged = bytearray(session.data)
     damaged[attachment.offset + attachment.length - 100] ^= 0x01  # in its data: only its CRC can tell
-    report, got = recover_bytes(bytes(damaged), tmp_path, "attachment")
-    assert_recovered(report, got, expected(session, attachment.offset), session, "corrupt attachment")
-    assert report.bytes_read == attachment.offset and report.attachments == 0 and report.metadata == 1
-    assert report.damage == "one corrupt attachment and everything after it"
+    report, got = recover_bytes(bytes(damaged[: session.footer_start]), tmp_path, "attachment")
+    assert got.messages == session.full.messages and got.metadata == session.full.metadata
+    assert report.attachments == 0 and report.metadata == 2 and report.chunks == len(session.chunks)
+    assert report.skipped == ((attachment.offset, attachment.offset + attachment.length, "attachment"),)
+    assert "skipped 1 damaged attachment" in report.describe()
+
+
+def test_a_zeroed_range_without_a_summary_is_skipped_by_scanning(session: Session, tmp_path: Path) -> None:
+    index = session.chunks[3][0]
+    damaged = bytearray(session.data[: session.footer_start])
+    damaged[index.chunk_start_offset : index.chunk_start_offset + 64] = bytes(64)  # the chunk's prefix too
+    report, got = recover_bytes(bytes(damaged), tmp_path, "zeroed")
+    assert got.messages == all_but(session, 3)
+    assert report.skipped == ((index.chunk_start_offset, session.chunks[4][0].chunk_start_offset, "unreadable"),)
+    assert report.chunks == len(session.chunks) - 1 and report.damage == ""
 
 
 @pytest.mark.parametrize("garbage", ["random", "zeros"])
