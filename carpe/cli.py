@@ -12,6 +12,7 @@ usage errors keep exit 2; anything else is a bug in carpe and is shown with its 
 from __future__ import annotations
 
 import dataclasses
+import functools
 import json
 import os
 import sys
@@ -62,33 +63,24 @@ class RunParts:
     after: tuple[Callable[[Any], None], ...] = ()  # called with the RunSummary of a complete run
 
 
+# The loaded plugins' extensions, filled once by load_plugins (None until then).
+_EXTENSIONS: list[Extension] | None = None
+
+
 def extended(command: str, values: Mapping[str, Any], parts: Any) -> Any:
     """`parts` after every loaded extension of `command` has applied its option values."""
-    for extension in _loaded().extensions:
+    for extension in _EXTENSIONS or ():
         if extension.command == command:
             parts = extension.apply(values, parts)
     return parts
 
 
-class _Loaded:
-    def __init__(self) -> None:
-        self.plugins: list[tuple[str, Plugin]] = []
-        self.extensions: list[Extension] = []
-        self.done = False
-
-
-_LOADED = _Loaded()
-
-
-def _loaded() -> _Loaded:
-    return _LOADED
-
-
 def load_plugins(group: click.Group) -> None:
     """Add the commands and extensions of every registered plugin to `group`, once, in entry-point name order."""
-    if _LOADED.done:
+    global _EXTENSIONS
+    if _EXTENSIONS is not None:
         return
-    _LOADED.done = True
+    _EXTENSIONS = []
     points = sorted(entry_points(group=PLUGIN_GROUP), key=lambda p: p.name)
     if not points:  # e.g. an install from before the entry points, or a stale carpe.egg-info on sys.path
         raise click.ClickException(
@@ -97,13 +89,12 @@ def load_plugins(group: click.Group) -> None:
         )
     for point in points:
         plugin = point.load()
-        _LOADED.plugins.append((point.name, plugin))
         for command in plugin.commands:
             if command.name in group.commands:
                 raise RuntimeError(f"plugin {point.name!r}: command {command.name!r} is already registered")
             group.add_command(command)
-        _LOADED.extensions.extend(plugin.extensions)
-    for extension in _LOADED.extensions:
+        _EXTENSIONS.extend(plugin.extensions)
+    for extension in _EXTENSIONS:
         target = group.commands.get(extension.command)
         if target is None:
             raise RuntimeError(f"an extension adds options to {extension.command!r}, which no plugin registers")
@@ -113,7 +104,6 @@ def load_plugins(group: click.Group) -> None:
 def one_line_errors(function):
     """A command body whose user-facing errors become one `Error: ...` line (exit 1); CARPE_DEBUG=1 shows the
     traceback instead. Anything else propagates to the group, which calls it a bug."""
-    import functools
 
     @functools.wraps(function)
     def wrapper(*args, **kwargs):
