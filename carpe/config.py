@@ -46,7 +46,9 @@ class TrackerConfig:
 @dataclass(frozen=True)
 class ExtractorConfig:
     model: str = "osnet_x0_25_msmt17"
-    backend: str = "torch"  # "torch" (trainable module, batched) or "onnx"
+    # "int8" (the weights quantized with onnxruntime's tools: ~3x faster, README "Speed"), "torch" (the module
+    # itself, trainable) or "onnx" (the registry's ONNX export of the model)
+    backend: str = "int8"
     batch_size: int = 16
     # One intra-op thread: on 2 cores a batch of ~7 crops runs faster on one thread than on two (measured
     # in benchmarks/pipeline_speed.py), and the other core is left to the prefetching detector.
@@ -55,6 +57,9 @@ class ExtractorConfig:
     # A weights file to use instead of the registry's file for `model` (torch backend): an OSNet x0.25
     # checkpoint, e.g. one written by `carpe adapt`. Read with torch.load(weights_only=True), keys checked.
     weights: str = ""
+    # int8: the MOT17 sequence folders (gt/gt.txt + img1/) whose person crops calibrate the quantization, comma-
+    # separated; "" = MOT17-02 and MOT17-04 of the data folder (CARPE_DATA). Never a sequence figures are measured on.
+    calibration: str = ""
 
 
 @dataclass(frozen=True)
@@ -156,6 +161,12 @@ class ReidConfig:
     head_switch: bool = True
     # A blacklisted ID is not blocked while both models call it the target (below lambda_d, head sure).
     head_unblocks: bool = True
+    # --- what gets embedded (the extractor is most of a frame's time) ---
+    # While the target is kept in view with no candidate waiting, the others in view are embedded only every N
+    # frames (track id + frame index divisible by N: their blacklist looks and the head's negatives come at that
+    # rate); whenever the target is missing or re-identification is under way, every track is. 0 = every track
+    # every frame (the paper). Sessions record which tracks were embedded.
+    embed_others_every: int = 5
 
 
 PAPER_REID = {
@@ -314,7 +325,7 @@ def config_from_dict(values: dict[str, Any]) -> PipelineConfig:
 # Settings added after sessions were first recorded, with the value that reproduces what a session recorded
 # without them decided. A recorded config holds every setting of its version, so it lacks one only when it
 # predates it: replaying such a session's own variant must still give its recorded decisions.
-LATER_ADDITIONS: dict[str, dict[str, Any]] = {"reid": {"head": False}}
+LATER_ADDITIONS: dict[str, dict[str, Any]] = {"reid": {"head": False, "embed_others_every": 0}}
 
 
 def recorded_config_from_dict(values: dict[str, Any]) -> PipelineConfig:

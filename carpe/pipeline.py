@@ -19,7 +19,7 @@ import numpy as np
 
 from carpe import geometry
 from carpe.config import PipelineConfig
-from carpe.errors import UsageError
+from carpe.errors import InputError, UsageError
 from carpe.fusion import face_evidence
 from carpe.reid.carpe_id import NO_FACES, CarpeId, FaceEvidence, ReidOutcome, ReidState
 from carpe.swap import WeightSwap
@@ -65,7 +65,20 @@ class Follower:
         self.state = ReidState()
         self.selected = False
 
+    def needs(self, tracks: Tracks, frame_index: int, faces: FaceEvidence) -> np.ndarray:
+        """Which of this frame's tracks the next step needs an embedding of (a bool mask; CarpeId.needs). Before
+        the pick, all: the pick may come this frame, and the target model starts from the picked track."""
+        if not self.selected:
+            return np.ones(len(tracks), dtype=bool)
+        if not self.reid.config.enabled and self.state.tracked_id is not None:
+            faces = NO_FACES  # as in step: "MOT only" listens to no face once it follows an ID
+        return self.reid.needs(self.state, tracks.ids, frame_index, faces.target_track)
+
     def step(self, frame: Frame, tracks: Tracks, embeddings: Embeddings, faces: FaceEvidence) -> tuple[Decision, str]:
+        """One frame. `embeddings` must hold (at least) the tracks `needs` names, asked before this step."""
+        wanted = self.needs(tracks, frame.index, faces)
+        view = tracks.only(wanted)
+        vectors = _rows_of(embeddings, view, frame.index)
         if not self.selected:
             if self.target.kind == "face":
                 self.selected = faces.target_track is not None
@@ -76,7 +89,7 @@ class Follower:
                     self.selected = True
         if not self.reid.config.enabled and self.state.tracked_id is not None:
             faces = NO_FACES  # "MOT only": the first ID, whatever faces say later
-        self.state, outcome = self.reid.step(self.state, tracks.ids, tracks.boxes, embeddings.vectors, faces)
+        self.state, outcome = self.reid.step(self.state, view.ids, view.boxes, vectors, faces)
         return self._decision(frame, tracks, outcome), outcome.event
 
     def _decision(self, frame: Frame, tracks: Tracks, outcome: ReidOutcome) -> Decision:
@@ -100,6 +113,25 @@ class Follower:
         )
 
 
+class MissingEmbeddings(InputError):
+    """A decision needs the embedding of a track that was not embedded (reid.embed_others_every)."""
+
+
+def _rows_of(embeddings: Embeddings, view: Tracks, frame_index: int) -> np.ndarray:
+    """The embedding rows of `view`'s tracks, in its order."""
+    if np.array_equal(embeddings.ids, view.ids):
+        return embeddings.vectors
+    row = {int(track_id): index for index, track_id in enumerate(embeddings.ids)}
+    missing = [int(track_id) for track_id in view.ids if int(track_id) not in row]
+    if missing:
+        raise MissingEmbeddings(
+            f"frame {frame_index}: the decision needs the embeddings of track(s) {missing}, which were not computed "
+            "(the recording embedded only what its own decisions needed: reid.embed_others_every); "
+            "replay from the extractor stage (--from-stage extractor) to compute them"
+        )
+    return embeddings.vectors[[row[int(track_id)] for track_id in view.ids]]
+
+
 COMPUTE = object()  # Pipeline.process(faces=COMPUTE): run face recognition as the live pipeline does
 
 
@@ -118,19 +150,24 @@ class Pipeline:
         with_baseline: bool = False,
         lazy: bool = False,
     ) -> None:
-        # Imported here so that `carpe --help` and the maths do not pay for onnxruntime / torch / dlib.
-        from carpe.perception.tracker import ByteTracker
-
         self.config = config
         self.target = target
-        self.tracker = ByteTracker(config.tracker, frame_rate=frame_rate)
+        self.frame_rate = frame_rate
         self.uses_faces = target.kind == "face" or config.faces.enabled
         self.target_name = target.name if target.kind == "face" else None
         self.follower = Follower(config, target, frame_rate)
         self.baseline = Follower(config, target, frame_rate, reid_enabled=False) if with_baseline else None
         self.timings: dict[str, list[float]] = defaultdict(list)
         if not lazy:  # the live pipeline fails at start, not at its first frame, on a missing model or gallery
-            _ = self.detector, self.extractor, self.face_recognizer
+            _ = self.tracker, self.detector, self.extractor, self.face_recognizer
+
+    @cached_property
+    def tracker(self):
+        # Imported and built on first use, so that `carpe --help`, the maths and a replay that reads the recorded
+        # tracks do not pay for scipy.optimize (nor onnxruntime / torch / dlib, see the stages below).
+        from carpe.perception.tracker import ByteTracker
+
+        return ByteTracker(self.config.tracker, frame_rate=self.frame_rate)
 
     @cached_property
     def detector(self):
@@ -201,9 +238,7 @@ class Pipeline:
         if tracks is None:
             tracks = self.tracker.update(detections)
         t2 = clock()
-        if embeddings is None:
-            embeddings = self.extractor.extract(frame, tracks)
-        t3 = clock()
+        # Faces before embeddings: a recognised target face names a track the re-identifier needs.
         if faces is COMPUTE:
             ran = self.uses_faces and frame.index % self.config.faces.every_n_frames == 0
             faces = self.face_recognizer.recognize(frame) if ran else None
@@ -211,6 +246,9 @@ class Pipeline:
         evidence = face_evidence(faces, tracks, self.target_name) if faces is not None else NO_FACES
         if faces is None:
             faces = Faces.empty(frame.index)
+        t3 = clock()
+        if embeddings is None:
+            embeddings = self.extractor.extract(frame, tracks.only(self.needs(tracks, frame.index, evidence)))
         t4 = clock()
         decision, event = self.follower.step(frame, tracks, embeddings, evidence)
         baseline = None
@@ -219,8 +257,8 @@ class Pipeline:
         t5 = clock()
         for stage, seconds in (
             ("tracker", t2 - t1),
-            ("extractor", t3 - t2),
-            ("faces", t4 - t3),
+            ("faces", t3 - t2),
+            ("extractor", t4 - t3),
             ("reid", t5 - t4),
             ("total", t5 - t0),  # the main thread's time per frame (with prefetch, the detector's is hidden)
         ):
@@ -239,6 +277,13 @@ class Pipeline:
             baseline=baseline,
             swap=swap,
         )
+
+    def needs(self, tracks: Tracks, frame_index: int, faces: FaceEvidence) -> np.ndarray:
+        """The tracks to embed this frame (a bool mask): what the follower and the baseline need."""
+        wanted = self.follower.needs(tracks, frame_index, faces)
+        if self.baseline is not None:
+            wanted = wanted | self.baseline.needs(tracks, frame_index, faces)
+        return wanted
 
     def apply_swap(self, swap: WeightSwap) -> None:
         """New extractor weights from now on, and both followers re-calibrated to them. A replay that reads

@@ -12,12 +12,13 @@ from collections.abc import Callable, Iterator, Mapping
 from dataclasses import dataclass
 from importlib.metadata import entry_points
 from pathlib import Path
-from typing import Any
-
-import cv2
+from typing import TYPE_CHECKING, Any
 
 from carpe.errors import InputError, UsageError
 from carpe.types import Frame
+
+if TYPE_CHECKING:  # OpenCV is imported where a source is opened: what only names SourceInfo (the recorder,
+    import cv2  # a replay) does not pay for it
 
 
 class SourceError(InputError):
@@ -37,6 +38,8 @@ class VideoSource:
     """A video file read with OpenCV (FFmpeg backend)."""
 
     def __init__(self, path: str | Path, fps: float | None = None) -> None:
+        import cv2
+
         self.path = Path(path)
         if not self.path.is_file():
             raise SourceError(f"video file not found: {self.path}")
@@ -54,6 +57,8 @@ class VideoSource:
         self.info = SourceInfo(f"video:{self.path.name}", self.fps, first.shape[1], first.shape[0], count or None)
 
     def __iter__(self) -> Iterator[Frame]:
+        import cv2
+
         return _read_capture(cv2.VideoCapture(str(self.path)), self.fps)
 
 
@@ -90,6 +95,8 @@ class CameraSource:
     """A live camera by index. Stamps are index / fps (the nominal rate), not capture wall time."""
 
     def __init__(self, index: int, fps: float | None = None) -> None:
+        import cv2
+
         self.index = index
         capture = cv2.VideoCapture(index)
         if not capture.isOpened():
@@ -103,6 +110,8 @@ class CameraSource:
         self.info = SourceInfo(f"camera:{index}", self.fps, first.shape[1], first.shape[0], None)
 
     def __iter__(self) -> Iterator[Frame]:
+        import cv2
+
         return _read_capture(cv2.VideoCapture(self.index), self.fps)
 
 
@@ -130,6 +139,8 @@ def _read_capture(capture: cv2.VideoCapture, fps: float) -> Iterator[Frame]:
 
 
 def _read_image(path: Path):
+    import cv2
+
     image = cv2.imread(str(path), cv2.IMREAD_COLOR)
     if image is None:
         raise SourceError(f"cannot read image {path}")

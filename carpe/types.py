@@ -120,6 +120,12 @@ class Tracks:
         hits = np.flatnonzero(self.ids == track_id)
         return self.boxes[hits[0]] if len(hits) else None
 
+    def only(self, keep: np.ndarray) -> Tracks:
+        """The tracks where the bool mask `keep` is set (itself when it keeps all)."""
+        if keep.all():
+            return self
+        return Tracks(self.frame_index, self.ids[keep], self.boxes[keep], self.scores[keep])
+
 
 @dataclass(frozen=True)
 class Embeddings:

@@ -14,7 +14,9 @@ from carpe import models
 from carpe.boxes import box_iou
 from carpe.config import ExtractorConfig
 from carpe.errors import ModelError
+from carpe.perception import quantize
 from carpe.perception.extractor import (
+    QuantizedReidExtractor,
     OnnxReidExtractor,
     TorchReidExtractor,
     build_extractor,
@@ -309,7 +311,11 @@ def test_border_and_tiny_boxes_do_not_crash(name: str, frame_and_tracks: tuple[F
     embeddings = extractor.extract(frame, tracks)
     assert embeddings.vectors.shape == (7, extractor.dim) and embeddings.ids.tolist() == list(range(1, 8))
     np.testing.assert_allclose(np.linalg.norm(embeddings.vectors, axis=1), 1, atol=1e-5)
-    assert embeddings.weights_hash == models.entry(name).sha256
+    if isinstance(extractor, QuantizedReidExtractor):  # the int8 model is named after its float weights
+        calibration = quantize.calibration_crops(extractor.config.calibration)
+        assert embeddings.weights_hash == quantize.int8_name(models.entry(name).sha256, calibration)
+    else:
+        assert embeddings.weights_hash == models.entry(name).sha256
     empty = extractor.extract(frame, Tracks(frame.index, [], np.zeros((0, 4)), []))
     assert empty.vectors.shape == (0, extractor.dim) and len(empty) == 0
 
@@ -379,7 +385,8 @@ def test_preprocessing_is_torchreid_and_omz(frame_and_tracks: tuple[Frame, Track
 def test_build_extractor_maps_registry_names() -> None:
     require("osnet_x0_25_msmt17")
     onnx_path = require("osnet_x0_25_msmt17_onnx")
-    assert isinstance(build_extractor(ExtractorConfig()), TorchReidExtractor)
+    assert isinstance(build_extractor(ExtractorConfig()), QuantizedReidExtractor)
+    assert isinstance(build_extractor(ExtractorConfig(backend="torch")), TorchReidExtractor)
     mapped = build_extractor(ExtractorConfig(backend="onnx"))
     assert isinstance(mapped, OnnxReidExtractor) and mapped.model_path == onnx_path and mapped.dim == 512
     assert mapped.weights_hash == models.entry("osnet_x0_25_msmt17_onnx").sha256

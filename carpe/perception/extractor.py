@@ -1,7 +1,10 @@
 """Appearance embeddings of tracked people: crop each track's box, resize to 256 x 128, embed.
 
-Two backends with one interface (`extract(frame, tracks) -> Embeddings`, `dim`, `weights_hash`):
+Three backends with one interface (`extract(frame, tracks) -> Embeddings`, `dim`, `weights_hash`):
 
+* `QuantizedReidExtractor` (the default, `backend = "int8"`): the OSNet weights exported to ONNX and
+  statically quantized to int8 (carpe.perception.quantize), on onnxruntime; about 3x the torch module's speed
+  at the same separation of people (README, "Speed").
 * `TorchReidExtractor`: the OSNet torch module (trainable, batched).
 * `OnnxReidExtractor`: onnxruntime, for torchreid-style exports (NCHW RGB, ImageNet mean/std) and the
   Intel OMZ re-ID models (NHWC BGR 0..255); the layout is read from the model's input shape.
@@ -171,7 +174,46 @@ class OnnxReidExtractor(_Extractor):
         return np.concatenate(out)
 
 
-def build_extractor(config: ExtractorConfig) -> TorchReidExtractor | OnnxReidExtractor:
+class QuantizedReidExtractor(_Extractor):
+    """OSNet x0.25 weights (the registry's .pth, `config.weights`, or a swap's checkpoint) quantized to int8 with
+    the calibration crops of `config.calibration` and run on onnxruntime, batched by `config.batch_size`.
+
+    `model_path` is the float weights file (what online adaptation fine-tunes); `weights_hash` names the int8
+    model: the float weights' sha256, the recipe and the calibration crops (see quantize.int8_name).
+    """
+
+    def __init__(self, config: ExtractorConfig, model_path: Path | None = None):
+        from carpe.perception import quantize
+
+        self.config = config
+        self.model_path = Path(model_path) if model_path is not None else models.resolve(config.model)
+        self._calibration = quantize.calibration_crops(config.calibration)
+        source_hash = models.sha256_of(self.model_path)
+        self._load(quantize.cached_int8(self.model_path, source_hash, self._calibration), source_hash)
+        self.dim = int(self._embed([np.zeros((CROP_HEIGHT, CROP_WIDTH, 3), np.uint8)]).shape[1])
+
+    def _load(self, int8_model: bytes, source_hash: str) -> None:
+        from carpe.perception import quantize
+
+        self.session = cpu_session(int8_model, self.config.threads)
+        self.weights_hash = quantize.int8_name(source_hash, self._calibration)
+
+    def swap_weights(self, checkpoint: bytes, weights_hash: str) -> None:
+        """New OSNet x0.25 weights (an online adaptation swap), quantized with the same calibration crops."""
+        from carpe.perception import quantize
+
+        model = load_osnet_x0_25(checkpoint).eval()
+        self._load(quantize.quantize_osnet(quantize.export_onnx(model), self._calibration.crops), weights_hash)
+
+    def _embed(self, crops: list[np.ndarray]) -> np.ndarray:
+        batch = max(1, self.config.batch_size)
+        out = []
+        for start in range(0, len(crops), batch):
+            out.append(self.session.run(None, {"input": osnet_input(crops[start : start + batch])})[0])
+        return np.concatenate(out)
+
+
+def build_extractor(config: ExtractorConfig) -> TorchReidExtractor | OnnxReidExtractor | QuantizedReidExtractor:
     """The extractor for `config.model` (a registry name).
 
     `.onnx` models run on onnxruntime. `.pth` models run on torch, unless `config.backend == "onnx"`: then
@@ -179,19 +221,22 @@ def build_extractor(config: ExtractorConfig) -> TorchReidExtractor | OnnxReidExt
     weights than `osnet_x0_25_msmt17.pth` (measured cosine ~0.5 between their embeddings), so the two
     backends are not interchangeable; `weights_hash` tells their embeddings apart.
     """
-    if config.backend not in ("torch", "onnx"):
-        raise UsageError(f"ExtractorConfig.backend must be 'torch' or 'onnx', got {config.backend!r}")
+    if config.backend not in ("int8", "torch", "onnx"):
+        raise UsageError(f"ExtractorConfig.backend must be 'int8', 'torch' or 'onnx', got {config.backend!r}")
     if config.weights and not Path(config.weights).is_file():
         raise UsageError(f"extractor.weights: no file {config.weights}")
-    if config.weights and config.backend != "torch":
-        raise UsageError("extractor.weights is an OSNet checkpoint for the torch backend")
+    if config.weights and config.backend == "onnx":
+        raise UsageError("extractor.weights is an OSNet checkpoint for the int8 and torch backends")
     model = models.entry(config.model)
     if model.filename.endswith(".onnx"):
-        return OnnxReidExtractor(config)
+        return OnnxReidExtractor(config)  # an ONNX file is run as it is, whatever the backend
     if not model.filename.endswith(".pth"):
         raise ModelError(f"re-ID model {config.model!r} ({model.filename}) is neither .pth nor .onnx")
+    weights = Path(config.weights) if config.weights else None
+    if config.backend == "int8":
+        return QuantizedReidExtractor(config, weights)
     if config.backend == "torch":
-        return TorchReidExtractor(config, Path(config.weights) if config.weights else None)
+        return TorchReidExtractor(config, weights)
     onnx_name = f"{config.model}_onnx"
     if onnx_name not in models.REGISTRY:
         raise models.ModelError(f"no ONNX version of {config.model!r} in the registry (looked for {onnx_name!r})")

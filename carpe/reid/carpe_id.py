@@ -190,6 +190,8 @@ class CarpeId:
             raise UsageError("reid.head_alpha must be > 0 (the ridge system is singular without it)")
         if config.head_drop_frames < 0 or config.sure_confirm_frames < 1:
             raise UsageError("reid.head_drop_frames must be >= 0 (0 = off), reid.sure_confirm_frames >= 1")
+        if config.embed_others_every < 0:
+            raise UsageError("reid.embed_others_every must be >= 0 (0 = every track every frame)")
         self.config = config
 
     # -- public API ---------------------------------------------------------------------------------
@@ -229,6 +231,20 @@ class CarpeId:
             head=EMPTY_HEAD,
             head_strikes=0,
         )
+
+    def needs(self, state: ReidState, ids: np.ndarray, frame_index: int, face_target: int | None = None) -> np.ndarray:
+        """Which of a frame's tracks (`ids`) the next step can use an embedding of, from the state before it: a
+        bool mask (reid.embed_others_every). Every track, unless the target is kept in view with no candidate
+        waiting: then the target, the track a recognised target face is on, and each other track every N frames.
+        "MOT only" (enabled = False) never re-identifies: it needs the kept track alone."""
+        every = self.config.embed_others_every
+        tracked = state.tracked_id
+        if not self.config.enabled:
+            return (ids == tracked) | (ids == face_target) if face_target is not None else ids == tracked
+        if every <= 0 or tracked is None or state.pending_id is not None or not np.any(ids == tracked):
+            return np.ones(len(ids), dtype=bool)
+        mask = (ids == tracked) | ((ids + frame_index) % every == 0)
+        return mask | (ids == face_target) if face_target is not None else mask
 
     def distances(self, state: ReidState, vectors: np.ndarray) -> np.ndarray:
         """Eq. (1) distance of each row of `vectors` to the target model (inf before the model exists)."""

@@ -118,17 +118,42 @@ def unit_rows(vectors: np.ndarray) -> np.ndarray:
 
 
 @functools.cache
-def _blas():
-    from threadpoolctl import ThreadpoolController  # found once: it scans the loaded libraries
+def _blas_libraries() -> tuple:
+    """The BLAS libraries loaded when the head first runs (threadpoolctl's controllers of them), found once: finding
+    them scans the loaded libraries."""
+    from threadpoolctl import ThreadpoolController
 
-    return ThreadpoolController()
+    return tuple(ThreadpoolController().select(user_api="blas").lib_controllers)
 
 
-def one_blas_thread():
+class _OneBlasThread:
+    """What `ThreadpoolController().limit(limits=1, user_api="blas")` does, without its per-call bookkeeping (it
+    reads every library's full info twice a call): each BLAS library that runs on more than one thread is set to
+    one on entry and back to its count on exit; one already on one thread is left alone."""
+
+    __slots__ = ("_restore",)
+
+    def __enter__(self) -> _OneBlasThread:
+        restore = []
+        for library in _blas_libraries():
+            threads = library.get_num_threads()
+            if threads != 1:
+                library.set_num_threads(1)
+                restore.append((library, threads))
+        self._restore = restore
+        return self
+
+    def __exit__(self, *_: object) -> None:
+        for library, threads in reversed(self._restore):
+            library.set_num_threads(threads)
+
+
+def one_blas_thread() -> _OneBlasThread:
     """A context in which BLAS and LAPACK run on one thread. OpenBLAS splits a product's sums among its threads,
     so the head's weights (and every decision after them) would depend on the thread count; on one thread they
-    are the same bits with 1 or 2 threads configured (tested). About 10 us a call."""
-    return _blas().limit(limits=1, user_api="blas")
+    are the same bits with 1 or 2 threads configured (tested). A few microseconds a call (none to change when the
+    caller holds one already, as a decision-only replay does)."""
+    return _OneBlasThread()
 
 
 def scores(head: HeadState, units: np.ndarray) -> np.ndarray:
@@ -188,9 +213,9 @@ def learn(
     if len(negatives):
         neg_short, neg_long, neg_seen = _push(neg_short, neg_long, neg_seen, negatives, short, long, _SALT[0])
     arrays = [_readonly(a) for a in (pos_short, neg_short, pos_long, neg_long)]
-    pos = _stack(arrays[0], arrays[2])
-    neg = _stack(arrays[1], arrays[3])
-    weights = fit(pos, neg, alpha) if len(pos) >= min_samples and len(neg) >= min_samples else None
+    n_pos, n_neg = len(pos_short) + len(pos_long), len(neg_short) + len(neg_long)
+    # fit(pos_short + pos_long, neg_short + neg_long), with the rows copied once, straight into the system
+    weights = _fit((arrays[0], arrays[2]), (arrays[1], arrays[3]), alpha) if min(n_pos, n_neg) >= min_samples else None
     return HeadState(*arrays, pos_seen=pos_seen, neg_seen=neg_seen, weights=weights)
 
 
@@ -202,26 +227,38 @@ def fit(positives: np.ndarray, negatives: np.ndarray, alpha: float) -> np.ndarra
     solution w = X^T (X X^T + alpha C^-1)^-1 y solves an N x N system (N <= 4 * 80 samples) instead of a
     D x D one (D = 512). float64 throughout.
     """
-    x = np.concatenate([positives, negatives]).astype(np.float64)
-    x = np.concatenate([x, np.ones((len(x), 1))], axis=1)
-    n_pos, n_neg = len(positives), len(negatives)
-    y = np.concatenate([np.ones(n_pos), np.zeros(n_neg)])
-    weight = np.concatenate(
-        [np.full(n_pos, (n_pos + n_neg) / (2.0 * n_pos)), np.full(n_neg, (n_pos + n_neg) / (2.0 * n_neg))]
-    )
+    return _fit((positives,), (negatives,), alpha)
+
+
+def _fit(positives: tuple[np.ndarray, ...], negatives: tuple[np.ndarray, ...], alpha: float) -> np.ndarray:
+    """`fit` of the rows of `positives` (one after the other) against those of `negatives`.
+
+    The same operations on the same values as `fit` always did, so the same bits: X = [x, 1] (float64, C order)
+    is filled in place rather than concatenated twice (each row converted to float64, which is exact), and the
+    ridge term alpha / c_i is added to the diagonal of X X^T label by label (c_i is one value per label, so each
+    element gets the same float64 division and addition as from the per-row arrays before)."""
+    parts = [rows for rows in (*positives, *negatives) if len(rows)]
+    n_pos = sum(len(rows) for rows in positives)
+    n = n_pos + sum(len(rows) for rows in negatives)
+    n_neg = n - n_pos
+    dim = parts[0].shape[1]
+    x = np.empty((n, dim + 1))
+    start = 0
+    for rows in parts:
+        x[start : start + len(rows), :dim] = rows
+        start += len(rows)
+    x[:, dim] = 1.0
+    y = np.zeros(n)
+    y[:n_pos] = 1.0
     with one_blas_thread():
-        gram = x @ x.T
-        gram[np.diag_indices_from(gram)] += alpha / weight
+        gram = x @ x.T  # numpy's syrk path for a matrix times its own transpose, as before
+        diagonal = gram.reshape(-1)[:: n + 1]  # a view of the diagonal (gram is C-contiguous)
+        if n_pos:
+            diagonal[:n_pos] += alpha / ((n_pos + n_neg) / (2.0 * n_pos))
+        if n_neg:
+            diagonal[n_pos:] += alpha / ((n_pos + n_neg) / (2.0 * n_neg))
         dual = np.linalg.solve(gram, y)
         return _readonly(x.T @ dual)
-
-
-def _stack(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    if len(a) == 0:
-        return b
-    if len(b) == 0:
-        return a
-    return np.concatenate([a, b])
 
 
 def _readonly(array: np.ndarray) -> np.ndarray:

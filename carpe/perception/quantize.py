@@ -1,0 +1,236 @@
+"""OSNet x0.25 in int8: the torch module exported to ONNX, then statically quantized with onnxruntime's tools.
+
+Static quantization needs activation ranges, measured by running the float model on calibration crops. The
+crops come from a sequence that no figure of ours is measured on (MOT17-02 and MOT17-04, whose first frames
+ship with the data: `mot17_calibration_crops`), never from PETS09 or TUD-Stadtmitte.
+
+The recipe is fixed (QDQ format, int8 weights per output channel, uint8 activations, MinMax ranges), and
+every step is deterministic on one thread, so the same weights and crops give the same int8 file: a replay
+that re-embeds rebuilds the very model its session names. Adapted weights (an online-adaptation swap) are
+re-quantized with the same crops, so fine-tuning keeps working with the fast path.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import io
+import os
+import sys
+import tempfile
+import warnings
+from collections.abc import Iterable, Iterator
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from carpe import models
+from carpe.errors import EnvironmentProblem, InputError
+from carpe.files import atomic_output
+
+# Changes whenever the exported graph or the quantization settings change: part of an int8 model's name.
+RECIPE = "osnet-int8-qdq-minmax-v1"
+CALIBRATION_BATCH = 16
+MIN_CALIBRATION_CROPS = 32
+CALIBRATION_CROPS = 64  # spread evenly over the sequences' crops; more (206) measured no better, and slower
+DEFAULT_CALIBRATION = ("mot17-mini/train/MOT17-02-FRCNN", "mot17-mini/train/MOT17-04-FRCNN")  # in the data folder
+
+
+class CalibrationError(InputError):
+    """The calibration crops cannot be made or read."""
+
+
+def export_onnx(model) -> bytes:
+    """The eval-mode OSNet module (`carpe.perception.osnet.OSNet`) as ONNX bytes: input `input` N x 3 x 256 x 128
+    (any N), output `features` N x 512, the module's `features()`."""
+    import torch
+
+    from carpe.perception.extractor import CROP_HEIGHT, CROP_WIDTH
+
+    class Features(torch.nn.Module):
+        def __init__(self, inner) -> None:
+            super().__init__()
+            self.inner = inner
+
+        def forward(self, x):
+            return self.inner.features(x)
+
+    if model.training:
+        raise RuntimeError("export_onnx: the module is in train mode; call .eval() first")
+    buffer = io.BytesIO()
+    example = torch.zeros(2, 3, CROP_HEIGHT, CROP_WIDTH)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # the TorchScript exporter's deprecation notice: it is the one that
+        # needs no onnxscript and gives a plain, stable graph
+        torch.onnx.export(
+            Features(model).eval(),  # the exporter restores the wrapper's mode, and so its child's, afterwards
+            (example,),
+            buffer,
+            input_names=["input"],
+            output_names=["features"],
+            dynamic_axes={"input": {0: "n"}, "features": {0: "n"}},
+            opset_version=17,
+            dynamo=False,
+        )
+    return buffer.getvalue()
+
+
+def quantize_osnet(float_onnx: bytes, crops: np.ndarray) -> bytes:
+    """int8 ONNX bytes of a float OSNet export, its activation ranges measured on `crops` (N x 256 x 128 x 3
+    BGR uint8)."""
+    try:
+        from onnxruntime.quantization import CalibrationDataReader, QuantFormat, QuantType, quantize_static
+        from onnxruntime.quantization.shape_inference import quant_pre_process
+    except ImportError as error:  # onnxruntime's tools import the `onnx` package, a dependency of carpe
+        raise EnvironmentProblem(f"int8 quantization needs onnxruntime's tools and `onnx`: {error}") from None
+
+    from carpe.perception.extractor import osnet_input
+
+    if len(crops) < MIN_CALIBRATION_CROPS:
+        raise CalibrationError(f"{len(crops)} calibration crops; at least {MIN_CALIBRATION_CROPS} are needed")
+
+    class Crops(CalibrationDataReader):
+        def __init__(self) -> None:
+            self.batches: Iterator[dict[str, np.ndarray]] = iter(
+                {"input": osnet_input(list(crops[start : start + CALIBRATION_BATCH]))}
+                for start in range(0, len(crops), CALIBRATION_BATCH)
+            )
+
+        def get_next(self) -> dict[str, np.ndarray] | None:
+            return next(self.batches, None)
+
+    with tempfile.TemporaryDirectory(prefix="carpe-quantize-") as folder:
+        work = Path(folder)
+        (work / "float.onnx").write_bytes(float_onnx)
+        quant_pre_process(str(work / "float.onnx"), str(work / "prepared.onnx"))
+        quantize_static(
+            str(work / "prepared.onnx"),
+            str(work / "int8.onnx"),
+            Crops(),
+            quant_format=QuantFormat.QDQ,
+            per_channel=True,
+            activation_type=QuantType.QUInt8,
+            weight_type=QuantType.QInt8,
+            extra_options={"CalibTensorRangeSymmetric": False},
+        )
+        return (work / "int8.onnx").read_bytes()
+
+
+@dataclass(frozen=True, eq=False)
+class Calibration:
+    """The crops that calibrate a quantization (N x 256 x 128 x 3 BGR uint8) and their digest."""
+
+    crops: np.ndarray
+    digest: str
+
+
+def data_dir() -> Path:
+    """The data folder: CARPE_DATA, else a `shared/data` beside the project (as models.search_dirs looks)."""
+    if os.environ.get("CARPE_DATA"):
+        return Path(os.environ["CARPE_DATA"])
+    return Path(__file__).resolve().parents[2].parent / "shared" / "data"
+
+
+def calibration_crops(spec: str) -> Calibration:
+    """The calibration set of `extractor.calibration` (MOT17 sequence folders, comma-separated; "" = the
+    default set in the data folder), from the cache once it has been cut: a machine needs the sequences once."""
+    folders = [Path(part.strip()) for part in spec.split(",") if part.strip()]
+    if not folders:
+        folders = [data_dir() / name for name in DEFAULT_CALIBRATION]
+        key = "default-" + "-".join(Path(name).name for name in DEFAULT_CALIBRATION)
+    else:
+        key = hashlib.sha256("\n".join(str(f.resolve()) for f in folders).encode()).hexdigest()[:16]
+    cached = models.cache_dir() / "calibration" / f"{key}-{CALIBRATION_CROPS}.npy"
+    if cached.is_file():
+        try:
+            crops = np.load(cached, allow_pickle=False)
+        except (OSError, ValueError) as error:
+            raise CalibrationError(f"{cached}: unreadable calibration cache ({error}); delete it") from None
+    else:
+        missing = [str(f) for f in folders if not (f / "gt" / "gt.txt").is_file()]
+        if missing:
+            raise CalibrationError(
+                f"extractor.backend=int8 calibrates on MOT17 sequences, and {', '.join(missing)} is not one "
+                "(gt/gt.txt + img1/): set extractor.calibration=DIR[,DIR] or CARPE_DATA, or use extractor.backend=torch"
+            )
+        every = mot17_calibration_crops(folders)
+        crops = every[np.linspace(0, len(every) - 1, min(CALIBRATION_CROPS, len(every))).round().astype(int)]
+        cached.parent.mkdir(parents=True, exist_ok=True)
+        with atomic_output(cached, overwrite=True) as part, open(part, "wb") as handle:
+            np.save(handle, crops, allow_pickle=False)
+    if crops.ndim != 4 or crops.shape[1:] != (256, 128, 3) or crops.dtype != np.uint8:
+        raise CalibrationError(f"{cached}: calibration crops of shape {crops.shape} {crops.dtype}; delete it")
+    return Calibration(crops, crops_digest(crops))
+
+
+def int8_name(source_hash: str, calibration: Calibration) -> str:
+    """What names an int8 model (its embeddings' `weights_hash`): the float weights, the recipe, the calibration
+    crops and the onnxruntime that quantized and runs it."""
+    import onnxruntime
+
+    text = f"{RECIPE}\n{source_hash}\n{calibration.digest}\nonnxruntime {onnxruntime.__version__}"
+    return hashlib.sha256(text.encode()).hexdigest()
+
+
+def cached_int8(model_path: Path, source_hash: str, calibration: Calibration) -> bytes:
+    """The int8 model of an OSNet x0.25 weights file, quantized once per machine and kept in the model cache."""
+    name = int8_name(source_hash, calibration)
+    cached = models.cache_dir() / "int8" / f"osnet_x0_25-{name[:16]}.onnx"
+    if cached.is_file():
+        return cached.read_bytes()
+    from carpe.perception.osnet import load_osnet_x0_25
+
+    print(f"carpe: quantizing {model_path.name} to int8 (once; kept in {cached.parent})", file=sys.stderr)
+    model = export_onnx(load_osnet_x0_25(model_path).eval())
+    int8 = quantize_osnet(model, calibration.crops)
+    cached.parent.mkdir(parents=True, exist_ok=True)
+    with atomic_output(cached, overwrite=True) as part:
+        Path(part).write_bytes(int8)
+    return int8
+
+
+def crops_digest(crops: np.ndarray) -> str:
+    """sha256 of a calibration set (its shape and pixels): part of a cached model's name."""
+    digest = hashlib.sha256(repr((crops.shape, str(crops.dtype))).encode())
+    digest.update(np.ascontiguousarray(crops).tobytes())
+    return digest.hexdigest()
+
+
+def mot17_calibration_crops(
+    sequences: Iterable[Path], min_height: float = 100.0, min_visibility: float = 0.6
+) -> np.ndarray:
+    """Person crops of MOT17 sequences' ground truth (class 1, considered, visible >= min_visibility, at least
+    min_height pixels tall) in every frame whose image is present, in (sequence, frame, id) order: N x 256 x 128
+    x 3 BGR uint8, the extractor's crops."""
+    import cv2
+
+    from carpe.perception.extractor import CROP_HEIGHT, CROP_WIDTH, crop_box
+
+    out: list[np.ndarray] = []
+    for sequence in sequences:
+        gt_file = Path(sequence) / "gt" / "gt.txt"
+        if not gt_file.is_file():
+            raise CalibrationError(f"{sequence}: no gt/gt.txt (expected a MOT17 sequence folder)")
+        try:
+            rows = np.loadtxt(gt_file, delimiter=",", ndmin=2)
+        except ValueError as error:
+            raise CalibrationError(f"{gt_file}: not a MOT17 ground-truth file ({error})") from None
+        if rows.shape[1] < 9:
+            raise CalibrationError(f"{gt_file}: {rows.shape[1]} columns, a MOT17 gt file has 9")
+        keep = (rows[:, 6] == 1) & (rows[:, 7] == 1) & (rows[:, 8] >= min_visibility) & (rows[:, 5] >= min_height)
+        rows = rows[keep]
+        for frame in sorted({int(f) for f in rows[:, 0]}):
+            image_file = Path(sequence) / "img1" / f"{frame:06d}.jpg"
+            if not image_file.is_file():
+                continue  # the gt covers the full sequence; a mini copy holds its first frames
+            image = cv2.imread(str(image_file), cv2.IMREAD_COLOR)
+            if image is None:
+                raise CalibrationError(f"{image_file}: not a readable image")
+            height, width = image.shape[:2]
+            for row in sorted(rows[rows[:, 0] == frame].tolist(), key=lambda r: r[1]):
+                x, y, w, h = row[2:6]
+                x1, y1, x2, y2 = crop_box(np.array([x, y, x + w, y + h]), width, height)
+                out.append(cv2.resize(image[y1:y2, x1:x2], (CROP_WIDTH, CROP_HEIGHT), interpolation=cv2.INTER_LINEAR))
+    if not out:
+        raise CalibrationError("no calibration crops: the sequences hold no visible, tall enough gt person")
+    return np.stack(out)
