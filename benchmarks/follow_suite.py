@@ -13,6 +13,7 @@ looking at the whole suite, so for the head no target here is out of sample: vid
     python benchmarks/follow_suite.py --only default --only "MOT only" --targets 'pets 1\\+19|tud 2'
     python benchmarks/follow_suite.py --variant "k 2.5:reid.threshold_k=2.5" --per-target all --json out/follow/results.json
     python benchmarks/follow_suite.py --markdown     # the summary as a Markdown table, for the README
+    python benchmarks/follow_suite.py --perception extractor.backend=torch   # recorded with other perception
 """
 
 from __future__ import annotations
@@ -38,6 +39,7 @@ from carpe.boxes import iou
 from carpe.config import PAPER_REID, ConfigError, PipelineConfig, apply_overrides, section_overrides
 from carpe.sources import open_source
 from carpe.targets import TargetError, parse_target
+from recorder.format import TOPIC_EMBEDDINGS
 from recorder.session import Session, SessionError
 from replay.engine import Replay, ReplayError
 from replay.groundtruth import Box, load_mot_gt, load_mot_others
@@ -87,6 +89,10 @@ PETS_CLUSTERS: tuple[tuple[int, ...], ...] = ((15, 14, 18, 8),)
 MIN_VISIBLE_S = 2.0  # shorter appearances leave nothing to follow
 PICK_MAX_IOU = 0.3  # a pick is unambiguous when no other person's box overlaps it more than this
 PERCEPTION = ("detector", "tracker", "extractor")  # the sections a recording's stage outputs depend on
+# Recordings embed every track every frame, so that every target and variant can be replayed from them; each
+# replay then uses only the embeddings its own decisions need (reid.embed_others_every), exactly what a live
+# run of it embeds: the int8 extractor's embedding of a crop does not depend on the other crops of its batch.
+RECORD_ALL = "reid.embed_others_every=0"
 
 
 @dataclass(frozen=True)
@@ -101,9 +107,12 @@ class Clip:
     pairs: tuple[tuple[int, ...], ...] = ()
     clusters: tuple[tuple[int, ...], ...] = ()
 
-    @property
-    def session(self) -> Path:
-        return OUT / f"{self.video.parent.name}.mcap"
+    def session(self, perception: Sequence[str] = ()) -> Path:
+        """Where its recording is kept: out/follow/, or a folder named after non-default perception settings."""
+        if not perception:
+            return OUT / f"{self.video.parent.name}.mcap"
+        folder = re.sub(r"[^A-Za-z0-9._=-]+", "_", ",".join(perception))
+        return OUT / folder / f"{self.video.parent.name}.mcap"
 
 
 CLIPS = (
@@ -221,21 +230,32 @@ def make_targets(clip: Clip) -> tuple[list[Target], list[str]]:
 # --- recording -------------------------------------------------------------------------------------------
 
 
-def perception_matches(path: Path) -> str | None:
+def perception_matches(path: Path, perception: Sequence[str] = ()) -> str | None:
     """None when the session at `path` can be reused, else why not."""
     try:
-        recorded = Session(path).config.to_dict()
+        recorded = Session(path).config
     except SessionError as error:
         return str(error)
-    defaults = PipelineConfig().to_dict()
-    changed = [section for section in PERCEPTION if recorded[section] != defaults[section]]
-    return f"its {', '.join(changed)} settings are not the defaults" if changed else None
+    wanted = apply_overrides(PipelineConfig(), list(perception)).to_dict()
+    changed = [section for section in PERCEPTION if recorded.to_dict()[section] != wanted[section]]
+    if recorded.reid.embed_others_every != 0:
+        changed.append("embedding (not every track)")
+    if changed:
+        return f"its {', '.join(changed)} settings are not the wanted ones"
+    # the same settings can name other weights: an int8 model of an older recipe
+    from carpe.perception.extractor import build_extractor
+
+    first = next(iter(Session(path).messages([TOPIC_EMBEDDINGS])), None)
+    if first is not None and first[2].weights_sha256 != build_extractor(recorded.extractor).weights_hash:
+        return "its embeddings come from other extractor weights"
+    return None
 
 
-def ensure_session(clip: Clip, spec: str) -> Path:
-    """The clip's recording, made with the live pipeline unless a reusable one exists."""
-    path = clip.session
-    reason = perception_matches(path) if path.exists() else "none yet"
+def ensure_session(clip: Clip, spec: str, perception: Sequence[str] = ()) -> Path:
+    """The clip's recording (perception: `section.key=value` settings other than the defaults), made with the
+    live pipeline unless a reusable one exists."""
+    path = clip.session(perception)
+    reason = perception_matches(path, perception) if path.exists() else "none yet"
     if reason is None:
         print(f"{clip.name}: reusing {path.relative_to(ROOT)}")
         return path
@@ -244,6 +264,8 @@ def ensure_session(clip: Clip, spec: str) -> Path:
     temporary = path.with_name(f".{path.stem}.recording.mcap")  # a killed run leaves no file that looks complete
     command = [sys.executable, "-m", "carpe.cli", "run", str(clip.video), "--target", spec]
     command += ["--record", str(temporary), "--overwrite", "--quiet"]
+    for setting in [RECORD_ALL, *perception]:
+        command += ["--set", setting]
     started = time.perf_counter()
     done = subprocess.run(command, cwd=ROOT, capture_output=True, text=True)
     if done.returncode != 0:
@@ -284,6 +306,22 @@ def run_job(job: Job) -> Outcome:
     gt = {frame: box for frame, box in gt.items() if frame >= pick}
     decisions = [record for record in summary.decisions if record["frame"] >= pick]
     return Outcome(job.target, job.variant, evaluate(decisions, gt, job.fps, job.num_frames, others=others))
+
+
+def follow_figures(
+    perception: Sequence[str] = (), decision: Sequence[str] = (), workers: int = 2
+) -> tuple[Summary, list[tuple[Target, EvalResult]]]:
+    """The summary of one variant over every target: each clip recorded with `perception` settings, each target
+    replayed with `decision` overrides of the current reid defaults (for benchmarks/pipeline_speed.py)."""
+    targets, _ = all_targets()
+    sessions = {
+        clip.name: ensure_session(clip, next(t.spec for t in targets if t.clip == clip), perception) for clip in CLIPS
+    }
+    outcomes = {
+        (o.target, o.variant): o for o in run_jobs(make_jobs(targets, {"row": list(decision)}, sessions), workers)
+    }
+    scored = scored_results("row", targets, outcomes)
+    return summarise(scored, [t.name for t in targets if outcomes[(t.name, "row")].result is None]), scored
 
 
 def run_jobs(jobs: list[Job], workers: int) -> list[Outcome]:
@@ -572,6 +610,12 @@ def main() -> int:
     parser.add_argument("--per-target", default=DEFAULT_ROW, help="the row whose per-target table is printed, or 'all'")
     parser.add_argument("--json", type=Path, default=None, help="write every (target, variant) result here")
     parser.add_argument("--markdown", action="store_true", help="print the summary as a Markdown table")
+    parser.add_argument(
+        "--perception",
+        action="append",
+        default=[],
+        help="record with this detector/tracker/extractor setting, e.g. extractor.backend=torch (repeatable)",
+    )
     args = parser.parse_args()
     started = time.perf_counter()
 
@@ -589,7 +633,7 @@ def main() -> int:
 
     # Each recording follows its clip's first target whatever --targets says: the perception is the same.
     sessions = {
-        clip.name: ensure_session(clip, next(t.spec for t in everyone if t.clip == clip))
+        clip.name: ensure_session(clip, next(t.spec for t in everyone if t.clip == clip), args.perception)
         for clip in CLIPS
         if any(t.clip == clip for t in targets)
     }

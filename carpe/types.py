@@ -100,7 +100,7 @@ class Tracks:
         scores = _frozen_array(self.scores, np.float32, (), "Tracks.scores")
         if not (len(ids) == len(boxes) == len(scores)):
             raise ValueError("Tracks: ids, boxes and scores differ in length")
-        if len(ids) > 1 and not np.all(np.diff(ids) > 0):
+        if len(ids) > 1 and not (ids[1:] > ids[:-1]).all():  # np.diff(ids) > 0 without its overflow, cheaper
             # A fixed order is part of determinism: every consumer iterates tracks by ascending id.
             order = np.argsort(ids, kind="stable")
             if len(np.unique(ids)) != len(ids):
@@ -189,7 +189,24 @@ class Faces:
 
     @staticmethod
     def empty(frame_index: int) -> Faces:
-        return Faces(frame_index, np.zeros((0, 4)), np.zeros(0), (), np.zeros(0))
+        """No faces (every frame that face recognition skips has these): the same value as
+        `Faces(frame_index, np.zeros((0, 4)), np.zeros(0), (), np.zeros(0))`, with shared read-only arrays and
+        without the checks and copies of __post_init__, which they pass."""
+        faces = object.__new__(Faces)
+        for name, value in (
+            ("frame_index", frame_index),
+            ("boxes", _NO_BOXES),
+            ("scores", _NO_VALUES),
+            ("names", ()),
+            ("distances", _NO_VALUES),
+            ("vectors", None),
+        ):
+            object.__setattr__(faces, name, value)
+        return faces
+
+
+_NO_BOXES = _frozen_array(np.zeros((0, 4)), np.float32, (4,), "Faces.boxes")
+_NO_VALUES = _frozen_array(np.zeros(0), np.float32, (), "Faces.scores")
 
 
 @dataclass(frozen=True)

@@ -4,7 +4,8 @@ Static quantization needs activation ranges, measured by running the float model
 crops come from a sequence that no figure of ours is measured on (MOT17-02 and MOT17-04, whose first frames
 ship with the data: `mot17_calibration_crops`), never from PETS09 or TUD-Stadtmitte.
 
-The recipe is fixed (QDQ format, int8 weights per output channel, uint8 activations, MinMax ranges), and
+The recipe is fixed (QDQ format, int8 weights per output channel, uint8 activations, MinMax ranges, the
+channel gates and the first OSBlock left in float), and
 every step is deterministic on one thread, so the same weights and crops give the same int8 file: a replay
 that re-embeds rebuilds the very model its session names. Adapted weights (an online-adaptation swap) are
 re-quantized with the same crops, so fine-tuning keeps working with the fast path.
@@ -29,7 +30,8 @@ from carpe.errors import EnvironmentProblem, InputError
 from carpe.files import atomic_output
 
 # Changes whenever the exported graph or the quantization settings change: part of an int8 model's name.
-RECIPE = "osnet-int8-qdq-minmax-v1"
+RECIPE = "osnet-int8-qdq-minmax-gates-float-v3"
+FLOAT_PREFIXES = ("/conv2/conv2.0/",)  # the first OSBlock (see quantize_osnet)
 CALIBRATION_BATCH = 16
 MIN_CALIBRATION_CROPS = 32
 CALIBRATION_CROPS = 64  # spread evenly over the sequences' crops; more (206) measured no better, and slower
@@ -111,7 +113,13 @@ def quantize_osnet(float_onnx: bytes, crops: np.ndarray) -> bytes:
             per_channel=True,
             activation_type=QuantType.QUInt8,
             weight_type=QuantType.QInt8,
-            extra_options={"CalibTensorRangeSymmetric": False},
+            # Left in float (FLOAT_PREFIXES, _float_nodes): the channel gates (pool, two 1x1 convs, sigmoid,
+            # product), which rescale every channel of every stream, and the first OSBlock, at the highest
+            # resolution. Mean / 1st-percentile / lowest cosine to the float model's embeddings of PETS gt crops:
+            # all int8 0.980 / 0.916 / 0.880; gates float 0.994 / 0.967 / 0.953; both 0.996 / 0.991 / 0.989.
+            # The first block costs speed (6 crops: 23 -> 54 ms, torch 78 ms), and was chosen on the follow
+            # suite: with the gates alone one PETS target (3+11) went 3.8 % of its frames to another person.
+            nodes_to_exclude=_float_nodes(work / "prepared.onnx"),
         )
         return (work / "int8.onnx").read_bytes()
 
@@ -187,6 +195,21 @@ def cached_int8(model_path: Path, source_hash: str, calibration: Calibration) ->
     with atomic_output(cached, overwrite=True) as part:
         Path(part).write_bytes(int8)
     return int8
+
+
+def _float_nodes(model_file: Path) -> list[str]:
+    """The nodes left in float: the OSBlocks' channel gates (`ChannelGate`, named `.../gate...` by the exporter)
+    and those under FLOAT_PREFIXES."""
+    import onnx
+
+    names = [
+        node.name
+        for node in onnx.load(str(model_file)).graph.node
+        if "/gate" in node.name or node.name.startswith(FLOAT_PREFIXES)
+    ]
+    if not names:
+        raise RuntimeError(f"{model_file}: no channel-gate nodes; the exported graph is not the expected OSNet")
+    return names
 
 
 def crops_digest(crops: np.ndarray) -> str:

@@ -234,17 +234,24 @@ class CarpeId:
 
     def needs(self, state: ReidState, ids: np.ndarray, frame_index: int, face_target: int | None = None) -> np.ndarray:
         """Which of a frame's tracks (`ids`) the next step can use an embedding of, from the state before it: a
-        bool mask (reid.embed_others_every). Every track, unless the target is kept in view with no candidate
-        waiting: then the target, the track a recognised target face is on, and each other track every N frames.
-        "MOT only" (enabled = False) never re-identifies: it needs the kept track alone."""
+        bool mask (reid.embed_others_every = N). While the target is kept in view with no candidate waiting: the
+        target, the track a recognised target face is on, and each other track every N frames. Otherwise every
+        candidate (each track not blacklisted) every frame, and the blacklisted ones every N frames, which is
+        when a blacklisted ID can show that it no longer holds its distractor. "MOT only" (enabled = False)
+        never re-identifies: it needs the kept track alone."""
         every = self.config.embed_others_every
         tracked = state.tracked_id
         if not self.config.enabled:
             return (ids == tracked) | (ids == face_target) if face_target is not None else ids == tracked
-        if every <= 0 or tracked is None or state.pending_id is not None or not np.any(ids == tracked):
+        if every <= 0:
             return np.ones(len(ids), dtype=bool)
-        mask = (ids == tracked) | ((ids + frame_index) % every == 0)
-        return mask | (ids == face_target) if face_target is not None else mask
+        mask = (ids + frame_index) % every == 0
+        if tracked is None or state.pending_id is not None or not np.any(ids == tracked):
+            mask |= ~np.isin(ids, np.array([track_id for track_id, _ in state.blacklist], dtype=np.int64))
+        for track_id in (tracked, state.pending_id, face_target):
+            if track_id is not None:
+                mask |= ids == track_id
+        return mask
 
     def distances(self, state: ReidState, vectors: np.ndarray) -> np.ndarray:
         """Eq. (1) distance of each row of `vectors` to the target model (inf before the model exists)."""

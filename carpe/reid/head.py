@@ -112,6 +112,8 @@ def unit_rows(vectors: np.ndarray) -> np.ndarray:
         raise ValueError(f"head: expected a (n, D) array of embeddings, got shape {rows.shape}")
     norms = np.sqrt(np.einsum("ij,ij->i", rows, rows, dtype=np.float64))
     good = np.isfinite(norms) & (norms > 0)
+    if good.all():  # every row: the same divisions as through the mask, without its copies
+        return (rows / norms[:, None]).astype(np.float32)
     out = np.zeros_like(rows)
     out[good] = (rows[good] / norms[good, None]).astype(np.float32)
     return out
@@ -179,13 +181,16 @@ def _push(
     if overflow <= 0:
         return short, long, seen
     leaving, short = short[:overflow], short[overflow:]
-    long = np.array(long) if len(long) else np.zeros((0, dim), np.float32)
+    long = long if len(long) else np.zeros((0, dim), np.float32)
+    owned = False  # whether `long` is this call's own array (else the caller's, read-only): copied on first write
     for row in leaving:  # algorithm R: sample t is kept with probability size_long / (t + 1)
         if len(long) < size_long:
-            long = np.concatenate([long, row[None, :]])
+            long, owned = np.concatenate([long, row[None, :]]), True
         else:
             slot = splitmix64(seen ^ salt) % (seen + 1)
             if slot < size_long:
+                if not owned:
+                    long, owned = np.array(long), True
                 long[slot] = row
         seen += 1
     return short, long, seen
