@@ -250,7 +250,16 @@ class SyncAdapter:
 # -- in the background: live runs -------------------------------------------------------------------------
 
 
-def _worker(config: OnlineConfig, base_weights: str, reid: ReidConfig, inbox, outbox) -> None:
+def _quantized_calibration(pipeline) -> str | None:
+    """The calibration spec of an int8 extractor (its swaps are quantized), else None."""
+    from carpe.perception.extractor import QuantizedReidExtractor
+
+    return pipeline.config.extractor.calibration if isinstance(pipeline.extractor, QuantizedReidExtractor) else None
+
+
+def _worker(
+    config: OnlineConfig, base_weights: str, reid: ReidConfig, int8_calibration: str | None, inbox, outbox
+) -> None:
     """The training process: rounds on request, lowest CPU priority, one torch thread, Ctrl-C left to the parent."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     try:
@@ -266,7 +275,14 @@ def _worker(config: OnlineConfig, base_weights: str, reid: ReidConfig, inbox, ou
                 return
             next_frame, crops = request
             rounds.add([crop_from_state(state) for state in crops])
-            outbox.put(("round", rounds.train_round(next_frame)))
+            swap = rounds.train_round(next_frame)
+            if int8_calibration is not None:
+                # quantize the new weights here, off the frame loop: the extractor's swap then reads the cache
+                from carpe.perception import quantize
+
+                calibration = quantize.calibration_crops(int8_calibration)
+                quantize.cached_int8(swap.checkpoint, swap.weights_sha256, calibration)
+            outbox.put(("round", swap))
     except BaseException as error:  # reported to the frame loop, which stops the run with it
         outbox.put(("error", f"{type(error).__name__}: {error}"))
 
@@ -292,7 +308,7 @@ class BackgroundAdapter:
         self._outbox = context.Queue()
         self._process = context.Process(
             target=_worker,
-            args=(config, str(base), pipeline.config.reid, self._inbox, self._outbox),
+            args=(config, str(base), pipeline.config.reid, _quantized_calibration(pipeline), self._inbox, self._outbox),
             name="carpe-adapt",
             daemon=True,
         )

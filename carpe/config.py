@@ -46,7 +46,7 @@ class TrackerConfig:
 @dataclass(frozen=True)
 class ExtractorConfig:
     model: str = "osnet_x0_25_msmt17"
-    # "int8" (the weights quantized with onnxruntime's tools: ~3x faster, README "Speed"), "torch" (the module
+    # "int8" (the weights quantized with onnxruntime's tools: ~1.4x faster, README "Speed"), "torch" (the module
     # itself, trainable) or "onnx" (the registry's ONNX export of the model)
     backend: str = "int8"
     batch_size: int = 16

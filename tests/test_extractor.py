@@ -16,8 +16,8 @@ from carpe.config import ExtractorConfig
 from carpe.errors import ModelError
 from carpe.perception import quantize
 from carpe.perception.extractor import (
-    QuantizedReidExtractor,
     OnnxReidExtractor,
+    QuantizedReidExtractor,
     TorchReidExtractor,
     build_extractor,
     crop_box,

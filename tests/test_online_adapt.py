@@ -14,6 +14,7 @@ from adapt.config import AdaptError
 from adapt.online import BackgroundAdapter, OnlineConfig, SyncAdapter
 from carpe.cli import main
 from carpe.config import ReidConfig
+from carpe.perception import quantize
 from carpe.perception.osnet import load_osnet_x0_25
 from carpe.reid.carpe_id import CarpeId, ReidState
 from carpe.runner import run_pipeline
@@ -103,7 +104,9 @@ def test_replay_adapt_is_deterministic_and_its_output_replays_exactly(tud_sessio
     model = load_osnet_x0_25(swaps[40].checkpoint)
     assert model.feature_dim == 512
     hashes = {m.frame: m.weights_sha256 for _, _, m in session.messages([TOPIC_EMBEDDINGS])}
-    assert hashes[39] != swaps[40].weights_sha256 == hashes[40] == hashes[79] != hashes[80]
+    # the default int8 extractor quantizes the swapped weights: its embeddings name that int8 model
+    swapped = quantize.int8_name(swaps[40].weights_sha256, quantize.calibration_crops(""))
+    assert hashes[39] != swapped == hashes[40] == hashes[79] != hashes[80]
     # the recorded swaps make a replay reproduce the adapted run from its embeddings, and from its tracks
     assert Replay(tmp_path / "a.mcap").run(verify=True).verified
     from_tracks = Replay(tmp_path / "a.mcap", from_stage="extractor").run(verify=True)

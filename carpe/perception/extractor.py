@@ -3,7 +3,7 @@
 Three backends with one interface (`extract(frame, tracks) -> Embeddings`, `dim`, `weights_hash`):
 
 * `QuantizedReidExtractor` (the default, `backend = "int8"`): the OSNet weights exported to ONNX and
-  statically quantized to int8 (carpe.perception.quantize), on onnxruntime; about 3x the torch module's speed
+  statically quantized to int8 (carpe.perception.quantize), on onnxruntime; about 1.4x the torch module's speed
   at the same separation of people (README, "Speed").
 * `TorchReidExtractor`: the OSNet torch module (trainable, batched).
 * `OnnxReidExtractor`: onnxruntime, for torchreid-style exports (NCHW RGB, ImageNet mean/std) and the
@@ -199,11 +199,12 @@ class QuantizedReidExtractor(_Extractor):
         self.weights_hash = quantize.int8_name(source_hash, self._calibration)
 
     def swap_weights(self, checkpoint: bytes, weights_hash: str) -> None:
-        """New OSNet x0.25 weights (an online adaptation swap), quantized with the same calibration crops."""
+        """New OSNet x0.25 weights (an online adaptation swap: a checkpoint and its sha256), quantized with the
+        same calibration crops."""
         from carpe.perception import quantize
 
-        model = load_osnet_x0_25(checkpoint).eval()
-        self._load(quantize.quantize_osnet(quantize.export_onnx(model), self._calibration.crops), weights_hash)
+        # quantized here unless the adaptation process already did (adapt.online warms the cache)
+        self._load(quantize.cached_int8(checkpoint, weights_hash, self._calibration), weights_hash)
 
     def _embed(self, crops: list[np.ndarray]) -> np.ndarray:
         batch = max(1, self.config.batch_size)

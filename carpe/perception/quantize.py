@@ -180,19 +180,20 @@ def int8_name(source_hash: str, calibration: Calibration) -> str:
     return hashlib.sha256(text.encode()).hexdigest()
 
 
-def cached_int8(model_path: Path, source_hash: str, calibration: Calibration) -> bytes:
-    """The int8 model of an OSNet x0.25 weights file, quantized once per machine and kept in the model cache."""
+def cached_int8(weights: Path | bytes, source_hash: str, calibration: Calibration) -> bytes:
+    """The int8 model of OSNet x0.25 weights (a file, or a checkpoint's bytes: an adaptation swap), quantized
+    once per machine and kept in the model cache under its name (`int8_name`)."""
     name = int8_name(source_hash, calibration)
     cached = models.cache_dir() / "int8" / f"osnet_x0_25-{name[:16]}.onnx"
     if cached.is_file():
         return cached.read_bytes()
     from carpe.perception.osnet import load_osnet_x0_25
 
-    print(f"carpe: quantizing {model_path.name} to int8 (once; kept in {cached.parent})", file=sys.stderr)
-    model = export_onnx(load_osnet_x0_25(model_path).eval())
-    int8 = quantize_osnet(model, calibration.crops)
+    if isinstance(weights, Path):
+        print(f"carpe: quantizing {weights.name} to int8 (once; kept in {cached.parent})", file=sys.stderr)
+    int8 = quantize_osnet(export_onnx(load_osnet_x0_25(weights).eval()), calibration.crops)
     cached.parent.mkdir(parents=True, exist_ok=True)
-    with atomic_output(cached, overwrite=True) as part:
+    with atomic_output(cached, overwrite=True) as part:  # two processes may race here: same bytes either way
         Path(part).write_bytes(int8)
     return int8
 
