@@ -12,7 +12,8 @@ source time at PETS09-S2L1's 10 fps (10 minutes = 6000 frames), PETS frames loop
 The process RSS (VmRSS of /proc/self/status) is read every 20 frames; a row is printed every
 --sample-every frames (500) with the file size on disk. Then the peak RSS of the first and of the last
 minute of source time, their ratio, and getrusage's ru_maxrss. Target: flat, i.e. the last minute's
-peak within max(10 %, 50 MB) of the first minute's (FLAT, else GROWING). MB = 10^6 bytes.
+peak within max(10 %, 50 MB) of the first minute's (FLAT, else GROWING), and (the speed issue's bar, for
+--pipeline with the current defaults) under 5 % above it. MB = 10^6 bytes.
 """
 
 from __future__ import annotations
@@ -228,6 +229,8 @@ def main() -> int:
     print(f"  peak RSS, first minute: {first:.1f} MB; last minute: {last:.1f} MB; ratio last/first {last / first:.3f}")
     print(f"  ru_maxrss (whole process, pipeline included): {max_rss:.1f} MB")
     print(f"  growth {last - first:+.1f} MB (allowed {allowed:.1f} MB = max(10 %, 50 MB)): {verdict}")
+    growth = (last - first) / first
+    print(f"  {'PASS' if growth < 0.05 else 'FAIL'}  growth under 5 % (speed issue): {100 * growth:+.1f} %")
     return 0
 
 

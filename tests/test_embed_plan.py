@@ -77,6 +77,14 @@ FRAMES = 120
 
 
 @pytest.fixture(scope="module")
+def pets_default(tmp_path_factory):
+    """The first 120 PETS frames recorded with the defaults (only what the decisions need is embedded)."""
+    if not PETS_VIDEO.exists():
+        pytest.skip("no PETS data")
+    return record_session(PETS_VIDEO, PETS_TARGET, tmp_path_factory.mktemp("plan") / "default.mcap", FRAMES)
+
+
+@pytest.fixture(scope="module")
 def pets_all(tmp_path_factory):
     """The first 120 PETS frames recorded with every track embedded in every frame."""
     if not PETS_VIDEO.exists():
@@ -86,13 +94,13 @@ def pets_all(tmp_path_factory):
 
 
 @needs_pets
-def test_a_live_run_embeds_less_and_records_which_tracks(pets_session) -> None:
-    session = Session(pets_session)
+def test_a_live_run_embeds_less_and_records_which_tracks(pets_default) -> None:
+    session = Session(pets_default)
     tracks = {m.frame: len(m.ids) for _, _, m in session.messages([TOPIC_TRACKS])}
     embedded = {m.frame: len(m.ids) for _, _, m in session.messages([TOPIC_EMBEDDINGS])}
     assert sum(embedded.values()) < 0.75 * sum(tracks.values())  # measured: about half on these frames
     assert all(embedded[frame] <= tracks[frame] for frame in tracks)
-    assert Replay(pets_session).run(verify=True).verified  # the recorded decisions, from what was embedded
+    assert Replay(pets_default).run(verify=True).verified  # the recorded decisions, from what was embedded
 
 
 @needs_pets
@@ -106,12 +114,12 @@ def test_embedding_less_decides_as_a_replay_of_everything_masked_to_the_rule(pet
 
 
 @needs_pets
-def test_a_variant_that_needs_more_than_was_embedded_replays_from_tracks_and_says_so(pets_session) -> None:
-    replay = Replay(pets_session, ["reid.threshold_k=1.5"])
+def test_a_variant_that_needs_more_than_was_embedded_replays_from_tracks_and_says_so(pets_default) -> None:
+    replay = Replay(pets_default, ["reid.threshold_k=1.5"])
     assert replay.plan.from_stage == "extractor" and "embed_others_every" in replay.plan.describe()
     assert replay.run(max_frames=60).frames == 60
     # the recorded variant needs nothing more: its decision stage replays from the embeddings
-    assert Replay(pets_session).plan.from_stage == "decision"
+    assert Replay(pets_default).plan.from_stage == "decision"
     # asked to decide from the embeddings anyway, the first frame that needs a missing one is named
     with pytest.raises(MissingEmbeddings, match=r"frame \d+: the decision needs the embeddings of track"):
-        Replay(pets_session, ["reid.embed_others_every=1"], from_stage="decision").run()
+        Replay(pets_default, ["reid.embed_others_every=1"], from_stage="decision").run()
