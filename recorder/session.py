@@ -15,7 +15,6 @@ from collections.abc import Iterable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
 
-import cv2
 import lz4.frame
 import numpy as np
 import zstandard
@@ -163,19 +162,26 @@ class Session:
                 raise SessionError(damaged_file(self.path, error)) from None
 
     def raw_messages(
-        self, topics: Iterable[str], since_ns: int | None = None
+        self, topics: Iterable[str], since_ns: int | None = None, undecoded: Iterable[str] = ()
     ) -> Iterator[tuple[str, int, int, object]]:
         """(topic, sequence = frame index, log time, decoded message) in file order: the order the recorder
         wrote them, frame by frame. Chunks are read by the summary's index, checked against their CRC, and
         only the wanted messages are decoded (see `_chunk_messages`). `since_ns`: skip the chunks whose
-        messages all precede this log time (a replay that starts mid-way reads from there)."""
+        messages all precede this log time (a replay that starts mid-way reads from there). The messages of the
+        `undecoded` topics come as their serialised bytes (a bytes-like object: `message_class(...).FromString`
+        of it is the message), for a reader that decodes them only when it needs them."""
         topics = set(topics)
+        raw = set(undecoded)
         if self.statistics.message_count and not self._chunk_indexes:
             # not written by carpe's recorder (no chunks): mcap's reader, in file order
-            for topic, log_time, sequence, message in self._unchunked_messages(topics):
+            for topic, log_time, sequence, message in self._unchunked_messages(topics, raw):
                 yield topic, sequence, log_time, message
             return
-        wanted = {c.id: (c.topic, message_class(self._schema_names[c.id])) for c in self._channels if c.topic in topics}
+        wanted = {
+            c.id: (c.topic, None if c.topic in raw else message_class(self._schema_names[c.id]).FromString)
+            for c in self._channels
+            if c.topic in topics
+        }
         with open(self.path, "rb") as stream:
             try:
                 for chunk in self._chunk_indexes:
@@ -184,12 +190,12 @@ class Session:
                     stream.seek(chunk.chunk_start_offset)
                     records = _chunk_records(stream.read(chunk.chunk_length), self.path)
                     for channel_id, sequence, log_time, data in _chunk_messages(records, wanted):
-                        topic, cls = wanted[channel_id]
-                        yield topic, sequence, log_time, cls.FromString(data)
+                        topic, decode = wanted[channel_id]
+                        yield topic, sequence, log_time, data if decode is None else decode(data)
             except DAMAGED_FILE_ERRORS as error:  # raised here, in this generator: not the caller's errors
                 raise SessionError(damaged_file(self.path, error)) from None
 
-    def _unchunked_messages(self, topics: set[str]) -> Iterator[tuple[str, int, int, object]]:
+    def _unchunked_messages(self, topics: set[str], raw: set[str]) -> Iterator[tuple[str, int, int, object]]:
         with open(self.path, "rb") as stream:
             reader = make_reader(stream)
             try:
@@ -198,7 +204,7 @@ class Session:
                         channel.topic,
                         message.log_time,
                         message.sequence,
-                        message_class(schema.name).FromString(message.data),
+                        message.data if channel.topic in raw else message_class(schema.name).FromString(message.data),
                     )
             except DAMAGED_FILE_ERRORS as error:
                 raise SessionError(damaged_file(self.path, error)) from None
@@ -211,14 +217,18 @@ class Session:
         return None
 
     def frames(
-        self, topics: Iterable[str], since_ns: int | None = None, first_frame: int | None = None
+        self,
+        topics: Iterable[str],
+        since_ns: int | None = None,
+        first_frame: int | None = None,
+        undecoded: Iterable[str] = (),
     ) -> Iterator[tuple[int, int, dict[str, object]]]:
         """(frame index, stamp, {topic: decoded message}) per recorded frame, in file order: the recorder
         writes a frame's messages together, all with the frame index as their sequence number.
         `first_frame`: only the frames from this index on; `since_ns` (a log time no later than that frame's
-        stamp): where to start reading (see `raw_messages`)."""
+        stamp): where to start reading; `undecoded`: topics whose messages come serialised (see `raw_messages`)."""
         current, stamp, bundle = None, 0, {}
-        for topic, sequence, log_time, message in self.raw_messages(topics, since_ns):
+        for topic, sequence, log_time, message in self.raw_messages(topics, since_ns, undecoded):
             if first_frame is not None and sequence < first_frame:
                 continue
             if sequence != current:
@@ -319,13 +329,13 @@ class SplitSession(Session):
             yield from part.messages(wanted)
 
     def raw_messages(
-        self, topics: Iterable[str], since_ns: int | None = None
+        self, topics: Iterable[str], since_ns: int | None = None, undecoded: Iterable[str] = ()
     ) -> Iterator[tuple[str, int, int, object]]:
-        topics = list(topics)
+        topics, undecoded = list(topics), list(undecoded)
         for part in self.parts:
             if since_ns is not None and part.statistics.message_end_time < since_ns:
                 continue  # the whole part precedes where the replay starts
-            yield from part.raw_messages(topics, since_ns)
+            yield from part.raw_messages(topics, since_ns, undecoded)
 
     def attachment_data(self, names: Iterable[str] | None = None) -> dict[str, bytes]:
         wanted = [a.name for a in self.attachments] if names is None else list(names)
@@ -344,15 +354,20 @@ class SplitSession(Session):
         return swaps
 
 
+def _part_path(path: Path, part: int, splitting: bool) -> Path:
+    """The name of part `part` of a session split from `path` (SESSION_000.mcap, ...): `recorder.writer.part_paths`,
+    which names them, as a reader needs it without importing the writer (and what it imports: OpenCV, the
+    Foxglove encoders; tests/test_replay_imports.py checks that the two agree)."""
+    return path.with_name(f"{path.stem}_{part:03d}{path.suffix}") if splitting else path
+
+
 def open_session(path: str | Path) -> Session:
     """A session file, or a split session as one (`SplitSession`) when `path` is its first part
     (SESSION_000.mcap) or its stem (SESSION.mcap, which the writer does not create when it splits).
     Naming a later part alone, a missing part or a part of another recording is a SessionError."""
-    from recorder.writer import part_paths
-
     path = Path(path)
-    if not path.exists() and part_paths(path, 0, True).exists():
-        path = part_paths(path, 0, True)
+    if not path.exists() and _part_path(path, 0, True).exists():
+        path = _part_path(path, 0, True)
     first = Session(path)
     part = first.session.get("part", "0")
     if part != "0":
@@ -371,7 +386,7 @@ def open_session(path: str | Path) -> Session:
     parts = [first]
     while parts[-1].recording.get("ended") == "split":
         number = len(parts)
-        next_path = part_paths(base, number, True)
+        next_path = _part_path(base, number, True)
         if not next_path.exists():
             raise SessionError(
                 f"{next_path} is missing: {parts[-1].path.name} ended with a split, so the session has a part "
@@ -454,6 +469,8 @@ def _chunk_messages(records: memoryview, wanted: dict) -> Iterator[tuple[int, in
 def decode_image(message) -> np.ndarray:
     """A recorded foxglove.CompressedImage (JPEG) or RawImage (bgr8) as a BGR uint8 image."""
     if hasattr(message, "format"):  # foxglove.CompressedImage
+        import cv2  # here: a replay from the recorded embeddings decodes no image and needs no OpenCV
+
         image = cv2.imdecode(np.frombuffer(message.data, np.uint8), cv2.IMREAD_COLOR)
         if image is None:
             raise SessionError(f"a recorded image does not decode ({message.format})")

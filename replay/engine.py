@@ -28,20 +28,20 @@ from collections.abc import Callable, Iterator
 from contextlib import ExitStack
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Protocol
+from typing import TYPE_CHECKING, Any, Protocol
 
 import numpy as np
 
-from carpe import models
 from carpe.config import PipelineConfig, apply_overrides, load_config
 from carpe.errors import UsageError
 from carpe.files import OutputExistsError, atomic_output
 from carpe.fusion import face_evidence
 from carpe.pipeline import COMPUTE, FrameResult, Pipeline
 from carpe.reid.carpe_id import NO_FACES, CarpeId
+from carpe.reid.head import one_blas_thread
 from carpe.swap import WeightSwap
 from carpe.targets import parse_target
-from carpe.types import Decision, Faces, Frame
+from carpe.types import Decision, Detections, Faces, Frame
 from recorder import codec
 from recorder.format import (
     TOPIC_BASELINE,
@@ -55,8 +55,10 @@ from recorder.format import (
     TOPIC_SWAP,
     TOPIC_TRACKS,
 )
-from recorder.session import Session, decode_image, open_session
-from recorder.writer import SessionInfo, SessionWriter
+from recorder.session import Session, decode_image, message_class, open_session
+
+if TYPE_CHECKING:  # imported where an output session is written: a replay without one needs no encoder (OpenCV)
+    from recorder.writer import SessionWriter
 
 
 class Adapter(Protocol):
@@ -119,11 +121,12 @@ class ReplayPlan:
     faces: str  # "recorded", "rematch" (new tolerance or gallery on recorded vectors) or "recompute"
     changes: dict[str, tuple[Any, Any]]
     forced: bool = False  # --from-stage asked for an earlier start than the changes need
+    why: str = ""  # why it starts earlier than the changes alone would (the recording lacks what it needs)
 
     def describe(self) -> str:
         changed = ", ".join(f"{key}: {a!r} -> {b!r}" for key, (a, b) in self.changes.items())
         text = f"replaying from {_INPUT_OF[self.from_stage]} (stage {self.from_stage}"
-        text += ", forced)" if self.forced else ")"
+        text += ", forced)" if self.forced else f": {self.why})" if self.why else ")"
         if self.faces != "recorded":
             text += f"; faces {'re-matched from the recorded vectors' if self.faces == 'rematch' else 'recomputed from frames'}"
         return text + (f"; changed: {changed}" if changed else "; no change: the recorded variant")
@@ -202,6 +205,23 @@ class _Placeholders:
         return Frame(index, stamp_ns, image)
 
 
+_NO_BOXES = np.zeros((0, 4), np.float32)
+_NO_SCORES = np.zeros(0, np.float32)
+_NO_BOXES.setflags(write=False)
+_NO_SCORES.setflags(write=False)
+
+
+def _unread_detections(index: int) -> Detections:
+    """The Detections a replay that reads the recorded tracks, writes no output and trains nothing puts in its
+    results in place of the recorded ones, which nothing downstream of the tracks reads (so they are not decoded):
+    none, with shared read-only arrays (built without Detections' checks and copies, which they pass)."""
+    detections = object.__new__(Detections)
+    object.__setattr__(detections, "frame_index", index)
+    object.__setattr__(detections, "boxes", _NO_BOXES)
+    object.__setattr__(detections, "scores", _NO_SCORES)
+    return detections
+
+
 class Replay:
     """One session through one variant."""
 
@@ -237,7 +257,7 @@ class Replay:
             if from_stage == "decision":
                 raise ReplayError("--adapt recomputes the embeddings: replay from the extractor stage or earlier")
             from_stage = from_stage or "extractor"
-        self.plan = make_plan(self.recorded, self.variant, from_stage)
+        self.plan = self._embedded_enough(make_plan(self.recorded, self.variant, from_stage), from_stage)
         self.adapter_factory = adapter_factory
         self.applies_recorded_swaps = adapter_factory is None and not any(
             key.startswith("extractor.") for key in self.plan.changes
@@ -246,6 +266,21 @@ class Replay:
         self._all_snapshots: list[_Snapshot] | None = None
         self.origin = self._range_origin()  # the snapshot a range restores (None: from the first frame)
         self._run_origin: _Snapshot | None = None  # the one the current replay started from
+
+    def _embedded_enough(self, plan: ReplayPlan, asked: str | None) -> ReplayPlan:
+        """A recording that embedded only what its own decisions needed (reid.embed_others_every > 0) serves the
+        decision stage of its own variant and target: others may need a track it did not embed, so they re-embed
+        from the recorded images (from the tracks). Without images, or with --from-stage decision, they start at
+        the decision stage, and a frame that needs a missing embedding is an error naming it."""
+        if plan.from_stage != "decision" or self.recorded.reid.embed_others_every == 0:
+            return plan
+        decides_otherwise = self.target_changed or any(
+            stage_of(key) == "decision" and not key.startswith("camera.") for key in plan.changes
+        )
+        if not decides_otherwise or asked == "decision" or self.session.image_topic() is None:
+            return plan
+        why = "the recording embedded only what its own decisions needed, reid.embed_others_every"
+        return dataclasses.replace(plan, from_stage="extractor", why=why)
 
     # -- where a range starts ----------------------------------------------------------------------
 
@@ -380,6 +415,8 @@ class Replay:
             path.write_bytes(data)
             if name.startswith("gallery/") and variant.faces.gallery == self.recorded.faces.gallery:
                 variant = dataclasses.replace(variant, faces=dataclasses.replace(variant.faces, gallery=str(path)))
+        from carpe import models
+
         stack.enter_context(models.preferring(folder))
         return variant
 
@@ -423,9 +460,12 @@ class Replay:
         with_output: bool,
         incomplete: list[int] | None,
         adapter: Adapter | None,
+        detections_read: bool = True,
     ) -> Iterator[tuple[FrameResult, Any, Any, bool]]:
-        """(result, recorded image message, recorded decision message, in the range) per replayed frame: the
-        frames before the range that must be replayed to reach its state too, flagged False."""
+        """(result, recorded image message, recorded decision message (serialised: see `_recorded_decision`), in
+        the range) per replayed frame: the frames before the range that must be replayed to reach its state too,
+        flagged False. `detections_read=False`: a replay from the recorded tracks does not decode the recorded
+        detections (its results carry `_unread_detections`), for a run that neither writes nor trains on them."""
         info = self.session.session
         width, height = int(info["width"]), int(info["height"])
         start = STAGES.index(self.plan.from_stage)
@@ -433,6 +473,9 @@ class Replay:
         image_topic = self.session.image_topic()
         topics = self._topics(with_output)
         required = {t for t in topics if t != TOPIC_FACES}
+        # read (a frame without them is incomplete) but decoded only when used: the recorded decision (by --verify)
+        # and, from the tracks on, the recorded detections (by an output session or an adapter)
+        undecoded = {TOPIC_DECISION} | ({TOPIC_DETECTIONS} if start >= 2 and not detections_read else set())
         needs_images = self._needs_images()
         swaps = self.session.swaps() if self.applies_recorded_swaps and adapter is None else {}
         origin = self._run_origin = self.origin
@@ -444,7 +487,8 @@ class Replay:
         first_frame = None if origin is None else origin.frame + 1
         since_ns = None if origin is None else origin.stamp_ns
         last_seen, reported_any, exhausted = None, False, True
-        for index, stamp, bundle in self.session.frames(topics, since_ns=since_ns, first_frame=first_frame):
+        frames = self.session.frames(topics, since_ns=since_ns, first_frame=first_frame, undecoded=undecoded)
+        for index, stamp, bundle in frames:
             if not decided:
                 decided = True
                 first = self._first_snapshot()
@@ -465,7 +509,12 @@ class Replay:
                 frame = Frame(index, stamp, decode_image(image_message))
             else:
                 frame = placeholders.frame(index, stamp, width, height)
-            detections = codec.detections_from_pb(bundle[TOPIC_DETECTIONS]) if start >= 1 else None
+            if start < 1:
+                detections = None
+            elif TOPIC_DETECTIONS in undecoded:
+                detections = _unread_detections(index)
+            else:
+                detections = codec.detections_from_pb(bundle[TOPIC_DETECTIONS])
             tracks = codec.tracks_from_pb(bundle[TOPIC_TRACKS]) if start >= 2 else None
             embeddings = codec.embeddings_from_pb(bundle[TOPIC_EMBEDDINGS]) if start >= 3 else None
             faces = self._faces(bundle, pipeline)
@@ -561,7 +610,15 @@ class Replay:
                     total = min(total, max_frames)
                 bar = stack.enter_context(tqdm(total=total, unit="frame", disable=not progress, desc="carpe replay"))
                 adapter = stack.enter_context(self.adapter_factory(pipeline)) if self.adapter_factory else None
-                replayed = self._replay(pipeline, writer is not None, summary.incomplete_frames, adapter)
+                if self._decision_only() and adapter is None:
+                    # nothing but the re-identifier runs, whose BLAS calls are on one thread anyway (the head's
+                    # refits and scores; the rest are single-threaded vector products): one thread throughout,
+                    # not switched to one and back twice a frame
+                    stack.enter_context(one_blas_thread())
+                with_output = writer is not None
+                detections_read = with_output or adapter is not None
+                replayed = self._replay(pipeline, with_output, summary.incomplete_frames, adapter, detections_read)
+                decision_of = self._recorded_decision() if verify else None
                 before = None  # (frame, stamp, state, selected) after the last frame before the range
                 for result, image_message, recorded, reported in replayed:
                     if not reported:
@@ -583,8 +640,8 @@ class Replay:
                         summary.swaps.append((result.frame.index, result.swap.weights_sha256))
                     if writer is not None:
                         writer.write_frame(result, image=image_message)
-                    if verify:
-                        self._compare(summary, codec.decision_from_pb(recorded), result)
+                    if decision_of is not None:
+                        self._compare(summary, codec.decision_from_pb(decision_of(recorded)), result)
                     bar.update(1)
                 replayed.close()
                 if writer is not None:
@@ -596,6 +653,15 @@ class Replay:
         if writer is not None:
             summary.out = Path(out)
         return summary
+
+    def _decision_only(self) -> bool:
+        """Whether this replay computes nothing but decisions (from the recorded embeddings and faces)."""
+        return self.plan.from_stage == "decision" and self.plan.faces == "recorded"
+
+    def _recorded_decision(self) -> Callable[[Any], Any]:
+        """Serialised recorded decision (as `_replay` yields it) -> its carpe.v1.Decision."""
+        schema = next(channel.schema for channel in self.session.channels if channel.topic == TOPIC_DECISION)
+        return message_class(schema).FromString
 
     def _write_start(self, writer: SessionWriter, first: int, before: tuple | None) -> None:
         """Before a range's first frame in its output: the weights in force (the last recorded swap before it) and
@@ -627,6 +693,8 @@ class Replay:
             }
 
     def lineage(self) -> dict[str, str]:
+        from carpe import models
+
         paths = getattr(self.session, "paths", (self.session.path,))  # a split session's every part
         return {
             "input": self.session.path.name,
@@ -659,6 +727,8 @@ class Replay:
         }
 
     def _writer(self, out: Path, stack: ExitStack, pipeline: Pipeline) -> SessionWriter:
+        from recorder.writer import SessionInfo, SessionWriter
+
         if out.exists():
             raise ReplayError(f"{out} exists: choose another name (a replay never overwrites)")
         if any(out.resolve() == path.resolve() for path in getattr(self.session, "paths", (self.session.path,))):
