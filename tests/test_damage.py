@@ -19,7 +19,7 @@ from mcap.records import Chunk, Message
 from mcap.stream_reader import breakup_chunk
 
 from carpe.cli import BUG_LINE, main
-from recorder.format import PER_FRAME_TOPICS
+from recorder.format import PER_FRAME_TOPICS, TOPIC_DECISION, TOPIC_EMBEDDINGS, TOPIC_TRACKS
 from recorder.recover import recover
 from recorder.session import Session, SessionError
 from tests.conftest import TUD_TARGET, TUD_VIDEO, needs_tud, record_session
@@ -130,8 +130,11 @@ def test_a_damaged_middle_chunk_loses_only_its_frames(intact: Intact, tmp_path: 
     Session(fixed)  # opens: a carpe session, indexed
     result = CliRunner().invoke(main, ["replay", str(fixed), "--from-stage", "decision", "--quiet"])
     assert result.exit_code == 0, result.output
-    complete = FRAMES - len(frames)
-    assert f"{complete} frames" in result.output
+    # a decision-stage replay needs a frame's tracks, embeddings and decision (not its detections or image)
+    kept = per_frame_messages(fixed)
+    needed = (TOPIC_TRACKS, TOPIC_EMBEDDINGS, TOPIC_DECISION)
+    complete = sum(all((topic, f) in kept for topic in needed) for f in range(FRAMES))
+    assert complete < FRAMES and f"{complete} frames" in result.output
 
 
 @pytest.mark.parametrize("k", [1, "middle"])

@@ -280,6 +280,7 @@ def test_carpe_adapt_command(harvest_dir, run20, tmp_path):
 def test_the_extractor_runs_an_adapted_checkpoint_and_a_replay_uses_it(pets_session, run20, tmp_path):
     """`extractor.weights=CKPT`: embeddings from the adapted weights, replayed from tracks, hash on record."""
     from carpe import models
+    from carpe.perception import quantize
     from recorder.session import Session
     from replay.engine import Replay
 
@@ -288,7 +289,9 @@ def test_the_extractor_runs_an_adapted_checkpoint_and_a_replay_uses_it(pets_sess
     assert summary.plan.from_stage == "extractor" and summary.frames == 15
     replayed = Session(out)
     (embeddings, *_) = [m for _, _, m in replayed.messages(["/carpe/embeddings"])]
-    assert embeddings.weights_sha256 == models.sha256_of(run20.out)
+    # the default int8 extractor quantizes the adapted weights: its embeddings name that int8 model
+    calibration = quantize.calibration_crops("")
+    assert embeddings.weights_sha256 == quantize.int8_name(models.sha256_of(run20.out), calibration)
     original = next(m for _, _, m in Session(pets_session).messages(["/carpe/embeddings"]))
     assert embeddings.vectors != original.vectors and embeddings.dim == original.dim == 512
     assert replayed.models["osnet_x0_25_msmt17"] == models.sha256_of(run20.out)

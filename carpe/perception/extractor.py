@@ -129,6 +129,7 @@ class TorchReidExtractor(_Extractor):
             raise RuntimeError("TorchReidExtractor.model is in train mode; call .eval() before extracting")
         batch = max(1, self.config.batch_size)
         out = []
+        torch.set_flush_denormal(True)  # its own flag, whatever an int8 extractor of this process set
         with torch.inference_mode():
             for start in range(0, len(crops), batch):
                 out.append(self.model.features(torch.from_numpy(osnet_input(crops[start : start + batch]))).numpy())
@@ -207,6 +208,9 @@ class QuantizedReidExtractor(_Extractor):
         self._load(quantize.cached_int8(checkpoint, weights_hash, self._calibration), weights_hash)
 
     def _embed(self, crops: list[np.ndarray]) -> np.ndarray:
+        # the float parts of the int8 model run on this thread: the float flags it was calibrated with, whatever
+        # another extractor of this process set (quantize.keep_denormals)
+        torch.set_flush_denormal(False)
         batch = max(1, self.config.batch_size)
         out = []
         for start in range(0, len(crops), batch):

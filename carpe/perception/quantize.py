@@ -59,6 +59,7 @@ def export_onnx(model) -> bytes:
 
     if model.training:
         raise RuntimeError("export_onnx: the module is in train mode; call .eval() first")
+    keep_denormals()  # folding BatchNorm into the convolutions is float maths: the same flags every time
     buffer = io.BytesIO()
     example = torch.zeros(2, 3, CROP_HEIGHT, CROP_WIDTH)
     with warnings.catch_warnings():
@@ -75,6 +76,15 @@ def export_onnx(model) -> bytes:
             dynamo=False,
         )
     return buffer.getvalue()
+
+
+def keep_denormals() -> None:
+    """Denormal floats kept (not flushed to zero) on this thread. The torch extractor flushes them, and the
+    flag is the calling thread's (MXCSR), so a process that built one would otherwise export, calibrate and
+    run the int8 model with other float maths than one that did not: the exported bytes differ (measured)."""
+    import torch
+
+    torch.set_flush_denormal(False)
 
 
 def quantize_osnet(float_onnx: bytes, crops: np.ndarray) -> bytes:
@@ -101,6 +111,7 @@ def quantize_osnet(float_onnx: bytes, crops: np.ndarray) -> bytes:
         def get_next(self) -> dict[str, np.ndarray] | None:
             return next(self.batches, None)
 
+    keep_denormals()  # the calibration runs the float model on this thread
     with tempfile.TemporaryDirectory(prefix="carpe-quantize-") as folder:
         work = Path(folder)
         (work / "float.onnx").write_bytes(float_onnx)
