@@ -122,12 +122,15 @@ def quality(args, other_settings: list[str], label: str) -> list[tuple[bool, str
     perception = [kv for kv in other_settings if kv.startswith(PERCEPTION_SECTIONS)]
     decision = [kv for kv in other_settings if not kv.startswith(PERCEPTION_SECTIONS)]
     print("\nfollow suite (every target of both sequences):")
-    new, _ = follow_suite.follow_figures(args.overrides, (), args.workers)
-    old, _ = follow_suite.follow_figures([*args.overrides, *perception], decision, args.workers)
-    for variant, s in (("defaults", new), (label, old)):
+    new, new_scored = follow_suite.follow_figures(args.overrides, (), args.workers)
+    old, old_scored = follow_suite.follow_figures([*args.overrides, *perception], decision, args.workers)
+    wrong = {}
+    for variant, s, scored in (("defaults", new, new_scored), (label, old, old_scored)):
+        wrong[variant] = sum(r.wrong_on_other_person or 0 for _, r in scored)
+        reported = sum(r.reported_frames for _, r in scored)
         print(
-            f"  {variant:18s} visible-correct mean {s.overall:.1f} %   wrong-person pooled {s.pooled_wrong_person:.2f} %"
-            f"   max {s.max_wrong_person:.2f} %   errors {len(s.errors)}"
+            f"  {variant:18s} visible-correct mean {s.overall:.1f} %   wrong-person {wrong[variant]} of {reported}"
+            f" reported frames ({s.pooled_wrong_person:.2f} %)   max {s.max_wrong_person:.2f} %   errors {len(s.errors)}"
         )
     print("\nROC-AUC of the embeddings on ground-truth crops (each person against the others, mean):")
     aucs = {}
@@ -141,8 +144,8 @@ def quality(args, other_settings: list[str], label: str) -> list[tuple[bool, str
             f"visible-correct mean within 1 point: {new.overall:.1f} vs {old.overall:.1f}",
         ),
         (
-            new.pooled_wrong_person <= old.pooled_wrong_person and not new.errors,
-            f"wrong-person frames not higher: {new.pooled_wrong_person:.2f} % vs {old.pooled_wrong_person:.2f} %",
+            wrong["defaults"] <= wrong[label] and not new.errors,
+            f"wrong-person frames not higher: {wrong['defaults']} vs {wrong[label]}",
         ),
     ]
     for name in GT_SETS:
