@@ -124,8 +124,9 @@ def test_live_run_with_background_adaptation_records_swaps_that_replay_verifies(
 
     def paced(result):
         # A camera delivers frames at its rate and the loop idles in between; a video file does not. Pace the
-        # loop a little, as a camera would, so that the lowest-priority trainer gets some CPU on a busy machine.
-        time.sleep(0.02)
+        # loop, as a 10-20 fps camera would, so that the lowest-priority trainer (which also quantizes the new
+        # weights for the int8 extractor, ~10 s here) gets CPU on a busy machine; the test ends soon after.
+        time.sleep(0.05)
         if result.swap is not None and not first_swap:
             first_swap.append(result.frame.index)
         if first_swap and result.frame.index >= first_swap[0] + 10:
