@@ -129,6 +129,11 @@ def embedding_drift(model: nn.Module, reference: nn.Module, crops: Sequence) -> 
 def per_person_auc(model: nn.Module, person_crops: Mapping[str, Sequence], min_crops: int = 2) -> dict[str, float]:
     """Each person with >= `min_crops` crops as the target against every other person's crops (embedded once)."""
     embedded = {person: embed(model, crops) for person, crops in person_crops.items() if len(crops)}
+    return people_auc(embedded, min_crops)
+
+
+def people_auc(embedded: Mapping[str, np.ndarray], min_crops: int = 2) -> dict[str, float]:
+    """`embedding_auc` of each person's embeddings (>= `min_crops` rows) against everybody else's."""
     result = {}
     for person, vectors in embedded.items():
         others = [v for name, v in embedded.items() if name != person]

@@ -269,6 +269,11 @@ def _worker(
     torch.set_num_threads(config.train.threads)
     try:
         rounds = Rounds(config, base_weights, reid)
+        calibration = None
+        if int8_calibration is not None:  # the int8 extractor's swaps are quantized here, off the frame loop
+            from carpe.perception import quantize
+
+            calibration = quantize.calibration_crops(int8_calibration)
         while True:
             request = inbox.get()
             if request is None:
@@ -276,11 +281,7 @@ def _worker(
             next_frame, crops = request
             rounds.add([crop_from_state(state) for state in crops])
             swap = rounds.train_round(next_frame)
-            if int8_calibration is not None:
-                # quantize the new weights here, off the frame loop: the extractor's swap then reads the cache
-                from carpe.perception import quantize
-
-                calibration = quantize.calibration_crops(int8_calibration)
+            if calibration is not None:  # into the model cache, where the extractor's swap then finds it
                 quantize.cached_int8(swap.checkpoint, swap.weights_sha256, calibration)
             outbox.put(("round", swap))
     except BaseException as error:  # reported to the frame loop, which stops the run with it

@@ -170,7 +170,7 @@ GT_SETS = {
 def gt_auc(extractor, sequence, spacing: int = 5, min_height: int = 64, max_overlap: float = 0.3) -> float:
     """Mean per-person ROC-AUC of the extractor's embeddings (its own `extract`: crop, resize, normalise) of
     the gt boxes of every `spacing`-th frame that are tall enough and overlap nobody by more than max_overlap."""
-    from adapt.evaluate import embedding_auc
+    from adapt.evaluate import people_auc
 
     video, gt_file, people_of = sequence
     person_of = people_of() if people_of else {}
@@ -195,13 +195,7 @@ def gt_auc(extractor, sequence, spacing: int = 5, min_height: int = 64, max_over
         embeddings = extractor.extract(frame, tracks)
         for track_id, vector in zip(embeddings.ids, embeddings.vectors, strict=True):
             vectors.setdefault(person_of.get(int(track_id), str(int(track_id))), []).append(vector)
-    stacked = {person: np.stack(v) for person, v in sorted(vectors.items())}
-    aucs = []
-    for person, own in stacked.items():
-        others = [v for name, v in stacked.items() if name != person]
-        if len(own) >= 2 and others:
-            aucs.append(embedding_auc(own, np.concatenate(others)))
-    return float(np.mean(aucs))
+    return float(np.mean(list(people_auc({person: np.stack(v) for person, v in sorted(vectors.items())}).values())))
 
 
 if __name__ == "__main__":

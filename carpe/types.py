@@ -36,6 +36,19 @@ def _freeze(obj, name: str, value) -> None:
     object.__setattr__(obj, name, value)
 
 
+_NO_BOXES = _frozen_array(np.zeros((0, 4)), np.float32, (4,), "boxes")
+_NO_VALUES = _frozen_array(np.zeros(0), np.float32, (), "values")
+
+
+def _empty(cls, **values):
+    """An empty stage value of `cls` (`Detections.empty`, `Faces.empty`: values that pass its checks, with shared
+    read-only arrays), built without __post_init__'s checks and copies: hot paths make one per frame."""
+    value = object.__new__(cls)
+    for name, item in values.items():
+        object.__setattr__(value, name, item)
+    return value
+
+
 @dataclass(frozen=True)
 class Frame:
     """One image from a source. `stamp_ns` comes from the source (index / fps or the bag), never the wall clock."""
@@ -83,6 +96,11 @@ class Detections:
 
     def __len__(self) -> int:
         return len(self.boxes)
+
+    @staticmethod
+    def empty(frame_index: int) -> Detections:
+        """No detections: the same value as `Detections(frame_index, np.zeros((0, 4)), np.zeros(0))`."""
+        return _empty(Detections, frame_index=frame_index, boxes=_NO_BOXES, scores=_NO_VALUES)
 
 
 @dataclass(frozen=True)
@@ -190,23 +208,16 @@ class Faces:
     @staticmethod
     def empty(frame_index: int) -> Faces:
         """No faces (every frame that face recognition skips has these): the same value as
-        `Faces(frame_index, np.zeros((0, 4)), np.zeros(0), (), np.zeros(0))`, with shared read-only arrays and
-        without the checks and copies of __post_init__, which they pass."""
-        faces = object.__new__(Faces)
-        for name, value in (
-            ("frame_index", frame_index),
-            ("boxes", _NO_BOXES),
-            ("scores", _NO_VALUES),
-            ("names", ()),
-            ("distances", _NO_VALUES),
-            ("vectors", None),
-        ):
-            object.__setattr__(faces, name, value)
-        return faces
-
-
-_NO_BOXES = _frozen_array(np.zeros((0, 4)), np.float32, (4,), "Faces.boxes")
-_NO_VALUES = _frozen_array(np.zeros(0), np.float32, (), "Faces.scores")
+        `Faces(frame_index, np.zeros((0, 4)), np.zeros(0), (), np.zeros(0))`, built by `_empty`."""
+        return _empty(
+            Faces,
+            frame_index=frame_index,
+            boxes=_NO_BOXES,
+            scores=_NO_VALUES,
+            names=(),
+            distances=_NO_VALUES,
+            vectors=None,
+        )
 
 
 @dataclass(frozen=True)

@@ -1,10 +1,12 @@
-"""The session file format in one place: profile, schema version, topic names.
+"""The session file format in one place: profile, schema version, topic names, the names of a split session's parts.
 
 The writer (`recorder.writer`) and the reader (`recorder.session`) both take their names from here, and so does
 every other module that reads a session.
 """
 
 from __future__ import annotations
+
+from pathlib import Path
 
 PROFILE = "carpe"
 
@@ -28,3 +30,9 @@ TOPIC_DROPPED = "/carpe/dropped_frames"
 TOPIC_SWAP = "/carpe/adapt/swap"
 # Written for every recorded frame (with the default JPEG images).
 PER_FRAME_TOPICS = (TOPIC_IMAGE, TOPIC_ANNOTATIONS, TOPIC_DETECTIONS, TOPIC_TRACKS, TOPIC_EMBEDDINGS, TOPIC_DECISION)
+
+
+def part_path(path: Path, part: int, splitting: bool) -> Path:
+    """SESSION.mcap, or SESSION_000.mcap, SESSION_001.mcap, ... when the session is split (as rosbag2 does): what
+    the writer names and the reader looks for."""
+    return path.with_name(f"{path.stem}_{part:03d}{path.suffix}") if splitting else path

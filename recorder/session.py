@@ -27,7 +27,15 @@ from carpe.errors import InputError
 from carpe.swap import WeightSwap
 from carpe.types import Decision
 from recorder import codec
-from recorder.format import SCHEMA_PACKAGE, SCHEMA_VERSION, TOPIC_DECISION, TOPIC_IMAGE, TOPIC_RAW_IMAGE, TOPIC_SWAP
+from recorder.format import (
+    SCHEMA_PACKAGE,
+    SCHEMA_VERSION,
+    TOPIC_DECISION,
+    TOPIC_IMAGE,
+    TOPIC_RAW_IMAGE,
+    TOPIC_SWAP,
+    part_path,
+)
 from recorder.mcap_file import DAMAGED_FILE_ERRORS, damaged_file, file_problem
 from recorder.schemas import carpe_v1_pb2
 
@@ -296,7 +304,7 @@ _SAME_IN_EVERY_PART = ("schema_version", "carpe_version", "source", "fps", "widt
 
 
 class SplitSession(Session):
-    """A session split into parts (SESSION_000.mcap, SESSION_001.mcap, ... as `recorder.writer.part_paths`
+    """A session split into parts (SESSION_000.mcap, SESSION_001.mcap, ... as `recorder.format.part_path`
     names them) read as one: counts summed, messages and frames part after part (the writer splits between
     frames, so no frame spans two parts), weight swaps and attachments of every part. `path` is part 0's,
     `paths` every part's; `metadata` is part 0's, with the last part's `carpe.recording` (how it ended)."""
@@ -354,20 +362,13 @@ class SplitSession(Session):
         return swaps
 
 
-def _part_path(path: Path, part: int, splitting: bool) -> Path:
-    """The name of part `part` of a session split from `path` (SESSION_000.mcap, ...): `recorder.writer.part_paths`,
-    which names them, as a reader needs it without importing the writer (and what it imports: OpenCV, the
-    Foxglove encoders; tests/test_replay_imports.py checks that the two agree)."""
-    return path.with_name(f"{path.stem}_{part:03d}{path.suffix}") if splitting else path
-
-
 def open_session(path: str | Path) -> Session:
     """A session file, or a split session as one (`SplitSession`) when `path` is its first part
     (SESSION_000.mcap) or its stem (SESSION.mcap, which the writer does not create when it splits).
     Naming a later part alone, a missing part or a part of another recording is a SessionError."""
     path = Path(path)
-    if not path.exists() and _part_path(path, 0, True).exists():
-        path = _part_path(path, 0, True)
+    if not path.exists() and part_path(path, 0, True).exists():
+        path = part_path(path, 0, True)
     first = Session(path)
     part = first.session.get("part", "0")
     if part != "0":
@@ -386,7 +387,7 @@ def open_session(path: str | Path) -> Session:
     parts = [first]
     while parts[-1].recording.get("ended") == "split":
         number = len(parts)
-        next_path = _part_path(base, number, True)
+        next_path = part_path(base, number, True)
         if not next_path.exists():
             raise SessionError(
                 f"{next_path} is missing: {parts[-1].path.name} ended with a split, so the session has a part "

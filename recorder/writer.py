@@ -53,6 +53,7 @@ from recorder.format import (
     TOPIC_STATE,
     TOPIC_SWAP,
     TOPIC_TRACKS,
+    part_path,
 )
 from recorder.schemas import carpe_v1_pb2 as pb
 
@@ -176,11 +177,6 @@ class _UnbufferedFile:
             self._fd = -1
 
 
-def part_paths(path: Path, part: int, splitting: bool) -> Path:
-    """SESSION.mcap, or SESSION_000.mcap, SESSION_001.mcap, ... when the session is split (as rosbag2 does)."""
-    return path.with_name(f"{path.stem}_{part:03d}{path.suffix}") if splitting else path
-
-
 @dataclass
 class RecordingSummary:
     paths: list[Path] = field(default_factory=list)
@@ -233,7 +229,7 @@ class SessionWriter:
 
     def _open_part(self) -> None:
         self._part += 1
-        path = part_paths(self.path, self._part, self.splitting)
+        path = part_path(self.path, self._part, self.splitting)
         self._file = _UnbufferedFile(path, self.overwrite)
         self.summary.paths.append(path)
         self._mcap = McapWriter(

@@ -205,23 +205,6 @@ class _Placeholders:
         return Frame(index, stamp_ns, image)
 
 
-_NO_BOXES = np.zeros((0, 4), np.float32)
-_NO_SCORES = np.zeros(0, np.float32)
-_NO_BOXES.setflags(write=False)
-_NO_SCORES.setflags(write=False)
-
-
-def _unread_detections(index: int) -> Detections:
-    """The Detections a replay that reads the recorded tracks, writes no output and trains nothing puts in its
-    results in place of the recorded ones, which nothing downstream of the tracks reads (so they are not decoded):
-    none, with shared read-only arrays (built without Detections' checks and copies, which they pass)."""
-    detections = object.__new__(Detections)
-    object.__setattr__(detections, "frame_index", index)
-    object.__setattr__(detections, "boxes", _NO_BOXES)
-    object.__setattr__(detections, "scores", _NO_SCORES)
-    return detections
-
-
 class Replay:
     """One session through one variant."""
 
@@ -465,7 +448,8 @@ class Replay:
         """(result, recorded image message, recorded decision message (serialised: see `_recorded_decision`), in
         the range) per replayed frame: the frames before the range that must be replayed to reach its state too,
         flagged False. `detections_read=False`: a replay from the recorded tracks does not decode the recorded
-        detections (its results carry `_unread_detections`), for a run that neither writes nor trains on them."""
+        detections (its results carry `Detections.empty`, which nothing downstream of the tracks reads), for a run that
+        neither writes nor trains on them."""
         info = self.session.session
         width, height = int(info["width"]), int(info["height"])
         start = STAGES.index(self.plan.from_stage)
@@ -512,7 +496,7 @@ class Replay:
             if start < 1:
                 detections = None
             elif TOPIC_DETECTIONS in undecoded:
-                detections = _unread_detections(index)
+                detections = Detections.empty(index)  # not decoded: nothing downstream of the tracks reads them
             else:
                 detections = codec.detections_from_pb(bundle[TOPIC_DETECTIONS])
             tracks = codec.tracks_from_pb(bundle[TOPIC_TRACKS]) if start >= 2 else None

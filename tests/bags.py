@@ -131,27 +131,25 @@ def write_bag(path: str | Path, messages: Iterable[Message], storage: str = "mca
 
 def _write_ros2(path: Path, messages: Iterable[Message], storage: StoragePlugin) -> int:
     store = typestore(False)
-    count = 0
     with Writer2(path, version=9, storage_plugin=storage) as writer:
-        connections: dict[str, Any] = {}
-        for topic, kind, message, log_time in messages:
-            if topic not in connections:
-                connections[topic] = writer.add_connection(topic, kind, typestore=store)
-            writer.write(connections[topic], int(log_time), store.serialize_cdr(message, kind))
-            count += 1
-    return count
+        return _write_all(writer, store, store.serialize_cdr, messages)
 
 
 def _write_ros1(path: Path, messages: Iterable[Message]) -> int:
     store = typestore(True)
-    count = 0
     with Writer1(path) as writer:
-        connections: dict[str, Any] = {}
-        for topic, kind, message, log_time in messages:
-            if topic not in connections:
-                connections[topic] = writer.add_connection(topic, kind, typestore=store)
-            writer.write(connections[topic], int(log_time), store.serialize_ros1(message, kind))
-            count += 1
+        return _write_all(writer, store, store.serialize_ros1, messages)
+
+
+def _write_all(writer, store, serialize, messages: Iterable[Message]) -> int:
+    """Every message through an open rosbags writer, a connection per topic; the count written."""
+    connections: dict[str, Any] = {}
+    count = 0
+    for topic, kind, message, log_time in messages:
+        if topic not in connections:
+            connections[topic] = writer.add_connection(topic, kind, typestore=store)
+        writer.write(connections[topic], int(log_time), serialize(message, kind))
+        count += 1
     return count
 
 

@@ -40,13 +40,15 @@ def test_a_decision_only_replay_imports_no_stage_it_does_not_run(pets_session):
 
 
 def test_the_reader_names_the_parts_of_a_split_session_as_the_writer_does(tmp_path):
-    from recorder.session import _part_path
-    from recorder.writer import part_paths
+    # one function names them for both (recorder.format, which imports neither the writer nor OpenCV)
+    import recorder.session
+    import recorder.writer
+    from recorder.format import part_path
 
-    for path in (tmp_path / "session.mcap", Path("runs") / "pets.2.mcap", Path("x")):
-        for part in (0, 1, 12, 999, 1000):
-            for splitting in (True, False):
-                assert _part_path(path, part, splitting) == part_paths(path, part, splitting)
+    assert recorder.session.part_path is recorder.writer.part_path is part_path
+    assert part_path(tmp_path / "session.mcap", 12, True) == tmp_path / "session_012.mcap"
+    assert part_path(Path("runs") / "pets.2.mcap", 0, True) == Path("runs") / "pets.2_000.mcap"
+    assert part_path(Path("x"), 3, False) == Path("x")
 
 
 def _fit_by_concatenation(pos: np.ndarray, neg: np.ndarray, alpha: float) -> np.ndarray:

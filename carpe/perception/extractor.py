@@ -24,6 +24,7 @@ import torch
 from carpe import models
 from carpe.config import ExtractorConfig
 from carpe.errors import ModelError, UsageError
+from carpe.perception import quantize
 from carpe.perception.onnx import cpu_session
 from carpe.perception.osnet import load_osnet_x0_25
 from carpe.types import Embeddings, Frame, Tracks
@@ -184,8 +185,6 @@ class QuantizedReidExtractor(_Extractor):
     """
 
     def __init__(self, config: ExtractorConfig, model_path: Path | None = None):
-        from carpe.perception import quantize
-
         self.config = config
         self.model_path = Path(model_path) if model_path is not None else models.resolve(config.model)
         self._calibration = quantize.calibration_crops(config.calibration)
@@ -194,23 +193,19 @@ class QuantizedReidExtractor(_Extractor):
         self.dim = int(self._embed([np.zeros((CROP_HEIGHT, CROP_WIDTH, 3), np.uint8)]).shape[1])
 
     def _load(self, int8_model: bytes, source_hash: str) -> None:
-        from carpe.perception import quantize
-
         self.session = cpu_session(int8_model, self.config.threads)
         self.weights_hash = quantize.int8_name(source_hash, self._calibration)
 
     def swap_weights(self, checkpoint: bytes, weights_hash: str) -> None:
         """New OSNet x0.25 weights (an online adaptation swap: a checkpoint and its sha256), quantized with the
         same calibration crops."""
-        from carpe.perception import quantize
-
         # quantized here unless the adaptation process already did (adapt.online warms the cache)
         self._load(quantize.cached_int8(checkpoint, weights_hash, self._calibration), weights_hash)
 
     def _embed(self, crops: list[np.ndarray]) -> np.ndarray:
         # the float parts of the int8 model run on this thread: the float flags it was calibrated with, whatever
-        # another extractor of this process set (quantize.keep_denormals)
-        torch.set_flush_denormal(False)
+        # another extractor of this process set
+        quantize.keep_denormals()
         batch = max(1, self.config.batch_size)
         out = []
         for start in range(0, len(crops), batch):

@@ -177,7 +177,9 @@ def calibration_crops(spec: str) -> Calibration:
         cached.parent.mkdir(parents=True, exist_ok=True)
         with atomic_output(cached, overwrite=True) as part, open(part, "wb") as handle:
             np.save(handle, crops, allow_pickle=False)
-    if crops.ndim != 4 or crops.shape[1:] != (256, 128, 3) or crops.dtype != np.uint8:
+    from carpe.perception.extractor import CROP_HEIGHT, CROP_WIDTH
+
+    if crops.ndim != 4 or crops.shape[1:] != (CROP_HEIGHT, CROP_WIDTH, 3) or crops.dtype != np.uint8:
         raise CalibrationError(f"{cached}: calibration crops of shape {crops.shape} {crops.dtype}; delete it")
     return Calibration(crops, crops_digest(crops))
 

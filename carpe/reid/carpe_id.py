@@ -247,7 +247,7 @@ class CarpeId:
             return np.ones(len(ids), dtype=bool)
         mask = (ids + frame_index) % every == 0
         if tracked is None or state.pending_id is not None or not np.any(ids == tracked):
-            mask |= ~np.isin(ids, np.array([track_id for track_id, _ in state.blacklist], dtype=np.int64))
+            mask |= ~np.isin(ids, list(state.blacklisted_ids))
         for track_id in (tracked, state.pending_id, face_target):
             if track_id is not None:
                 mask |= ids == track_id
