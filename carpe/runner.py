@@ -70,20 +70,51 @@ class _Terminated(KeyboardInterrupt):
     """SIGTERM, handled as Ctrl-C is: the run stops and every output is closed properly."""
 
 
+class _Stops:
+    """Ctrl-C and SIGTERM stop the run, but never between one frame's outputs.
+
+    While a frame's results are being written (`with stops.held():`) a signal is kept and raised
+    when the block ends, so a frame is in every output (summary, decisions, baseline, video,
+    recording) or in none. Anywhere else (a blocked camera read, the models) it stops at once."""
+
+    def __init__(self) -> None:
+        self._holding = False
+        self._pending: int | None = None
+
+    def handle(self, signum, frame) -> None:
+        if self._holding:
+            self._pending = signum
+            return
+        self._raise(signum)
+
+    @staticmethod
+    def _raise(signum: int) -> None:
+        raise _Terminated() if signum == signal.SIGTERM else KeyboardInterrupt()
+
+    @contextmanager
+    def held(self):
+        self._holding = True
+        try:
+            yield
+        finally:
+            self._holding = False
+        if self._pending is not None:
+            signum, self._pending = self._pending, None
+            self._raise(signum)
+
+
 @contextmanager
-def _sigterm_stops_the_run():
+def _signals_stop_the_run():
+    stops = _Stops()
     if threading.current_thread() is not threading.main_thread():
-        yield  # signal handlers can only be set from the main thread
+        yield stops  # signal handlers can only be set from the main thread; Ctrl-C then works as Python's default
         return
-
-    def stop(signum, frame):
-        raise _Terminated()
-
-    previous = signal.signal(signal.SIGTERM, stop)
+    previous = {signum: signal.signal(signum, stops.handle) for signum in (signal.SIGINT, signal.SIGTERM)}
     try:
-        yield
+        yield stops
     finally:
-        signal.signal(signal.SIGTERM, previous)
+        for signum, handler in previous.items():
+            signal.signal(signum, handler)
 
 
 # A recorder for the run: built from the pipeline, its source and config; has record(FrameResult) and
@@ -124,7 +155,7 @@ def run_pipeline(
     summary = RunSummary(source=info.description, fps=info.fps, baseline=[] if pipeline.baseline else None)
     total = info.num_frames if max_frames is None else min(max_frames, info.num_frames or max_frames)
     with ExitStack() as stack:
-        stack.enter_context(_sigterm_stops_the_run())
+        stops = stack.enter_context(_signals_stop_the_run())
         recorder = stack.enter_context(recorder_factory(pipeline, info, config)) if recorder_factory else None
         decisions_out = stack.enter_context(DecisionsWriter(decisions_path)) if decisions_path else None
         baseline_out = stack.enter_context(DecisionsWriter(baseline_path)) if baseline_path else None
@@ -142,31 +173,32 @@ def run_pipeline(
                 begin = time.perf_counter()  # latency report only
                 swap = adapter.poll(frame.index) if adapter is not None else None
                 result: FrameResult = pipeline.process(frame, detections, swap=swap)
-                if adapter is not None:
-                    adapter.observe(result)
-                summary.frame_seconds.append(time.perf_counter() - begin)
-                if swap is not None:
-                    summary.swaps.append((frame.index, swap.weights_sha256))
-                summary.frames += 1
-                summary.track_count += len(result.tracks)
-                record = result.decision.to_json_dict()
-                summary.decisions.append(record)
-                summary.events[result.event] = summary.events.get(result.event, 0) + 1
-                if decisions_out is not None:
-                    decisions_out.write_record(record)
-                if result.baseline is not None:
-                    assert summary.baseline is not None
-                    baseline = result.baseline.to_json_dict()
-                    summary.baseline.append(baseline)
-                    if baseline_out is not None:
-                        baseline_out.write_record(baseline)
-                if video_out is not None:
-                    video_out.write(frame.image, result.tracks, result.decision, result.faces)
-                if recorder is not None:
-                    recorder.record(result)
-                if on_frame is not None:
-                    on_frame(result)
-                bar.update(1)
+                with stops.held():  # this frame reaches every output, or none
+                    if adapter is not None:
+                        adapter.observe(result)
+                    summary.frame_seconds.append(time.perf_counter() - begin)
+                    if swap is not None:
+                        summary.swaps.append((frame.index, swap.weights_sha256))
+                    summary.frames += 1
+                    summary.track_count += len(result.tracks)
+                    record = result.decision.to_json_dict()
+                    summary.decisions.append(record)
+                    summary.events[result.event] = summary.events.get(result.event, 0) + 1
+                    if decisions_out is not None:
+                        decisions_out.write_record(record)
+                    if result.baseline is not None:
+                        assert summary.baseline is not None
+                        baseline = result.baseline.to_json_dict()
+                        summary.baseline.append(baseline)
+                        if baseline_out is not None:
+                            baseline_out.write_record(baseline)
+                    if video_out is not None:
+                        video_out.write(frame.image, result.tracks, result.decision, result.faces)
+                    if recorder is not None:
+                        recorder.record(result)
+                    if on_frame is not None:
+                        on_frame(result)
+                    bar.update(1)
         except KeyboardInterrupt as stop:
             # Ctrl-C or SIGTERM ends the run cleanly: the with-block closes every writer, so nothing is lost.
             summary.interrupted = True

@@ -193,6 +193,30 @@ def test_ctrl_c_ends_a_run_cleanly_and_keeps_every_decision(tmp_path):
     assert f"{len(records)} frames at 10 fps" in output
 
 
+def test_a_signal_while_a_frame_is_written_stops_the_run_after_that_frame():
+    """A real SIGINT / SIGTERM sent inside `held()` is kept until the block ends, then raised as the right kind."""
+    import os
+    import signal
+
+    from carpe.runner import _signals_stop_the_run, _Terminated
+
+    for signum, kind in ((signal.SIGINT, KeyboardInterrupt), (signal.SIGTERM, _Terminated)):
+        written = []
+        with pytest.raises(kind) as stopped, _signals_stop_the_run() as stops:
+            with stops.held():
+                os.kill(os.getpid(), signum)
+                written.append("decision")  # still runs: the signal waits for the frame's outputs
+                written.append("recording")
+            written.append("next frame")  # never reached
+        assert written == ["decision", "recording"]
+        assert signum != signal.SIGINT or not isinstance(stopped.value, _Terminated)
+        with pytest.raises(kind), _signals_stop_the_run():
+            os.kill(os.getpid(), signum)  # outside held(): at once
+            for _ in range(1000):
+                pass
+    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler  # handlers restored
+
+
 @needs_pets
 def test_target_auto_and_by_id(tmp_path):
     """auto = the largest person in the first frame with people; an ID is followed as given."""
