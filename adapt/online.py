@@ -83,9 +83,19 @@ class OnlineConfig:
 class Rounds:
     """The trainer, its memory and batch generator, and the rounds made so far (one per process)."""
 
-    def __init__(self, config: OnlineConfig, base_weights: str | Path, reid: ReidConfig) -> None:
+    def __init__(
+        self, config: OnlineConfig, base_weights: str | Path, reid: ReidConfig, int8_calibration: str | None = None
+    ) -> None:
         self.config = config
         self.reid = reid
+        # The int8 extractor's calibration (its swaps are quantized with it), else None: the re-calibration then
+        # embeds with the quantized model, as the frame loop will, not with the float one it was trained as.
+        self.int8_calibration = None
+        if int8_calibration is not None:
+            from carpe.perception import quantize
+
+            self.int8_calibration = quantize.calibration_crops(int8_calibration)
+        self._int8_session = None  # the quantized model of the round's weights (while a round re-calibrates)
         self.trainer = Trainer(base_weights, config.train)
         self.memory = Memory(config.train.short_term, config.train.long_term, config.train.anchors, config.train.seed)
         self.rng = generator(config.train.seed)
@@ -122,9 +132,16 @@ class Rounds:
             for _ in range(config.steps)
         ]
         self.rounds += 1
+        checkpoint = self._checkpoint_bytes()
+        if self.int8_calibration is not None:  # into the model cache, where the extractor's swap then finds it
+            from carpe.perception import quantize
+            from carpe.perception.onnx import cpu_session
+
+            int8 = quantize.cached_int8(checkpoint, hashlib.sha256(checkpoint).hexdigest(), self.int8_calibration)
+            self._int8_session = cpu_session(int8, config.train.threads)
         return WeightSwap(
             frame=next_frame,
-            checkpoint=self._checkpoint_bytes(),
+            checkpoint=checkpoint,
             recalibration=self.recalibration() if config.recalibrate else None,
             round=self.rounds,
             steps=self.trainer.steps_done,
@@ -135,7 +152,16 @@ class Rounds:
         )
 
     def _embed(self, crops: list[Crop]) -> np.ndarray:
-        """Unit float64 embeddings under the current weights, as the extractor would compute them."""
+        """Unit float64 embeddings under the current weights, as the extractor would compute them: through their
+        int8 model for the int8 extractor (see `extractor.QuantizedReidExtractor`), else through torch."""
+        if self._int8_session is not None:
+            from carpe.perception import quantize
+
+            quantize.keep_denormals()  # the float flags the int8 model was calibrated with
+            vectors = self._int8_session.run(None, {"input": crops_tensor(crops).numpy()})[0]
+            # the extractor's normalisation (float32, torch's eps)
+            vectors = vectors / np.maximum(np.linalg.norm(vectors, axis=1, keepdims=True), np.float32(1e-12))
+            return vectors.astype(np.float64)
         with deterministic(self.config.train.threads), torch.inference_mode():
             vectors = F.normalize(self.trainer.model.features(crops_tensor(crops)), dim=1).numpy()
         return vectors.astype(np.float64)
@@ -223,7 +249,7 @@ class SyncAdapter:
 
     def __init__(self, config: OnlineConfig, pipeline, name: str = "replay") -> None:
         self.config = config
-        self.rounds = Rounds(config, _base_weights(pipeline), pipeline.config.reid)
+        self.rounds = Rounds(config, _base_weights(pipeline), pipeline.config.reid, _quantized_calibration(pipeline))
         self.harvester = _LazyHarvester(pipeline, config, name)
         self._ready: WeightSwap | None = None
         self._seen = 0
@@ -268,22 +294,15 @@ def _worker(
         pass
     torch.set_num_threads(config.train.threads)
     try:
-        rounds = Rounds(config, base_weights, reid)
-        calibration = None
-        if int8_calibration is not None:  # the int8 extractor's swaps are quantized here, off the frame loop
-            from carpe.perception import quantize
-
-            calibration = quantize.calibration_crops(int8_calibration)
+        # the int8 extractor's swaps are quantized in the round, here, off the frame loop
+        rounds = Rounds(config, base_weights, reid, int8_calibration)
         while True:
             request = inbox.get()
             if request is None:
                 return
             next_frame, crops = request
             rounds.add([crop_from_state(state) for state in crops])
-            swap = rounds.train_round(next_frame)
-            if calibration is not None:  # into the model cache, where the extractor's swap then finds it
-                quantize.cached_int8(swap.checkpoint, swap.weights_sha256, calibration)
-            outbox.put(("round", swap))
+            outbox.put(("round", rounds.train_round(next_frame)))
     except BaseException as error:  # reported to the frame loop, which stops the run with it
         outbox.put(("error", f"{type(error).__name__}: {error}"))
 

@@ -6,6 +6,7 @@ from __future__ import annotations
 import dataclasses
 import time
 
+import cv2
 import numpy as np
 import pytest
 from click.testing import CliRunner
@@ -15,6 +16,7 @@ from adapt.online import BackgroundAdapter, OnlineConfig, SyncAdapter
 from carpe.cli import main
 from carpe.config import ReidConfig
 from carpe.perception import quantize
+from carpe.perception.extractor import CROP_HEIGHT, CROP_WIDTH
 from carpe.perception.osnet import load_osnet_x0_25
 from carpe.reid.carpe_id import CarpeId, ReidState
 from carpe.runner import run_pipeline
@@ -88,10 +90,14 @@ def test_swap_round_trips_through_its_message_and_refuses_other_bytes():
 
 @needs_tud
 def test_replay_adapt_is_deterministic_and_its_output_replays_exactly(tud_session, tmp_path):
+    adapters = []
+
+    def adapter(pipeline):
+        adapters.append((SyncAdapter(QUICK, pipeline), pipeline))
+        return adapters[-1][0]
+
     def adapted(out):
-        return Replay(tud_session, adapter_factory=lambda pipeline: SyncAdapter(QUICK, pipeline)).run(
-            out, max_frames=100
-        )
+        return Replay(tud_session, adapter_factory=adapter).run(out, max_frames=100)
 
     first, second = adapted(tmp_path / "a.mcap"), adapted(tmp_path / "b.mcap")
     assert [frame for frame, _ in first.swaps] == [40, 80]  # a round after every 40 frames, applied to the next
@@ -115,6 +121,18 @@ def test_replay_adapt_is_deterministic_and_its_output_replays_exactly(tud_sessio
     assert f"adaptation  2 weight swap(s): frame 40 ({swaps[40].weights_sha256[:12]}, 3 steps)" in info
     # ... while the plain session replays without any swap
     assert Replay(tud_session).run(max_frames=100).swaps == []
+    # the re-calibration embeds the crops as the frame loop's int8 extractor will under the swapped weights, not
+    # with the float model the weights were trained as
+    sync, pipeline = adapters[0]
+    crops = sorted(sync.rounds.memory.short_term.items("target"), key=lambda crop: (crop.frame, crop.track_id))[:6]
+    extractor = type(pipeline.extractor)(pipeline.config.extractor)
+    extractor.swap_weights(swaps[80].checkpoint, swaps[80].weights_sha256)
+    resized = [cv2.resize(crop.image, (CROP_WIDTH, CROP_HEIGHT), interpolation=cv2.INTER_LINEAR) for crop in crops]
+    expected = extractor._embed(resized)
+    expected = expected / np.linalg.norm(expected, axis=1, keepdims=True)
+    assert np.allclose(sync.rounds._embed(crops), expected, atol=1e-6)
+    sync.rounds._int8_session = None  # the float model's embeddings of the same crops are measurably other
+    assert not np.allclose(sync.rounds._embed(crops), expected, atol=1e-3)
 
 
 @needs_pets
