@@ -1,30 +1,33 @@
 """LeRobot datasets: export a recorded carpe session as one (`export_session`), and read one's camera frames as a
 `carpe run` source (`LeRobotSource`).
 
-- Written and read through lerobot's own API (`LeRobotDataset.create`, `add_frame`, `save_episode`, `finalize`;
-  `LeRobotDataset(repo_id, root=...)`), in its v3.0 format: meta/info.json, parquet data, no hub access.
-- The camera is an `image` feature (PNG frames inside the parquet files), not a video one: no torchcodec or FFmpeg.
+- Written in lerobot 0.4.4's v3.0 format by recorder.lerobot_writer: the files lerobot's own API
+  (`LeRobotDataset.create`, `add_frame`, `save_episode`, `finalize`) writes, without importing lerobot, whose
+  import alone takes 0.8-0.97 GB with torch's CUDA build. Read through lerobot's API (`LeRobotDataset(repo_id,
+  root=...)`). meta/info.json, parquet data, no hub access.
+- The camera is a `video` feature by default (one MP4, encoded with lerobot's encoder settings through PyAV; AV1
+  with libsvtav1 as lerobot records, or h264 / hevc), fed frame by frame as the session is read, so neither memory
+  nor disk holds more than a few frames; or, with camera_feature="image", an `image` feature (PNG frames inside the
+  parquet files, written 100 frames at a time: lossless, about five times the session's size).
 - One session is one episode, one frame per recorded frame with both an image and a decision. Per frame, besides
   the image: the target's box, presence, MOT id, re-ID distance and lambda_d, the decision source as an integer code
   (DECISION_SOURCE_CODES, also in meta/info.json under "carpe"), the session's frame index and source stamp.
   An absent box, distance or lambda_d is NaN (0 is a real value for each), an absent target id is -1.
-- LeRobot's own clock is `timestamp` = frame_index / fps with an integer fps (the session's, rounded): lerobot 0.4.4's
-  add_frame refuses given timestamps. The exact source stamps are kept in `carpe.stamp_ns`.
+- LeRobot's own clock is `timestamp` = frame_index / fps with an integer fps (the session's, rounded), as lerobot
+  0.4.4 writes it (its add_frame refuses given timestamps). The exact source stamps are kept in `carpe.stamp_ns`.
 - An export refuses a bad session and an existing non-empty output with an ExportError (a ValueError), and never
   leaves a half-written dataset: it writes a hidden folder beside `out` and gives it its name once complete.
-- A source refuses what is not a readable local LeRobot dataset with a SourceError saying what was found.
+- A source refuses what is not a readable local LeRobot dataset with a SourceError saying what was found. A video
+  camera is decoded by recorder.lerobot_video (PyAV), one episode's frames in order, at the dataset's timestamps.
 """
 
 from __future__ import annotations
 
-import importlib.util
 import json
 import os
 import re
-import shutil
-import warnings
 from collections.abc import Iterator
-from contextlib import contextmanager
+from contextlib import closing, contextmanager
 from pathlib import Path
 from typing import Any
 
@@ -38,6 +41,8 @@ from carpe.sources import SourceError, SourceInfo
 from carpe.types import DECISION_SOURCES, Frame
 from recorder import codec
 from recorder.format import TOPIC_DECISION
+from recorder.lerobot_video import DEFAULT_EXPORT_CODEC, EXPORT_CODECS, EpisodeVideo, check_encoder, decode_frames_at
+from recorder.lerobot_writer import EpisodeWriter
 from recorder.ros2_export import ExportError
 from recorder.session import Session, SessionError, decode_image
 
@@ -63,8 +68,11 @@ _SCALARS = {
     STAMP_KEY: "int64",
 }
 _CAMERA_DTYPES = ("image", "video")
-_WRITER_THREADS = max(1, min(4, os.cpu_count() or 1))
-_WRITER_BACKLOG = 16  # frames decoded ahead of the PNG writer threads
+CAMERA_FEATURES = ("video", "image")  # what an export's camera can be; the first is the default
+# The encoder's own threads (SVT-AV1's lp, x264's threads), fixed rather than one per core: SVT-AV1's memory grows
+# with them (about 0.1 GB more at 4 than at 2), and x264's output depends on them. SVT-AV1's does not (checked).
+ENCODER_THREADS = 2
+PNG_THREADS = max(1, min(4, os.cpu_count() or 1))  # PNG encoding (zlib) is most of an image export's time
 
 
 def default_repo_id(session: str | Path) -> str:
@@ -73,17 +81,18 @@ def default_repo_id(session: str | Path) -> str:
     return f"carpe/{name}"
 
 
-def _features(height: int, width: int) -> dict[str, dict[str, Any]]:
+def dataset_features(height: int, width: int, camera_feature: str) -> dict[str, dict[str, Any]]:
+    """An export's features, as lerobot describes them (LeRobotDataset.create's `features`)."""
     features: dict[str, dict[str, Any]] = {
-        CAMERA_KEY: {"dtype": "image", "shape": (height, width, 3), "names": ["height", "width", "channels"]},
+        CAMERA_KEY: {"dtype": camera_feature, "shape": (height, width, 3), "names": ["height", "width", "channels"]},
         BOX_KEY: {"dtype": "float32", "shape": (4,), "names": ["x1", "y1", "x2", "y2"]},
     }
     features.update({key: {"dtype": dtype, "shape": (1,), "names": None} for key, dtype in _SCALARS.items()})
     return features
 
 
-def _frame_values(decision: Any) -> dict[str, np.ndarray]:
-    """A Decision as add_frame values: arrays of the declared dtype and shape."""
+def frame_values(decision: Any) -> dict[str, np.ndarray]:
+    """A Decision as a frame's values: arrays of the declared dtype and shape."""
     present = decision.box is not None
     box = decision.box if present else (np.nan,) * 4
     values = {
@@ -100,19 +109,18 @@ def _frame_values(decision: Any) -> dict[str, np.ndarray]:
     return frame
 
 
-def _unwrap_scalars(dataset: Any) -> None:
-    """Work around lerobot 0.4.4 with numpy >= 2.4: add_frame wants a shape-(1,) feature as a 1-element array, and
-    save_episode hands each one to `datasets`' Value encoder, whose float()/int() numpy 2.4 refuses on an array
-    (TypeError). Unwrapped to numpy scalars in the episode buffer, they are stored as lerobot stores its own
-    scalar columns (timestamp, frame_index)."""
-    buffer = dataset.episode_buffer
-    for key in _SCALARS:
-        buffer[key] = [value[0] for value in buffer[key]]
-
-
-def _remove_empty_folders(folder: Path) -> None:
-    if folder.is_dir() and not any(path.is_file() for path in folder.rglob("*")):
-        shutil.rmtree(folder)
+def carpe_info(session: Session, session_path: Path, image_topic: str) -> dict[str, Any]:
+    """What meta/info.json says of the session under "carpe"."""
+    return {
+        "carpe_version": __version__,
+        "session": session_path.name,
+        "source": session.session.get("source", ""),
+        "target": session.session.get("target", ""),
+        "fps": session.fps,
+        "image_topic": image_topic,
+        "decision_sources": DECISION_SOURCE_CODES,
+        "absent": "box, distance and lambda_d are NaN, target id is -1",
+    }
 
 
 def _check_out(out: Path) -> None:
@@ -130,14 +138,25 @@ def export_session(
     repo_id: str | None = None,
     progress: bool = True,
     max_frames: int | None = None,
+    camera_feature: str = CAMERA_FEATURES[0],
+    vcodec: str = DEFAULT_EXPORT_CODEC,
 ) -> dict[str, Any]:
     """Write a recorded carpe session as a new LeRobot dataset (one episode) in `out_dir`; see the module docstring
     for what each frame holds. `repo_id` defaults to `default_repo_id(session_path)`; `max_frames` stops early.
+    `camera_feature`: "video" (encoded with `vcodec`, one of EXPORT_CODECS) or "image" (PNG).
 
     Returns {"frames": frames written, "episode_index": 0, "skipped_frames": recorded frames without an image or a
-    decision, "repo_id", "fps": the dataset's (integer) fps}. Raises ExportError (a ValueError) for a missing or
-    unreadable session, one recorded without images or decisions, and an existing `out_dir` that is not empty.
+    decision, "repo_id", "fps": the dataset's (integer) fps, "camera_feature", "vcodec" (None for images)}. Raises
+    ExportError (a ValueError) for a missing or unreadable session, one recorded without images or decisions, and an
+    existing `out_dir` that is not empty; VideoCodecUnavailable when PyAV's FFmpeg cannot encode `vcodec`.
     """
+    if camera_feature not in CAMERA_FEATURES:
+        raise ExportError(f"camera feature {camera_feature!r}: choose one of {', '.join(CAMERA_FEATURES)}")
+    video = camera_feature == "video"
+    if video:
+        if vcodec not in EXPORT_CODECS:
+            raise ExportError(f"video codec {vcodec!r}: choose one of {', '.join(EXPORT_CODECS)}")
+        check_encoder(vcodec)
     session_path, out = Path(session_path), Path(out_dir)
     try:
         session = Session(session_path)
@@ -161,27 +180,35 @@ def export_session(
 
     try:
         with atomic_output(out, overwrite=False) as partial:
-            frames, skipped = _write_dataset(session, session_path, partial, repo_id, fps, image_topic, total, progress)
+            frames, skipped = _write_dataset(
+                session, session_path, partial, fps, image_topic, total, progress, vcodec if video else None
+            )
     except OutputExistsError:
         raise ExportError(f"cannot write {out}: it was created during the export; not overwritten") from None
-    return {"frames": frames, "episode_index": 0, "skipped_frames": skipped, "repo_id": repo_id, "fps": fps}
+    return {
+        "frames": frames,
+        "episode_index": 0,
+        "skipped_frames": skipped,
+        "repo_id": repo_id,
+        "fps": fps,
+        "camera_feature": camera_feature,
+        "vcodec": vcodec if video else None,
+    }
 
 
 def _write_dataset(
     session: Session,
     session_path: Path,
     partial: Path,
-    repo_id: str,
     fps: int,
     image_topic: str,
     total: int,
     progress: bool,
+    vcodec: str | None,
 ) -> tuple[int, int]:
-    """The episode written into the (new) folder `partial`: (frames written, frames skipped)."""
-    from lerobot.datasets.lerobot_dataset import LeRobotDataset
-    from lerobot.utils.utils import SuppressProgressBars
-
-    dataset = None
+    """The episode written into the (new) folder `partial` by recorder.lerobot_writer: (frames written, frames
+    skipped). The camera is a video feature encoded with `vcodec`, or an image feature when it is None."""
+    writer: EpisodeWriter | None = None
     frames = skipped = 0
     try:
         bar = tqdm(total=total, unit="frame", desc=f"exporting {session_path.name}", disable=not progress)
@@ -191,48 +218,36 @@ def _write_dataset(
                     skipped += 1
                     continue
                 rgb = cv2.cvtColor(decode_image(bundle[image_topic]), cv2.COLOR_BGR2RGB)
-                if dataset is None:
-                    dataset = LeRobotDataset.create(
-                        repo_id,
+                if writer is None:
+                    writer = EpisodeWriter(
+                        partial,
                         fps,
-                        features=_features(*rgb.shape[:2]),
-                        root=partial,
-                        use_videos=False,
-                        video_backend="pyav",  # no video feature; names it so lerobot does not look for torchcodec
-                        image_writer_threads=_WRITER_THREADS,  # PNG encoding (zlib) is most of the time
+                        dataset_features(*rgb.shape[:2], "image" if vcodec is None else "video"),
+                        CAMERA_KEY,
+                        TASK,
+                        vcodec=vcodec,
+                        encoder_threads=ENCODER_THREADS,
+                        png_threads=PNG_THREADS,
+                        extra_info={"carpe": carpe_info(session, session_path, image_topic)},
                     )
-                    dataset.meta.info["carpe"] = {  # written to meta/info.json by save_episode
-                        "carpe_version": __version__,
-                        "session": session_path.name,
-                        "source": session.session.get("source", ""),
-                        "target": session.session.get("target", ""),
-                        "fps": session.fps,
-                        "image_topic": image_topic,
-                        "decision_sources": DECISION_SOURCE_CODES,
-                        "absent": "box, distance and lambda_d are NaN, target id is -1",
-                    }
+                elif rgb.shape != writer.features[CAMERA_KEY]["shape"]:
+                    first = writer.features[CAMERA_KEY]["shape"]
+                    raise ExportError(
+                        f"{session_path}: frame {frames} is {rgb.shape[1]} x {rgb.shape[0]}, the first was "
+                        f"{first[1]} x {first[0]}: a LeRobot camera feature has one size"
+                    )
                 decision, _ = codec.decision_from_pb(bundle[TOPIC_DECISION])
-                dataset.add_frame({CAMERA_KEY: rgb, **_frame_values(decision), "task": TASK})
+                writer.add_frame(rgb, frame_values(decision))
                 frames += 1
                 bar.update()
-                if frames % _WRITER_BACKLOG == 0:  # the writer's queue is unbounded: a few frames in memory at most
-                    dataset.image_writer.wait_until_done()
                 if frames == total:
                     break
-        if dataset is None:
+        if writer is None:
             raise ExportError(f"{session_path}: no frame has both an image and a decision")
-        _unwrap_scalars(dataset)
-        with warnings.catch_warnings(), SuppressProgressBars():
-            # lerobot's statistics of a bool feature: numpy says it casts it to uint8
-            warnings.filterwarnings("ignore", "Converting input from bool", RuntimeWarning)
-            dataset.save_episode()
-        dataset.finalize()
-        dataset.stop_image_writer()
-        _remove_empty_folders(partial / "images")  # the frames' PNG files are in the parquet data now
-    except BaseException:
-        if dataset is not None:
-            dataset.stop_image_writer()  # before the folder is removed: its threads write into it
-        raise
+        writer.finish()
+    finally:
+        if writer is not None:
+            writer.close()  # after an error: stops the encoder before atomic_output removes the folder
     return frames, skipped
 
 
@@ -265,7 +280,9 @@ class LeRobotSource:
     - stamps: carpe.stamp_ns where the dataset has it (a carpe export: the session's own stamps), else the
       dataset's `timestamp` in nanoseconds; fps: the one given, else the session's exact rate for a carpe export,
       else the dataset's.
-    Video features decode with torchcodec (not installed with carpe); image features need nothing more.
+    - An image feature is read from the parquet rows; a video feature is decoded with PyAV (recorder.lerobot_video),
+      the frame of each row at the episode's `from_timestamp` plus the row's `timestamp`, as LeRobot's loader picks
+      it, one frame at a time. Other cameras are not decoded.
     """
 
     def __init__(
@@ -282,48 +299,79 @@ class LeRobotSource:
         info = _read_info(self.root)
         features = info["features"]
         self.camera_key = _choose_camera(self.root, features, camera_key)
-        if features[self.camera_key].get("dtype") == "video" and importlib.util.find_spec("torchcodec") is None:
-            raise SourceError(
-                f"LeRobot dataset {self.root}: {self.camera_key} is a video feature, and decoding it needs torchcodec "
-                "(with FFmpeg), which is not installed; carpe's own exports use image features"
-            )
         self.episode = _choose_episode(self.root, info, episode)
-        self._stamp_key = STAMP_KEY if STAMP_KEY in features else None
         carpe = info.get("carpe") if isinstance(info.get("carpe"), dict) else {}
         self.fps = float(fps or carpe.get("fps") or info.get("fps") or 0)
         if self.fps <= 0:
             raise SourceError(f"LeRobot dataset {self.root}: meta/info.json declares no frame rate; pass fps")
         repo_id = repo_id or f"local/{self.root.resolve().name}"
         try:
-            from lerobot.datasets.lerobot_dataset import LeRobotDataset
+            from lerobot.datasets.lerobot_dataset import LeRobotDataset, LeRobotDatasetMetadata
         except ImportError as error:
             raise SourceError(f"cannot read LeRobot datasets: {error} (scripts/setup installs lerobot)") from None
+        self._where = f"LeRobot dataset {self.root} {self.camera_key}"
         with _dataset_errors(self.root):
+            self._video = None
+            if features[self.camera_key].get("dtype") == "video":
+                # Before LeRobotDataset, which downloads from the hub the video files it does not find.
+                meta = LeRobotDatasetMetadata(repo_id, root=self.root)
+                self._video = _episode_video(self.root, meta, self.camera_key, self.episode or 0)
             self._dataset = LeRobotDataset(
                 repo_id,
                 root=self.root,
                 episodes=None if self.episode is None else [self.episode],
-                video_backend="torchcodec" if importlib.util.find_spec("torchcodec") else "pyav",
+                video_backend="pyav",  # never used: rows are read without their videos, which are decoded here
             )
-            num_frames = len(self._dataset)
-            if num_frames == 0:
+            rows = self._dataset.hf_dataset.with_format(None)  # plain values: no image decoded, no tensors
+            if len(rows) == 0:
                 raise SourceError(f"LeRobot dataset {self.root}: no frames")
-            first = _to_bgr(self._dataset[0][self.camera_key], f"{self.root.name} frame 0")
+            self._timestamps = [float(seconds) for seconds in rows["timestamp"]]  # float32 from the episode start
+            if STAMP_KEY in features:
+                self._stamps = [int(stamp) for stamp in rows[STAMP_KEY]]
+            else:
+                self._stamps = [_stamp_ns(seconds) for seconds in self._timestamps]
+            first = next(self._images(limit=1))
         description = f"lerobot:{self.root.resolve().name}:{self.camera_key}"
         if self.episode is not None:
             description += f":episode {self.episode}"
+        num_frames = len(self._stamps)
         self.info = SourceInfo(description, self.fps, int(first.shape[1]), int(first.shape[0]), num_frames)
+
+    def _images(self, limit: int | None = None) -> Iterator[np.ndarray]:
+        """The camera's frames in row order (the first `limit`), BGR."""
+        count = len(self._stamps) if limit is None else min(limit, len(self._stamps))
+        if self._video is not None:
+            frames = decode_frames_at(self._video, self._timestamps[:count], self._dataset.tolerance_s, self._where)
+            with closing(frames):
+                yield from frames
+            return
+        for index in range(count):
+            value = self._dataset.hf_dataset[index][self.camera_key]
+            yield _to_bgr(value, f"{self.root.name} frame {index}")
 
     def __iter__(self) -> Iterator[Frame]:
         with _dataset_errors(self.root):
-            for index in range(len(self._dataset)):
-                item = self._dataset[index]
-                image = _to_bgr(item[self.camera_key], f"{self.root.name} frame {index}")
-                if self._stamp_key is not None:
-                    stamp = _item_int(item[self._stamp_key])
-                else:  # float32 seconds from the episode start
-                    stamp = int(round(float(item["timestamp"]) * 1e9))
+            for index, (image, stamp) in enumerate(zip(self._images(), self._stamps, strict=True)):
                 yield Frame(index=index, stamp_ns=stamp, image=image)
+
+
+def _stamp_ns(seconds: float) -> int:
+    """A float32 `timestamp` in nanoseconds, read as the shortest decimal that is that float32 (0.1, not
+    0.100000001490116): the float32 holds no more than that, and index / fps gives round stamps."""
+    return int(round(float(np.format_float_positional(np.float32(seconds), unique=True)) * 1e9))
+
+
+def _episode_video(root: Path, meta: Any, camera_key: str, episode: int) -> EpisodeVideo:
+    """Where an episode's frames of a video camera are, the file checked to be there."""
+    path = root / meta.get_video_file_path(episode, camera_key)
+    if not path.is_file():
+        raise SourceError(
+            f"LeRobot dataset {root}: {camera_key}'s video for episode {episode} is missing "
+            f"({path.relative_to(root)}): copied in part?"
+        )
+    start = float(meta.episodes[episode][f"videos/{camera_key}/from_timestamp"])
+    codec = meta.features[camera_key].get("info", {}).get("video.codec")
+    return EpisodeVideo(path, start, codec)
 
 
 @contextmanager
