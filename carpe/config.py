@@ -232,12 +232,17 @@ class RecordConfig:
     snapshot_every: int = 100  # re-identifier state every N frames (and at every identity event)
     split_size_mb: float = 0.0  # start a new numbered file past this size (0 = one file)
     split_duration_s: float = 0.0  # start a new numbered file past this much source time (0 = one file)
+    # Faces blurred in the recorded images (recorder/privacy.py; never in what the pipeline decides from):
+    # "none", "bystanders" (every face but the target's; every face while the target is not known) or "all".
+    # "none" by default: a recording is the camera's pixels, which replays from frames verify against (README, "Privacy").
+    blur_faces: str = "none"
 
     def __post_init__(self) -> None:
         choices = {
             "compression": ("zstd", "lz4", "none"),
             "image_format": ("jpeg", "raw", "none"),
             "backpressure": ("block", "drop"),
+            "blur_faces": ("none", "bystanders", "all"),
         }
         for name, allowed in choices.items():
             if getattr(self, name) not in allowed:

@@ -45,6 +45,8 @@ def session_info(session: Session) -> dict:
         "last_frame": decisions[-1][0].frame if decisions else None,
         "frames": len(decisions),  # every recorded frame has a decision
         "dropped_frames": session.count(TOPIC_DROPPED),
+        # faces blurred in the images by the recorder (record.blur_faces); None: it blurred none (or a replay copied them)
+        "faces_blurred": int(session.recording["faces_blurred"]) if "faces_blurred" in session.recording else None,
         "target": {
             "spec": session.session.get("target"),
             "frames_with_target": with_target,
@@ -79,7 +81,8 @@ def format_info(info: dict) -> str:
         + (f", part {info['part']}" if info["part"] else ""),
         f"  source      {info['source']}, {info['size']} at {info['fps']:g} fps",
         f"  recorded    {info['frames']} frames (frames {info['first_frame']}-{info['last_frame']}), "
-        f"{info['duration_s']:.1f} s of source time, {info['dropped_frames']} dropped; ended: {info['ended']}",
+        f"{info['duration_s']:.1f} s of source time, {info['dropped_frames']} dropped; ended: {info['ended']}"
+        + (f"; faces blurred {info['faces_blurred']}" if info["faces_blurred"] is not None else ""),
         f"  started     {info['started_at']} (wall clock, for the record only)",
         f"  target      {target['spec']}: in {target['frames_with_target']} frames"
         + (f" ({target['seconds_with_target']:.1f} s)" if target["seconds_with_target"] is not None else "")

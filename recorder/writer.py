@@ -13,14 +13,17 @@ chunk on disk; `carpe recover` rebuilds the indexes and summary from them.
 
 from __future__ import annotations
 
+import dataclasses
 import datetime
 import json
 import os
 import platform
 import queue
 import threading
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from foxglove_schemas_protobuf.CompressedImage_pb2 import CompressedImage
 from mcap.well_known import MessageEncoding
@@ -35,6 +38,7 @@ from carpe.models import sha256_of
 from carpe.pipeline import FrameResult
 from carpe.sources import SourceInfo
 from carpe.swap import WeightSwap
+from carpe.types import Frame
 from recorder import codec, foxglove
 from recorder.format import (
     PROFILE,
@@ -56,6 +60,9 @@ from recorder.format import (
     part_path,
 )
 from recorder.schemas import carpe_v1_pb2 as pb
+
+if TYPE_CHECKING:  # built only when record.blur_faces asks for it: recorder.privacy loads YuNet (OpenCV, dlib)
+    from recorder.privacy import FaceBlur
 
 # Re-identifier events after which the state is snapshotted (besides every record.snapshot_every frames).
 SNAPSHOT_EVENTS = frozenset({"init", "reid", "face-switch", "drop"})
@@ -185,12 +192,14 @@ class RecordingSummary:
     messages: int = 0
     bytes: int = 0
     ended: str = ""
+    faces_blurred: int | None = None  # in the images this writer encoded (record.blur_faces); None: blurs nothing
 
     def describe(self) -> str:
         files = ", ".join(str(p) for p in self.paths)
+        blurred = f", faces blurred {self.faces_blurred}" if self.faces_blurred is not None else ""
         return (
             f"recorded {self.frames} frames ({self.dropped} dropped), {self.messages} messages, "
-            f"{self.bytes / 1e6:.1f} MB: {files}"
+            f"{self.bytes / 1e6:.1f} MB{blurred}: {files}"
         )
 
 
@@ -198,14 +207,22 @@ class SessionWriter:
     """Writes frames' stage outputs as MCAP messages, one file or numbered parts. Not thread-safe: one writer thread."""
 
     def __init__(
-        self, path: str | Path, info: SessionInfo, overwrite: bool = False, started_at: str | None = None
+        self,
+        path: str | Path,
+        info: SessionInfo,
+        overwrite: bool = False,
+        started_at: str | None = None,
+        face_blur: FaceBlur | None = None,
     ) -> None:
         """`started_at`: the wall-clock start to record; a replay passes its input's, so its output is a
-        function of its inputs."""
+        function of its inputs. `face_blur`: the `record.blur_faces` blur to use (one shared with a live view);
+        without one it is built on the first frame whose image this writer encodes (a replay copies the recorded
+        images as they are and never builds it)."""
         self.path = Path(path)
         self.info = info
         self.config: RecordConfig = info.config.record
         self.overwrite = overwrite
+        self._face_blur = face_blur
         self.splitting = self.config.split_size_mb > 0 or self.config.split_duration_s > 0
         if started_at is None:
             started_at = datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds")
@@ -264,17 +281,17 @@ class SessionWriter:
         assert self._mcap is not None and self._file is not None
         if self._last_result is not None:
             self._write_state(self._last_result, "split" if ended == "split" else "final")
-        self._mcap.add_metadata(
-            "carpe.recording",
-            {
-                "frames": str(self.summary.frames),
-                "dropped_frames": str(self.summary.dropped),
-                "backpressure": self.config.backpressure,
-                "queue_frames": str(self.config.queue_frames),
-                "ended": ended,
-                "parts": str(self._part + 1),
-            },
-        )
+        recording = {
+            "frames": str(self.summary.frames),
+            "dropped_frames": str(self.summary.dropped),
+            "backpressure": self.config.backpressure,
+            "queue_frames": str(self.config.queue_frames),
+            "ended": ended,
+            "parts": str(self._part + 1),
+        }
+        if self.summary.faces_blurred is not None:
+            recording.update(blur_faces=self.config.blur_faces, faces_blurred=str(self.summary.faces_blurred))
+        self._mcap.add_metadata("carpe.recording", recording)
         self._mcap.finish()
         self.summary.bytes += self._file.tell()
         self._file.close()
@@ -344,9 +361,10 @@ class SessionWriter:
                 TOPIC_IMAGE if isinstance(image, CompressedImage) else TOPIC_RAW_IMAGE, image, stamp, index
             )
         elif self.config.image_format == "jpeg":
-            self.write_message(TOPIC_IMAGE, foxglove.compressed_image(frame, self.config.jpeg_quality), stamp, index)
+            shown = self._shown_frame(result)
+            self.write_message(TOPIC_IMAGE, foxglove.compressed_image(shown, self.config.jpeg_quality), stamp, index)
         elif self.config.image_format == "raw":
-            self.write_message(TOPIC_RAW_IMAGE, foxglove.raw_image(frame), stamp, index)
+            self.write_message(TOPIC_RAW_IMAGE, foxglove.raw_image(self._shown_frame(result)), stamp, index)
         if result.swap is not None:
             self.write_swap(result.swap, stamp)
         faces = result.faces if result.faces_ran else None
@@ -368,6 +386,21 @@ class SessionWriter:
             self._write_state(result, reason)
         self._last_result = result
         self.summary.frames += 1
+
+    def _shown_frame(self, result: FrameResult) -> Frame:
+        """The frame as it is recorded: its faces blurred as `record.blur_faces` says (a copy: the frame loop's
+        image, which the pipeline decided from, is never changed)."""
+        if self.config.blur_faces == "none":
+            return result.frame
+        if self._face_blur is None:
+            from recorder.privacy import face_blur
+
+            self._face_blur = face_blur(self.config)
+        blurred = self._face_blur.apply(result)
+        self.summary.faces_blurred = (self.summary.faces_blurred or 0) + blurred.faces_blurred
+        if blurred.image is result.frame.image:
+            return result.frame
+        return dataclasses.replace(result.frame, image=blurred.image)
 
     def close(self, ended: str) -> RecordingSummary:
         if self._mcap is not None:
@@ -410,9 +443,20 @@ class Recorder:
     raised by the next `record()` or by `close()`, as RecorderError.
     """
 
-    def __init__(self, path: str | Path, info: SessionInfo, overwrite: bool = False) -> None:
+    def __init__(
+        self, path: str | Path, info: SessionInfo, overwrite: bool = False, face_blur: FaceBlur | None = None
+    ) -> None:
+        """`face_blur`: the `record.blur_faces` blur, when one is shared (with a live view of the run); else it is
+        built here, so that a missing model fails before the first frame. Its detector is named in the metadata."""
         self.config = info.config.record
-        self.writer = SessionWriter(path, info, overwrite)
+        if face_blur is None and self.config.blur_faces != "none":
+            from recorder.privacy import face_blur as build_face_blur
+
+            face_blur = build_face_blur(self.config)
+        self.face_blur = face_blur  # for other consumers of the run's frames (a live view): one search a frame
+        if face_blur is not None:
+            info = dataclasses.replace(info, models={**info.models, **face_blur.model_files})
+        self.writer = SessionWriter(path, info, overwrite, face_blur=face_blur)
         self._queue: queue.Queue = queue.Queue(maxsize=self.config.queue_frames)
         self._dropped: list[tuple[int, int]] = []  # frames dropped since the last queued one (frame loop only)
         self._error: BaseException | None = None
@@ -491,9 +535,17 @@ class Recorder:
                     raise
 
 
-def recorder_factory(path: str | Path, target_text: str, overwrite: bool = False, attach_models: bool = False):
+def recorder_factory(
+    path: str | Path,
+    target_text: str,
+    overwrite: bool = False,
+    attach_models: bool = False,
+    face_blurs: Callable[[RecordConfig], FaceBlur | None] | None = None,
+):
     """What `carpe run --record` hands `run_pipeline`: checks the path now (before the models load), and
-    builds the Recorder from the pipeline, its source and config once they exist."""
+    builds the Recorder from the pipeline, its source and config once they exist. `face_blurs`: how the
+    `record.blur_faces` blur is built (`recorder.privacy.one_face_blur()` shares one with a live view); by default
+    the Recorder builds its own."""
     path = Path(path)
     if path.exists() and not overwrite:
         raise RecorderError(f"{path} exists: pass --overwrite to replace it, or choose another name")
@@ -509,6 +561,7 @@ def recorder_factory(path: str | Path, target_text: str, overwrite: bool = False
             gallery=Path(config.faces.gallery) if pipeline.face_recognizer is not None else None,
             attach_models=attach_models,
         )
-        return Recorder(path, session, overwrite=overwrite)
+        blur = face_blurs(config.record) if face_blurs is not None else None
+        return Recorder(path, session, overwrite=overwrite, face_blur=blur)
 
     return build

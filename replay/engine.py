@@ -236,6 +236,12 @@ class Replay:
         base = load_config(config_path) if config_path is not None else self.recorded
         self.overrides = list(overrides)
         self.variant = apply_overrides(base, self.overrides) if self.overrides else base
+        if any(item.split("=", 1)[0].strip() == "record.blur_faces" for item in self.overrides):
+            if self.variant.record.blur_faces != self.recorded.record.blur_faces:
+                raise ReplayError(
+                    f"record.blur_faces: a replay writes the recorded images as they are (recorded with "
+                    f"{self.recorded.record.blur_faces!r}); it cannot blur or un-blur them: record from the source"
+                )
         if adapter_factory is not None:  # adapting changes the embeddings: they are recomputed
             if from_stage == "decision":
                 raise ReplayError("--adapt recomputes the embeddings: replay from the extractor stage or earlier")
@@ -729,7 +735,14 @@ class Replay:
             num_frames=int(info["num_frames"]) if info.get("num_frames") else None,
             target=self.target_text,
             config=dataclasses.replace(
-                self.variant, record=dataclasses.replace(self.variant.record, split_size_mb=0.0, split_duration_s=0.0)
+                self.variant,
+                # the output is one file, and its images are the recorded ones, copied: blurred as they were recorded
+                record=dataclasses.replace(
+                    self.variant.record,
+                    split_size_mb=0.0,
+                    split_duration_s=0.0,
+                    blur_faces=self.recorded.record.blur_faces,
+                ),
             ),
             models=pipeline.model_files(),
             model_hashes=self._reused_model_hashes(),

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import json
 import math
+import threading
 from collections.abc import Iterable, Sequence
 from pathlib import Path
 
@@ -29,12 +30,16 @@ GALLERY_FORMAT = "carpe.face_gallery"
 GALLERY_VERSION = 1
 
 # OpenCV threads used while YuNet runs. cv2.setNumThreads is process-wide, so the detector sets this
-# count around each detect() call and restores the previous one afterwards (not safe if other threads
-# use OpenCV at the same moment). 2 = the CPU budget of the other stages (DetectorConfig.threads).
+# count around each detect() call and restores the previous one afterwards, under one process-wide lock
+# (_THREADS_LOCK): the recorder's privacy detector (recorder/privacy.py, another thread) runs YuNet beside
+# the pipeline's, and two interleaved set/restore pairs would leave the wrong count behind. Other OpenCV
+# calls running at that moment (JPEG encoding, resizing) may see this count; their outputs do not depend
+# on it. 2 = the CPU budget of the other stages (DetectorConfig.threads).
 # With OpenCV 4.14 one and two threads give bit-identical YuNet outputs on the Hamilton clip; the
 # count is pinned anyway so that timings are comparable and another build cannot change results.
 YUNET_THREADS = 2
 YUNET_TOP_K = 5000  # candidates kept before NMS (OpenCV's default)
+_THREADS_LOCK = threading.Lock()
 
 # Faces turned further than this (see face_turn) are not embedded. dlib's embedding and 5-point model
 # were trained on faces found by its frontal HOG detector, but YuNet also finds profiles. On the Hamilton
@@ -100,12 +105,13 @@ class YuNetFaceDetector:
         if (width, height) != self._size:
             self._size = (width, height)
             self._detector.setInputSize(self._size)
-        previous = cv2.getNumThreads()
-        cv2.setNumThreads(self.threads)
-        try:
-            _, raw = self._detector.detect(np.ascontiguousarray(image_bgr, dtype=np.uint8))
-        finally:
-            cv2.setNumThreads(previous)
+        with _THREADS_LOCK:
+            previous = cv2.getNumThreads()
+            cv2.setNumThreads(self.threads)
+            try:
+                _, raw = self._detector.detect(np.ascontiguousarray(image_bgr, dtype=np.uint8))
+            finally:
+                cv2.setNumThreads(previous)
         if raw is None or len(raw) == 0:
             return np.zeros((0, 4), np.float32), np.zeros(0, np.float32), np.zeros((0, 10), np.float32)
         raw = raw.astype(np.float32)
