@@ -1,6 +1,7 @@
 """What `carpe run --record` costs the live pipeline: end-to-end frames/s on PETS09 with and without recording.
 
     python benchmarks/record_overhead.py [--frames 300] [--runs 3] [--set record.compression=lz4] [--image-format raw]
+                                         [--foxglove-sdk]
 
 One process runs the pipeline (`run_pipeline`, default config) over the first --frames frames of PETS09-S2L1,
 once as a warm-up (recording, not counted), then --runs pairs alternating "without" and "with" recording, so
@@ -11,21 +12,30 @@ includes closing the recorder (draining the queue, writing the summary). fps = f
 Prints each run's fps, the recorded size per frame and the dropped frames (0 with the default "block"
 back-pressure), the median fps of each side and the ratio median(with) / median(without).
 Target: ratio >= 0.95 (PASS, else SHORT).
+
+--foxglove-sdk adds a third side to every round, "sdk": the same Recorder design (bounded queue, "block", one
+writer thread) and the same messages (`writer_throughput.frame_messages`) written by foxglove-sdk's MCAP writer
+(`writer_throughput.SdkWriter`), and prints its ratio median(sdk) / median(without) beside ours. The sdk side writes
+the messages and metadata records only: it has no split files or dropped-frame messages. The three sides' order
+rotates from round to round. (Each writer's CPU per frame, which other work on a shared machine moves less than
+frames/s, is measured without the pipeline by `writer_throughput.py --foxglove-sdk`.)
 """
 
 from __future__ import annotations
 
 import argparse
 import os
+import queue
 import statistics
 import sys
 import tempfile
+import threading
 from pathlib import Path
 
 from tqdm import tqdm
 
 from carpe.runner import run_pipeline
-from recorder.writer import recorder_factory
+from recorder.writer import RecordingSummary, SessionInfo, recorder_factory
 
 DATA = Path(os.environ.get("CARPE_DATA", Path(__file__).resolve().parents[1].parent / "shared" / "data"))
 PETS = DATA / "pets09-s2l1" / "vtest.avi"
@@ -33,8 +43,60 @@ TARGET = "box:633,242,42,81@0"
 TARGET_RATIO = 0.95
 
 
-def _one_run(overrides: list[str], frames: int, record_to: Path | None) -> dict:
-    factory = recorder_factory(record_to, TARGET, overwrite=False, attach_models=False) if record_to else None
+class SdkRecorder:
+    """What `Recorder` does (queue, "block", one writer thread), writing through foxglove-sdk's MCAP writer."""
+
+    def __init__(self, path: Path, info: SessionInfo) -> None:
+        sys.path.insert(0, str(Path(__file__).resolve().parent))
+        import writer_throughput  # noqa: E402  (a sibling script: its message building and sdk writer, not copies)
+
+        self.messages_of = writer_throughput.frame_messages
+        self.config = info.config.record
+        self.writer = writer_throughput.SdkWriter(path, self.config, info.metadata(0, "benchmark"))
+        self.summary = RecordingSummary(paths=[path])
+        self._queue: queue.Queue = queue.Queue(maxsize=self.config.queue_frames)
+        self._thread = threading.Thread(target=self._work, daemon=True)
+        self._thread.start()
+
+    def record(self, result) -> None:
+        self._queue.put(result)
+
+    def _work(self) -> None:
+        while (result := self._queue.get()) is not None:
+            for topic, message, stamp, sequence in self.messages_of(result, self.config, self.summary.frames == 0):
+                self.writer.add(topic, message, stamp, sequence)
+                self.summary.messages += 1
+            self.summary.frames += 1
+
+    def close(self, ended: str = "") -> RecordingSummary:
+        if self._thread.is_alive():
+            self._queue.put(None)
+            self._thread.join()
+            self.writer.close({"frames": str(self.summary.frames), "ended": ended})
+            self.summary.bytes = self.summary.paths[0].stat().st_size
+        return self.summary
+
+    def __enter__(self) -> SdkRecorder:
+        return self
+
+    def __exit__(self, *failure) -> None:
+        self.close()
+
+
+def sdk_recorder_factory(path: Path):
+    def build(pipeline, info, config) -> SdkRecorder:
+        return SdkRecorder(path, SessionInfo.of(info, TARGET, config, pipeline.model_files()))
+
+    return build
+
+
+def _one_run(overrides: list[str], frames: int, record_to: Path | None, sdk: bool = False) -> dict:
+    if record_to is None:
+        factory = None
+    elif sdk:
+        factory = sdk_recorder_factory(record_to)
+    else:
+        factory = recorder_factory(record_to, TARGET, overwrite=False, attach_models=False)
     summary = run_pipeline(
         str(PETS), target_text=TARGET, overrides=overrides, max_frames=frames, progress=False, recorder_factory=factory
     )
@@ -68,6 +130,9 @@ def main() -> int:
     parser.add_argument(
         "--image-format", choices=("jpeg", "raw"), default="jpeg", help="record.image_format (default jpeg)"
     )
+    parser.add_argument(
+        "--foxglove-sdk", action="store_true", help="add a side recording through foxglove-sdk's MCAP writer"
+    )
     args = parser.parse_args()
     if not PETS.exists():
         print(f"PETS09-S2L1: no data at {PETS} (set CARPE_DATA)", file=sys.stderr)
@@ -76,12 +141,16 @@ def main() -> int:
         parser.error("--frames and --runs must be >= 1")
     overrides = [*args.overrides, f"record.image_format={args.image_format}"]
 
-    plan = [("warm-up", True)] + [("without", False), ("with", True)] * args.runs
+    round_ = [("without", False), ("with", True)] + ([("sdk", True)] if args.foxglove_sdk else [])
+    plan = [("warm-up", True)]
+    for number in range(args.runs):
+        shift = number % len(round_) if args.foxglove_sdk else 0  # three sides: rotate which goes first
+        plan += round_[shift:] + round_[:shift]
     rows: list[tuple[str, dict]] = []
     with tempfile.TemporaryDirectory(prefix="carpe-record-overhead-") as tmp:
         for number, (mode, recording) in enumerate(tqdm(plan, desc="runs", unit="run", leave=False)):
             path = Path(tmp) / f"run{number:02d}.mcap" if recording else None
-            rows.append((mode, _one_run(overrides, args.frames, path)))
+            rows.append((mode, _one_run(overrides, args.frames, path, sdk=mode == "sdk")))
 
     print(
         f"PETS09-S2L1, {args.frames} frames per run, {args.runs} alternating pairs after a warm-up; "
@@ -101,7 +170,7 @@ def main() -> int:
         )
     without = [row["fps"] for mode, row in rows if mode == "without"]
     with_ = [row["fps"] for mode, row in rows if mode == "with"]
-    recorded = [row for mode, row in rows if mode != "without"]
+    recorded = [row for mode, row in rows if mode in ("warm-up", "with")]
     pairs = [w / wo for wo, w in zip(without, with_, strict=True)]
     median_without, median_with = statistics.median(without), statistics.median(with_)
     ratio = median_with / median_without
@@ -115,6 +184,13 @@ def main() -> int:
         print(f"  WARNING: {len(mismatched)} recording(s) whose frame count or byte count disagrees with the file")
     verdict = "PASS" if ratio >= TARGET_RATIO else "SHORT"
     print(f"  ratio median(with)/median(without) = {ratio:.3f} (target >= {TARGET_RATIO}): {verdict}")
+    if args.foxglove_sdk:
+        sdk = [row["fps"] for mode, row in rows if mode == "sdk"]
+        sdk_pairs = [s / wo for wo, s in zip(without, sdk, strict=True)]
+        sdk_kb = statistics.median(row["bytes"] / row["recorded"] / 1e3 for mode, row in rows if mode == "sdk")
+        print(f"  foxglove-sdk's writer: median fps {statistics.median(sdk):.2f}, {sdk_kb:.1f} KB/frame")
+        print(f"  per-round ratios sdk/without: {', '.join(f'{r:.3f}' for r in sdk_pairs)}")
+        print(f"  ratio median(sdk)/median(without) = {statistics.median(sdk) / median_without:.3f}")
     return 0
 
 

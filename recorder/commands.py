@@ -12,6 +12,7 @@ from typing import Any
 import click
 
 from carpe.cli import Extension, Plugin, RunParts, one_line_errors
+from carpe.errors import UsageError
 
 
 @click.command()
@@ -66,18 +67,39 @@ def export_ros2(session, out_path, image_topic, quiet):
     "--out", "out_dir", type=click.Path(file_okay=False), required=True, help="Dataset folder to write (new)."
 )
 @click.option("--repo-id", default=None, help="The dataset's repo id (default: carpe/<SESSION file stem>).")
+# The choices are recorder.lerobot's CAMERA_FEATURES and recorder.lerobot_video's EXPORT_CODECS (not imported here:
+# every command would load PyAV); tests/test_lerobot.py checks that they agree.
+@click.option(
+    "--camera-feature",
+    type=click.Choice(["video", "image"]),
+    default="video",
+    show_default=True,
+    help="video: an MP4 encoded by lerobot (what LeRobot datasets usually hold, about a third of the session's size); "
+    "image: lossless PNG frames in the parquet files (about five times the session's size).",
+)
+@click.option(
+    "--vcodec",
+    type=click.Choice(["libsvtav1", "h264", "hevc"]),
+    default="libsvtav1",
+    show_default=True,
+    help="The video's encoder (lerobot's default is libsvtav1, AV1).",
+)
 @click.option("--quiet", is_flag=True, help="No progress bar.")
 @one_line_errors
-def export_lerobot(session, out_dir, repo_id, quiet):
-    """SESSION as a LeRobot dataset (one episode): the camera frames as an image feature, with the target's box,
-    presence, id, distance, lambda_d and decision source per frame. `carpe run OUT` reads it back."""
+def export_lerobot(session, out_dir, repo_id, camera_feature, vcodec, quiet):
+    """SESSION as a LeRobot dataset (one episode): the camera frames as a video feature (default) or an image
+    feature, with the target's box, presence, id, distance, lambda_d and decision source per frame. `carpe run OUT`
+    reads it back."""
     from recorder.lerobot import export_session
 
-    result = export_session(session, out_dir, repo_id=repo_id, progress=not quiet)
+    result = export_session(
+        session, out_dir, repo_id=repo_id, progress=not quiet, camera_feature=camera_feature, vcodec=vcodec
+    )
     skipped = f", {result['skipped_frames']} skipped (no image or decision)" if result["skipped_frames"] else ""
+    camera = f"video ({result['vcodec']})" if result["vcodec"] else "image"
     click.echo(
         f"wrote {out_dir}: {result['repo_id']}, episode {result['episode_index']}, "
-        f"{result['frames']} frames at {result['fps']} fps{skipped}"
+        f"{result['frames']} frames at {result['fps']} fps, camera as {camera}{skipped}"
     )
 
 
@@ -93,6 +115,20 @@ _RUN_OPTIONS = (
     click.Option(
         ["--attach-models"], is_flag=True, help="With --record: attach the weights files used to the session."
     ),
+    click.Option(
+        ["--live", "live_address"],
+        metavar="[HOST:]PORT",
+        default=None,
+        help="Serve the run live over Foxglove's WebSocket protocol (Foxglove: Open connection -> Foxglove WebSocket "
+        "-> ws://HOST:PORT); a bare PORT serves this machine only, 0.0.0.0:PORT the network, 0 a free port.",
+    ),
+    click.Option(
+        ["--live-image-hz"],
+        type=click.FloatRange(min=0),
+        default=None,
+        help="With --live: images (with their annotations) a second at most, 0: every frame (default 10; the "
+        "decisions go out every frame).",
+    ),
     click.Option(["--topic"], default=None, help="For a ROS 2 bag SOURCE: the image topic (default: its only one)."),
     click.Option(
         ["--camera-key"], default=None, help="For a LeRobot dataset SOURCE: the image feature (default: its only one)."
@@ -105,13 +141,34 @@ _RUN_OPTIONS = (
 
 def _apply_run_options(values: Mapping[str, Any], parts: RunParts) -> RunParts:
     sources = {**parts.source_options, **{name: values[name] for name in ("topic", "camera_key", "episode")}}
+    if values["live_image_hz"] is not None and values["live_address"] is None:
+        raise UsageError("--live-image-hz: only with --live")
     factory = parts.recorder_factory
+    face_blurs = None
+    if values["record_path"] and values["live_address"] is not None:
+        from recorder.privacy import one_face_blur
+
+        face_blurs = one_face_blur()  # record.blur_faces: the recording and the live stream share each frame's search
     if values["record_path"]:
         from recorder.writer import recorder_factory
 
         factory = recorder_factory(
-            Path(values["record_path"]), values["target_text"], values["overwrite"], values["attach_models"]
+            Path(values["record_path"]),
+            values["target_text"],
+            values["overwrite"],
+            values["attach_models"],
+            face_blurs=face_blurs,
         )
+    if values["live_address"] is not None:
+        from recorder.live import LIVE_IMAGE_HZ, LiveAddress, LiveViewFactory
+        from recorder.tee import tee_factory
+
+        image_hz = LIVE_IMAGE_HZ if values["live_image_hz"] is None else values["live_image_hz"]
+        address = LiveAddress.parse(values["live_address"])
+        # the server binds now, before the models load
+        live = LiveViewFactory.serving(address, image_hz=image_hz, face_blurs=face_blurs)
+        click.echo(f"live view: {live.server.url} (Foxglove: Open connection -> Foxglove WebSocket)", err=True)
+        factory = live if factory is None else tee_factory(live, factory)  # live first: it never waits
     return dataclasses.replace(parts, recorder_factory=factory, source_options=sources)
 
 
