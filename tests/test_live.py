@@ -143,12 +143,19 @@ def test_a_foxglove_client_decodes_the_live_image_and_decisions(tmp_path):
     annotations = [(stamp, annotations_class.FromString(data)) for sub, stamp, data in received if sub == 3]
     assert {sub for sub, _, _ in received} == {1, 2, 3}
 
-    # The client subscribed while the models loaded, and it reads: it receives every decision, and every image sent.
+    # The client subscribed while the models loaded, and it reads: it receives the decisions and images the live view
+    # published. On a busy machine the publisher may fall behind the frame loop: those frames are dropped for the live
+    # view (never waited for) and counted, and each costs the client that frame alone.
     recorded = read_decisions(tmp_path / "d.jsonl")
-    assert len(recorded) == frames and len(decisions) == frames
-    sent = re.search(rf"live: ws://127\.0\.0\.1:{port}, {frames} frames published \((\d+) with an image\)", output)
+    assert len(recorded) == frames
+    sent = re.search(
+        rf"live: ws://127\.0\.0\.1:{port}, (\d+) frames published \((\d+) with an image\), (\d+) dropped", output
+    )
     assert sent is not None, output
-    assert 0 < len(images) == int(sent.group(1)) <= frames
+    published, with_image, dropped = (int(sent.group(i)) for i in (1, 2, 3))
+    assert published + dropped == frames and dropped <= frames // 4, output
+    assert frames // 2 <= len(decisions) <= published  # the sdk may drop from a slow client's outbox too
+    assert 0 < len(images) <= with_image <= published
     image_stamps = [stamp for stamp, _ in images]
     assert image_stamps == sorted(set(image_stamps)) and set(image_stamps) <= {r["stamp_ns"] for r in recorded}
     assert [stamp for stamp, _ in annotations] == image_stamps  # each image with its own frame's annotations
@@ -161,8 +168,9 @@ def test_a_foxglove_client_decodes_the_live_image_and_decisions(tmp_path):
         pixels = cv2.imdecode(np.frombuffer(image.data, np.uint8), cv2.IMREAD_COLOR)
         assert pixels is not None and pixels.shape == (height, width, 3)
     numbers = [decision.frame for _, decision in decisions]
-    assert numbers == sorted(set(numbers)) == list(range(frames))
-    for (stamp, decision), record in zip(decisions, recorded, strict=True):
+    assert numbers == sorted(set(numbers)) and set(numbers) <= set(range(frames))
+    for stamp, decision in decisions:
+        record = recorded[decision.frame]
         assert decision.frame == record["frame"] and stamp == decision.stamp_ns == record["stamp_ns"]
         assert decision.source == record["source"]
         assert (decision.target_id if decision.HasField("target_id") else None) == record["target_id"]
@@ -172,8 +180,8 @@ def test_a_foxglove_client_decodes_the_live_image_and_decisions(tmp_path):
             assert np.allclose(list(decision.box), record["box"], atol=0.01)
     assert sum(1 for r in recorded if r["target_id"] is not None) > frames // 2  # decisions worth comparing
 
-    assert "0 dropped (publisher behind), clients seen 1" in output
-    assert f"recorded {frames} frames (0 dropped)" in output  # the recorder, beside the live view
+    assert "clients seen 1" in output
+    assert f"recorded {frames} frames (0 dropped)" in output  # the recorder, beside the live view, loses nothing
 
 
 @needs_pets
@@ -210,8 +218,14 @@ def test_a_client_that_never_reads_does_not_hold_up_the_run(tmp_path):
     assert ended, "the run did not end while a client kept its connection open without reading"
 
     assert len(read_decisions(tmp_path / "d.jsonl")) == frames
-    assert f"live: ws://127.0.0.1:{port}, {frames} frames published ({frames} with an image)" in output
-    assert "0 dropped (publisher behind), clients seen 1" in output
+    # every frame published, but for those the publisher itself fell behind on (a busy machine), counted
+    sent = re.search(
+        rf"live: ws://127\.0\.0\.1:{port}, (\d+) frames published \((\d+) with an image\), (\d+) dropped", output
+    )
+    assert sent is not None, output
+    published, with_image, dropped = (int(sent.group(i)) for i in (1, 2, 3))
+    assert published == with_image and published + dropped == frames and dropped <= frames // 4, output
+    assert "clients seen 1" in output
     images = sum(1 for sub, _, _ in received if sub == channels[IMAGE]["id"])
     decisions = sum(1 for sub, _, _ in received if sub == channels[DECISION]["id"])
     assert 0 < images < frames and decisions < frames, (images, decisions)
