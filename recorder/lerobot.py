@@ -268,10 +268,6 @@ def _to_bgr(value: Any, where: str) -> np.ndarray:
     return cv2.cvtColor(array, conversion)
 
 
-def _item_int(value: Any) -> int:
-    return int(value.item() if hasattr(value, "item") else value)
-
-
 class LeRobotSource:
     """The frames of one camera feature of a local LeRobot (v3.0) dataset, in dataset order.
 
