@@ -42,7 +42,7 @@ from adapt.config import AdaptError, TrainConfig
 from adapt.harvest import Crop, FrameHarvester, HarvestConfig
 from adapt.memory import Memory, crop_from_state, crop_state, generator
 from adapt.trainer import Trainer, crops_tensor, deterministic
-from carpe.config import ReidConfig
+from carpe.config import ExtractorConfig, ReidConfig
 from carpe.reid import maths
 from carpe.swap import Recalibration, WeightSwap
 
@@ -84,17 +84,19 @@ class Rounds:
     """The trainer, its memory and batch generator, and the rounds made so far (one per process)."""
 
     def __init__(
-        self, config: OnlineConfig, base_weights: str | Path, reid: ReidConfig, int8_calibration: str | None = None
+        self, config: OnlineConfig, base_weights: str | Path, reid: ReidConfig, int8: ExtractorConfig | None = None
     ) -> None:
         self.config = config
         self.reid = reid
         # The int8 extractor's calibration (its swaps are quantized with it), else None: the re-calibration then
         # embeds with the quantized model, as the frame loop will, not with the float one it was trained as.
         self.int8_calibration = None
-        if int8_calibration is not None:
+        self.int8_recipe = None
+        if int8 is not None:
             from carpe.perception import quantize
 
-            self.int8_calibration = quantize.calibration_crops(int8_calibration)
+            self.int8_calibration = quantize.calibration_crops(int8.calibration)
+            self.int8_recipe = quantize.recipe(int8.int8_recipe)
         self._int8_session = None  # the quantized model of the round's weights (while a round re-calibrates)
         self.trainer = Trainer(base_weights, config.train)
         self.memory = Memory(config.train.short_term, config.train.long_term, config.train.anchors, config.train.seed)
@@ -137,7 +139,9 @@ class Rounds:
             from carpe.perception import quantize
             from carpe.perception.onnx import cpu_session
 
-            int8 = quantize.cached_int8(checkpoint, hashlib.sha256(checkpoint).hexdigest(), self.int8_calibration)
+            int8 = quantize.cached_int8(
+                checkpoint, hashlib.sha256(checkpoint).hexdigest(), self.int8_calibration, self.int8_recipe
+            )
             self._int8_session = cpu_session(int8, config.train.threads)
         return WeightSwap(
             frame=next_frame,
@@ -249,7 +253,7 @@ class SyncAdapter:
 
     def __init__(self, config: OnlineConfig, pipeline, name: str = "replay") -> None:
         self.config = config
-        self.rounds = Rounds(config, _base_weights(pipeline), pipeline.config.reid, _quantized_calibration(pipeline))
+        self.rounds = Rounds(config, _base_weights(pipeline), pipeline.config.reid, _quantized(pipeline))
         self.harvester = _LazyHarvester(pipeline, config, name)
         self._ready: WeightSwap | None = None
         self._seen = 0
@@ -276,15 +280,15 @@ class SyncAdapter:
 # -- in the background: live runs -------------------------------------------------------------------------
 
 
-def _quantized_calibration(pipeline) -> str | None:
-    """The calibration spec of an int8 extractor (its swaps are quantized), else None."""
+def _quantized(pipeline) -> ExtractorConfig | None:
+    """The config of an int8 extractor (its swaps are quantized with its calibration and recipe), else None."""
     from carpe.perception.extractor import QuantizedReidExtractor
 
-    return pipeline.config.extractor.calibration if isinstance(pipeline.extractor, QuantizedReidExtractor) else None
+    return pipeline.config.extractor if isinstance(pipeline.extractor, QuantizedReidExtractor) else None
 
 
 def _worker(
-    config: OnlineConfig, base_weights: str, reid: ReidConfig, int8_calibration: str | None, inbox, outbox
+    config: OnlineConfig, base_weights: str, reid: ReidConfig, int8: ExtractorConfig | None, inbox, outbox
 ) -> None:
     """The training process: rounds on request, lowest CPU priority, one torch thread, Ctrl-C left to the parent."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)
@@ -295,7 +299,7 @@ def _worker(
     torch.set_num_threads(config.train.threads)
     try:
         # the int8 extractor's swaps are quantized in the round, here, off the frame loop
-        rounds = Rounds(config, base_weights, reid, int8_calibration)
+        rounds = Rounds(config, base_weights, reid, int8)
         while True:
             request = inbox.get()
             if request is None:
@@ -328,7 +332,7 @@ class BackgroundAdapter:
         self._outbox = context.Queue()
         self._process = context.Process(
             target=_worker,
-            args=(config, str(base), pipeline.config.reid, _quantized_calibration(pipeline), self._inbox, self._outbox),
+            args=(config, str(base), pipeline.config.reid, _quantized(pipeline), self._inbox, self._outbox),
             name="carpe-adapt",
             daemon=True,
         )

@@ -5,7 +5,15 @@ to out/follow/, reused while its detector, tracker and extractor settings are th
 of its ground truth seen for at least 2 s is a target, picked at the first frame where nobody else's box
 overlaps theirs. For every (target, decision variant) the decision stage is replayed from the recorded
 embeddings (`replay.engine.Replay(..., target=spec)`) and scored against that person's gt boxes
-(`replay.metrics.evaluate`), from the pick on. CARPE-ID's documented additions were tuned on a few targets
+(`replay.metrics.evaluate`), from the pick on.
+
+A user clicks on a person the tracker shows; the first clean gt frame may come before the tracker has the
+person, and a box pick (carpe.targets.TargetResolver) then refuses. So a refused pick is moved, as a user would
+click again: to the first unambiguous gt frame (the same rule: nobody else's box overlaps by IoU > PICK_MAX_IOU)
+after the frame the refusal names ("lost at frame N"), or after F + PICK_STEP frames when it names none, and
+replayed again, at most PICK_MOVES times; after that the target is an error. It depends only on the gt and on
+the recorded tracks, so it is deterministic and the same in every row. The tables show the pick actually used
+(with the refused one), and a moved target is scored from its moved pick on. CARPE-ID's documented additions were tuned on a few targets
 (TUNED_ON, "tuned"); the others are reported apart ("others"). The learned head's few parameters were set
 looking at the whole suite, so for the head no target here is out of sample: videos we do not have are.
 
@@ -14,11 +22,30 @@ looking at the whole suite, so for the head no target here is out of sample: vid
     python benchmarks/follow_suite.py --variant "k 2.5:reid.threshold_k=2.5" --per-target all --json out/follow/results.json
     python benchmarks/follow_suite.py --markdown     # the summary as a Markdown table, for the README
     python benchmarks/follow_suite.py --perception extractor.backend=torch   # recorded with other perception
+
+Robustness matrix (`--matrix`): the default row alone over the perceptions a robot could give it (MATRIX: other
+extractors, sessions recorded on another machine, a worse camera, a later pick), each recorded once and cached
+like the suite's recordings (a camera's copy of each sequence under out/follow/cameras/, benchmarks/camera_copies.py);
+the targets as rows, the cells as columns, each target's worst cell, and the issue's bars as checks. The cell
+"pick +1 s" picks each target at its first unambiguous frame at least 1 s after its clean pick (moved as above
+when refused).
+
+    python benchmarks/follow_suite.py --matrix [--json out/follow/matrix.json]
+    python benchmarks/follow_suite.py --matrix --cell default --cell "jpeg q30" --targets 'pets'
+    python benchmarks/follow_suite.py --matrix --adapt   # also the other extractors with online fine-tuning (slow)
+
+Leave-one-out over the matrix (`--matrix --rows`): every row of VARIANTS (or those of --only / --variant, and
+always the default row) over every cell (no --adapt); per row and cell the all mean and max wrong-person, and
+per row whether its replayed decisions (a hash of each target's decision records and pick) differ from the
+default row's in any cell: a knob whose row changes nothing anywhere decides nothing here.
+
+    python benchmarks/follow_suite.py --matrix --rows [--json out/follow/rows.json]   # ~20 min on 2 workers
 """
 
 from __future__ import annotations
 
 import argparse
+import hashlib
 import json
 import multiprocessing
 import os
@@ -29,17 +56,20 @@ import time
 import warnings
 from collections.abc import Callable, Iterable, Sequence
 from concurrent.futures import ProcessPoolExecutor, as_completed
-from dataclasses import dataclass
-from functools import lru_cache
+from dataclasses import asdict, dataclass, field, replace
+from functools import lru_cache, partial
 from pathlib import Path
 
+from camera_copies import Camera, ensure_copy
 from tqdm import tqdm
 
+from adapt.config import AdaptError
 from carpe.boxes import iou
 from carpe.config import PAPER_REID, ConfigError, PipelineConfig, apply_overrides, section_overrides
 from carpe.sources import open_source
 from carpe.targets import TargetError, parse_target
-from recorder.format import TOPIC_EMBEDDINGS
+from recorder import codec
+from recorder.format import TOPIC_EMBEDDINGS, TOPIC_TRACKS
 from recorder.session import Session, SessionError
 from replay.engine import Replay, ReplayError
 from replay.groundtruth import Box, load_mot_gt, load_mot_others
@@ -65,7 +95,6 @@ VARIANTS: dict[str, list[str]] = {
     "  without agreeing cues (head first + nearest: smaller margin)": ["reid.head_agree_margin=0.3"],
     "  without head hold (a wavering candidate keeps its count)": ["reid.head_hold=false"],
     "  without head veto (candidates it scores low refused)": ["reid.head_accept=-1000"],
-    "  without head learning gate (learn only what it trusts)": ["reid.head_trust=-1000"],
     "  without sure confirmation (both models agree: at once)": ["reid.sure_confirm_frames=3"],
     "  without head alone (re-ID before warm-up / above lambda_d)": ["reid.head_alone=false"],
     "  without head un-blocking (of a blacklisted ID)": ["reid.head_unblocks=false"],
@@ -88,6 +117,9 @@ PETS_CLUSTERS: tuple[tuple[int, ...], ...] = ((15, 14, 18, 8),)
 
 MIN_VISIBLE_S = 2.0  # shorter appearances leave nothing to follow
 PICK_MAX_IOU = 0.3  # a pick is unambiguous when no other person's box overlaps it more than this
+PICK_MOVES = 4  # a refused pick is moved to a later unambiguous frame at most this many times
+PICK_STEP = 5  # frames: a refusal that names no frame moves the pick past F + this
+REFUSED_AT = re.compile(r"lost at frame (\d+)")  # the frame a refused box pick names (TargetResolver)
 PERCEPTION = ("detector", "tracker", "extractor")  # the sections a recording's stage outputs depend on
 # Recordings embed every track every frame, so that every target and variant can be replayed from them; each
 # replay then uses only the embeddings its own decisions need (reid.embed_others_every), exactly what a live
@@ -106,13 +138,21 @@ class Clip:
     gt: Path
     pairs: tuple[tuple[int, ...], ...] = ()
     clusters: tuple[tuple[int, ...], ...] = ()
+    camera: str = ""  # the Camera.folder its frames went through ("": as labelled)
+
+    @property
+    def stem(self) -> str:
+        """The sequence's name in file names: the folder of its gt (<stem>/gt/gt.txt), a camera copy's too."""
+        return self.gt.parent.parent.name
 
     def session(self, perception: Sequence[str] = ()) -> Path:
-        """Where its recording is kept: out/follow/, or a folder named after non-default perception settings."""
-        if not perception:
-            return OUT / f"{self.video.parent.name}.mcap"
-        folder = re.sub(r"[^A-Za-z0-9._=-]+", "_", ",".join(perception))
-        return OUT / folder / f"{self.video.parent.name}.mcap"
+        """Where its recording is kept: out/follow/, or a folder named after non-default perception settings
+        and the camera."""
+        settings = [*perception, *([f"camera={self.camera}"] if self.camera else [])]
+        if not settings:
+            return OUT / f"{self.stem}.mcap"
+        folder = re.sub(r"[^A-Za-z0-9._=-]+", "_", ",".join(settings))
+        return OUT / folder / f"{self.stem}.mcap"
 
 
 CLIPS = (
@@ -165,6 +205,8 @@ class Job:
     ids: tuple[int, ...]
     fps: float
     num_frames: int
+    adapt: bool = False  # re-embedded with online fine-tuning (adapt.online.SyncAdapter)
+    cell: str = ""  # --matrix --rows: the cell it is replayed in (variant is then the row)
 
 
 @dataclass(frozen=True)
@@ -173,6 +215,16 @@ class Outcome:
     variant: str
     result: EvalResult | None
     error: str | None = None  # why there is no result (an unresolvable pick, a bad variant)
+    swaps: int = 0  # weight swaps applied (online fine-tuning)
+    spec: str = ""  # the pick replayed (the job's, or where a refusal moved it)
+    refusals: tuple[str, ...] = ()  # the refused picks' errors, in order
+    cell: str = ""
+    digest: str = ""  # sha256 of the pick and every decision record (or of the error): equal decisions, equal digest
+    follow_digest: str = ""  # the same of each frame's (frame, followed track, box) alone: whom it follows
+
+    @property
+    def moved(self) -> bool:
+        return bool(self.refusals) and self.result is not None
 
 
 # --- targets ---------------------------------------------------------------------------------------------
@@ -191,16 +243,38 @@ def person_groups(clip: Clip) -> list[tuple[int, ...]]:
     return list(clip.pairs) + sorted(rest, key=lambda ids: ids[0])
 
 
-def unambiguous_pick(ids: tuple[int, ...], path: Path) -> tuple[int, Box] | None:
-    """The first frame (0-based) where one of the group's boxes overlaps nobody else's by IoU > PICK_MAX_IOU."""
+@lru_cache(maxsize=128)
+def unambiguous_frames(ids: tuple[int, ...], path: str) -> tuple[tuple[int, Box], ...]:
+    """Every frame (0-based, ascending) where one of the group's boxes overlaps nobody else's by IoU >
+    PICK_MAX_IOU, with that box (the group's order breaks a tie within one frame)."""
     boxes = {i: load_mot_gt(path, [i]) for i in ids}
     others = load_mot_others(path, ids)
+    found = []
     for frame in sorted({f for per_id in boxes.values() for f in per_id}):
-        for i in ids:  # the group's order breaks a tie within one frame
+        for i in ids:
             box = boxes[i].get(frame)
             if box is not None and all(iou(box, other) <= PICK_MAX_IOU for other in others.get(frame, ())):
-                return frame, box
-    return None
+                found.append((frame, box))
+                break
+    return tuple(found)
+
+
+def unambiguous_pick(ids: tuple[int, ...], path: Path | str, start: int = 0) -> tuple[int, Box] | None:
+    """The first unambiguous frame >= `start` (see unambiguous_frames) and the group's box there."""
+    return next(((f, box) for f, box in unambiguous_frames(tuple(ids), str(path)) if f >= start), None)
+
+
+def moved_pick(spec: str, refusal: str, gt: Path | str, ids: tuple[int, ...]) -> str | None:
+    """Where a refused box pick is moved: the first unambiguous gt frame after the frame the refusal names
+    (REFUSED_AT), or after F + PICK_STEP when it names none; None when there is none."""
+    picked = parse_target(spec)
+    if picked.kind != "box":
+        return None
+    frame = picked.frame
+    named = REFUSED_AT.search(refusal)
+    after = max(int(named.group(1)), frame) if named else frame + PICK_STEP
+    pick = unambiguous_pick(ids, gt, after + 1)
+    return None if pick is None else box_spec(pick[1], pick[0])
 
 
 def make_targets(clip: Clip) -> tuple[list[Target], list[str]]:
@@ -221,10 +295,14 @@ def make_targets(clip: Clip) -> tuple[list[Target], list[str]]:
         if pick is None:
             notes.append(f"{name}: left out, never apart from the others (IoU > {PICK_MAX_IOU:g} in every frame)")
             continue
-        frame, (x1, y1, x2, y2) = pick
-        spec = f"box:{x1:g},{y1:g},{x2 - x1:g},{y2 - y1:g}@{frame}"
-        targets.append(Target(name, clip, ids, spec, visible / fps, fps, num_frames))
+        frame, box = pick
+        targets.append(Target(name, clip, ids, box_spec(box, frame), visible / fps, fps, num_frames))
     return targets, notes
+
+
+def box_spec(box: Box, frame: int) -> str:
+    x1, y1, x2, y2 = box
+    return f"box:{x1:g},{y1:g},{x2 - x1:g},{y2 - y1:g}@{frame}"
 
 
 # --- recording -------------------------------------------------------------------------------------------
@@ -251,9 +329,16 @@ def perception_matches(path: Path, perception: Sequence[str] = ()) -> str | None
     return None
 
 
-def ensure_session(clip: Clip, spec: str, perception: Sequence[str] = ()) -> Path:
+def record_clip(clip: Clip, targets: list[Target], perception: Sequence[str] = ()) -> Path:
+    """The clip's recording, following its first target whatever --targets says: the perception is the same."""
+    first = next(t for t in targets if t.clip == clip)
+    return ensure_session(clip, first.spec, tuple(perception), first.ids)
+
+
+def ensure_session(clip: Clip, spec: str, perception: Sequence[str] = (), ids: tuple[int, ...] = ()) -> Path:
     """The clip's recording (perception: `section.key=value` settings other than the defaults), made with the
-    live pipeline unless a reusable one exists."""
+    live pipeline unless a reusable one exists. The live run follows `spec` (the person of gt `ids`: a refused
+    pick is moved as in the replays; the stage outputs recorded do not depend on whom it follows)."""
     path = clip.session(perception)
     reason = perception_matches(path, perception) if path.exists() else "none yet"
     if reason is None:
@@ -262,15 +347,22 @@ def ensure_session(clip: Clip, spec: str, perception: Sequence[str] = ()) -> Pat
     print(f"{clip.name}: recording {path.relative_to(ROOT)} ({reason}) ...", end="", flush=True)
     path.parent.mkdir(parents=True, exist_ok=True)
     temporary = path.with_name(f".{path.stem}.recording.mcap")  # a killed run leaves no file that looks complete
-    command = [sys.executable, "-m", "carpe.cli", "run", str(clip.video), "--target", spec]
-    command += ["--record", str(temporary), "--overwrite", "--quiet"]
-    for setting in [RECORD_ALL, *perception]:
-        command += ["--set", setting]
     started = time.perf_counter()
-    done = subprocess.run(command, cwd=ROOT, capture_output=True, text=True)
-    if done.returncode != 0:
+    for moves in range(PICK_MOVES + 1):
+        command = [sys.executable, "-m", "carpe.cli", "run", str(clip.video), "--target", spec]
+        command += ["--record", str(temporary), "--overwrite", "--quiet"]
+        for setting in [RECORD_ALL, *perception]:
+            command += ["--set", setting]
+        done = subprocess.run(command, cwd=ROOT, capture_output=True, text=True)
+        if done.returncode == 0:
+            break
         temporary.unlink(missing_ok=True)
-        sys.exit(f"\n{' '.join(command)} failed ({done.returncode}):\n{done.stdout}{done.stderr}")
+        output = done.stdout + done.stderr
+        moved = moved_pick(spec, output, clip.gt, ids) if ids and REFUSED_AT.search(output) else None
+        if moved is None or moves == PICK_MOVES:
+            sys.exit(f"\n{' '.join(command)} failed ({done.returncode}):\n{output}")
+        print(f" pick {spec} refused, following {moved} ...", end="", flush=True)
+        spec = moved
     temporary.replace(path)
     print(f" {time.perf_counter() - started:.0f} s")
     return path
@@ -296,16 +388,55 @@ def _ground_truth(path: str, ids: tuple[int, ...]) -> tuple[dict[int, Box], dict
 
 def run_job(job: Job) -> Outcome:
     """Replay one target through one variant and score it. Top-level, so that the pool can pickle it."""
-    try:
-        summary = Replay(_session(job.session), [*CURRENT_REID, *job.overrides], target=job.spec).run()
-    except (TargetError, ReplayError, ConfigError) as error:
-        return Outcome(job.target, job.variant, None, f"{type(error).__name__}: {error}")
+    adapter_factory = None
+    if job.adapt:  # as `carpe replay --adapt` does, with its defaults
+        from adapt.online import OnlineConfig, SyncAdapter
+
+        adapter_factory = partial(SyncAdapter, OnlineConfig())
+    spec, refusals = job.spec, []
+    failed = partial(Outcome, job.target, job.variant, None, cell=job.cell)
+    while True:  # a refused box pick is moved (moved_pick), at most PICK_MOVES times
+        try:
+            replay = Replay(
+                _session(job.session), [*CURRENT_REID, *job.overrides], adapter_factory=adapter_factory, target=spec
+            )
+            summary = replay.run()
+            break
+        except TargetError as error:
+            text = f"{type(error).__name__}: {error}"
+            moved = moved_pick(spec, str(error), job.gt, job.ids) if len(refusals) < PICK_MOVES else None
+            if moved is None:
+                digest = _digest(spec, text)
+                return failed(text, spec=spec, refusals=tuple(refusals), digest=digest, follow_digest=digest)
+            refusals.append(text)
+            spec = moved
+        except (ReplayError, ConfigError, AdaptError) as error:
+            text = f"{type(error).__name__}: {error}"
+            digest = _digest(spec, text)
+            return failed(text, spec=spec, refusals=tuple(refusals), digest=digest, follow_digest=digest)
     gt, others = _ground_truth(job.gt, job.ids)
     # Scored from the pick on: before it nobody had asked for this person, so those frames say nothing.
-    pick = parse_target(job.spec).frame
+    pick = parse_target(spec).frame
     gt = {frame: box for frame, box in gt.items() if frame >= pick}
     decisions = [record for record in summary.decisions if record["frame"] >= pick]
-    return Outcome(job.target, job.variant, evaluate(decisions, gt, job.fps, job.num_frames, others=others))
+    result = evaluate(decisions, gt, job.fps, job.num_frames, others=others)
+    return Outcome(
+        job.target,
+        job.variant,
+        result,
+        swaps=len(summary.swaps),
+        spec=spec,
+        refusals=tuple(refusals),
+        cell=job.cell,
+        digest=_digest(spec, summary.decisions),
+        follow_digest=_digest(spec, [[d["frame"], d["target_id"], d["box"]] for d in summary.decisions]),
+    )
+
+
+def _digest(spec: str, decisions: list | str) -> str:
+    """sha256 of a replay's pick and decision records (or its error)."""
+    text = json.dumps([spec, decisions], sort_keys=True, separators=(",", ":"))
+    return hashlib.sha256(text.encode()).hexdigest()
 
 
 def follow_figures(
@@ -314,9 +445,7 @@ def follow_figures(
     """The summary of one variant over every target: each clip recorded with `perception` settings, each target
     replayed with `decision` overrides of the current reid defaults (for benchmarks/pipeline_speed.py)."""
     targets, _ = all_targets()
-    sessions = {
-        clip.name: ensure_session(clip, next(t.spec for t in targets if t.clip == clip), perception) for clip in CLIPS
-    }
+    sessions = {clip.name: record_clip(clip, targets, perception) for clip in CLIPS}
     outcomes = {
         (o.target, o.variant): o for o in run_jobs(make_jobs(targets, {"row": list(decision)}, sessions), workers)
     }
@@ -379,7 +508,7 @@ def per_target_table(variant: str, targets: list[Target], outcomes: dict[tuple[s
     rows, errors = [], []
     for target in targets:
         outcome = outcomes[(target.name, variant)]
-        row = [target.name, "tuned" if target.tuned else "other", target.spec]
+        row = [target.name, "tuned" if target.tuned else "other", pick_text(target, outcome)]
         r = outcome.result
         if r is None:
             rows.append(row + ["error"] + ["-"] * 6)
@@ -389,6 +518,18 @@ def per_target_table(variant: str, targets: list[Target], outcomes: dict[tuple[s
         row += [cell(r.reid_delay_mean_s, ".2f"), cell(r.reid_delay_max_s, ".2f"), str(r.unrecovered_waits)]
         rows.append(row + [cell(r.f1, ".3f")])
     return "\n".join([render(headers, rows, text_columns=3), *errors])  # errors below: they are long
+
+
+def pick_text(target: Target, outcome: Outcome) -> str:
+    """The pick replayed, and the suite's first pick where a refusal moved it."""
+    used = outcome.spec or target.spec
+    return used if used == target.spec else f"{used} (moved from @{parse_target(target.spec).frame})"
+
+
+def brief_refusal(error: str) -> str:
+    """A refused pick's error without its advice: `@F: why`."""
+    spec, _, why = error.removeprefix("TargetError: --target ").partition(": ")
+    return f"@{spec.rpartition('@')[2]}: {why.split(': pick a frame')[0]}"
 
 
 @dataclass(frozen=True)
@@ -442,8 +583,8 @@ def summarise(scored: list[tuple[Target, EvalResult]], errors: list[str]) -> Sum
     )
 
 
-def summary_table(summaries: dict[str, Summary], markdown: bool) -> str:
-    headers = ["variant", "PETS pairs", "TUD", "all", "tuned", "others", "max wrong-person %"]
+def summary_table(summaries: dict[str, Summary], markdown: bool, label: str = "variant") -> str:
+    headers = [label, "PETS pairs", "TUD", "all", "tuned", "others", "max wrong-person %"]
     headers += ["pooled wrong-person %", "min visible-correct", "delay mean s", "delay max s", "never recovered"]
     headers += ["F1 mean", "errors"]
     rows = [
@@ -462,14 +603,15 @@ def summary_table(summaries: dict[str, Summary], markdown: bool) -> str:
     return render(headers, rows, markdown)
 
 
+def verdict(value: float | None, passed: Callable[[float], bool]) -> str:
+    """PASS or FAIL, or SKIP when nothing was measured."""
+    return "SKIP" if value is None else "PASS" if passed(value) else "FAIL"
+
+
 def checks(s: Summary, scored: list[tuple[Target, EvalResult]]) -> list[tuple[str, str]]:
     """The issue's bars for the default row: (PASS, FAIL or SKIP when nothing was measured, what)."""
     weak = [t.name for t, r in scored if wrong_person_pct(r) >= 2 or (r.visible_correct_pct or 0.0) < 50]
     weak += [f"{name} (error)" for name in s.errors]
-
-    def verdict(value: float | None, passed: Callable[[float], bool]) -> str:
-        return "SKIP" if value is None else "PASS" if passed(value) else "FAIL"
-
     return [
         (
             verdict(s.reentry, lambda v: v >= 85),
@@ -486,6 +628,505 @@ def checks(s: Summary, scored: list[tuple[Target, EvalResult]]) -> list[tuple[st
             f"pooled re-ID delay mean <= 0.5 s: {cell(s.delay_mean, '.2f')}",
         ),
     ]
+
+
+# --- robustness matrix -------------------------------------------------------------------------------------
+
+ELSEWHERE = DATA / "recorded-elsewhere"
+COPIES = OUT / "cameras"  # the sequences as the matrix's cameras give them (MOT-style folders, written once)
+
+
+@dataclass(frozen=True)
+class Cell:
+    """A column of the robustness matrix: what the default row is replayed over."""
+
+    name: str
+    perception: tuple[str, ...] = ()  # the detector/tracker/extractor settings it is recorded with
+    camera: Camera | None = None  # what the frames go through before the detector
+    recorded: Path | None = None  # a session recorded elsewhere, replayed as it is (of the clip it names)
+    pick_delay_s: float = 0.0  # every target picked this long after its first clean frame
+    adapt: bool = False  # re-embedded with online fine-tuning (--adapt): reported beside, no bar
+
+    @property
+    def default_perception(self) -> bool:
+        return not (self.perception or self.camera or self.recorded or self.adapt)
+
+
+MATRIX = (
+    Cell("default"),
+    Cell("torch", ("extractor.backend=torch",)),
+    Cell("market1501", ("extractor.model=osnet_x0_25_market1501",)),
+    Cell("retail-0288", ("extractor.model=person-reidentification-retail-0288",)),
+    Cell("int8 elsewhere", recorded=ELSEWHERE / "pets09-s2l1-int8-avx2.mcap"),
+    Cell("torch elsewhere", recorded=ELSEWHERE / "pets09-s2l1-torch-avx2.mcap"),
+    Cell("jpeg q30", camera=Camera(jpeg_quality=30)),
+    Cell("half rate", camera=Camera(keep_every=2)),
+    Cell("pick +1 s", pick_delay_s=1.0),
+)
+
+
+def adapted(cells: Iterable[Cell]) -> list[Cell]:
+    """The cells of other extractors once more, their embeddings recomputed with online fine-tuning."""
+    return [
+        replace(c, name=f"{c.name} + adapt", adapt=True)
+        for c in cells
+        if any(setting.startswith("extractor.") for setting in c.perception)
+    ]
+
+
+@dataclass
+class CellRun:
+    """A cell's targets (their picks are the cell's) and the session each clip of theirs replays from."""
+
+    cell: Cell
+    targets: list[Target]
+    sessions: dict[str, Path]  # clip name -> session
+    notes: list[str] = field(default_factory=list)
+
+
+# ensure_session, cached over the cells that share one
+Recorder = Callable[[Clip, str, tuple[str, ...], tuple[int, ...]], Path]
+
+
+def prepare_cell(cell: Cell, everyone: list[Target], chosen: Callable[[Target], bool], record: Recorder) -> CellRun:
+    """The cell's chosen targets and their sessions, copied and recorded where none is reusable yet."""
+    if cell.recorded is not None:
+        return recorded_cell(cell, everyone, chosen)
+    targets, notes = everyone, []
+    if cell.camera is not None:  # other frames: the copy's own targets (a pick moves to a kept frame)
+        targets = []
+        for clip in CLIPS:
+            found, skipped = make_targets(camera_clip(clip, cell.camera))
+            targets += found
+            notes += skipped
+    # Each recording follows its clip's first target, before any later pick: the perception is the same.
+    first: dict[str, Target] = {}
+    for t in targets:
+        first.setdefault(t.clip.name, t)
+    if cell.pick_delay_s:
+        targets, skipped = later_picks(targets, cell.pick_delay_s)
+        notes += skipped
+    targets = [t for t in targets if chosen(t)]
+    sessions = {}
+    for name in dict.fromkeys(t.clip.name for t in targets):
+        sessions[name] = record(first[name].clip, first[name].spec, cell.perception, first[name].ids)
+    return CellRun(cell, targets, sessions, notes)
+
+
+def camera_clip(clip: Clip, camera: Camera) -> Clip:
+    """The clip as `camera` gives it: a sequence folder under out/follow/cameras/, with its gt renumbered."""
+    folder = COPIES / camera.folder / clip.stem
+    gt = ensure_copy(clip.video, clip.gt, folder, camera)
+    return replace(clip, video=folder, gt=gt, camera=camera.folder)
+
+
+def later_picks(targets: list[Target], delay_s: float) -> tuple[list[Target], list[str]]:
+    """Each target picked `delay_s` later: its gt box at the first unambiguous frame (unambiguous_pick's rule)
+    at least `delay_s` after its clean pick, and a note per target never unambiguous again."""
+    picked, notes = [], []
+    for t in targets:
+        pick = unambiguous_pick(t.ids, t.clip.gt, parse_target(t.spec).frame + round(delay_s * t.fps))
+        if pick is None:
+            notes.append(f"{t.name}: left out, never apart from the others {delay_s:g} s after its pick")
+            continue
+        frame, box = pick
+        picked.append(replace(t, spec=box_spec(box, frame)))
+    return picked, notes
+
+
+def recorded_cell(cell: Cell, everyone: list[Target], chosen: Callable[[Target], bool]) -> CellRun:
+    """A session recorded elsewhere, replayed with each target of its clip picked as in the suite."""
+    assert cell.recorded is not None
+    if not cell.recorded.exists():
+        return CellRun(cell, [], {}, [f"left out: no session {cell.recorded}"])
+    session = Session(cell.recorded)
+    source = session.session.get("source", "")
+    clip = next((c for c in CLIPS if source == f"video:{c.video.name}"), None)
+    if clip is None:
+        return CellRun(cell, [], {}, [f"left out: its source {source!r} is none of the clips"])
+    targets = [t for t in everyone if t.clip == clip and chosen(t)]
+    return CellRun(cell, targets, {clip.name: cell.recorded}, [describe_recorded(session)])
+
+
+def describe_recorded(session: Session) -> str:
+    """Who recorded the session, with which extractor, and whether every track of every frame has an embedding
+    (a decision replay of a target whose frame lacks one fails, naming it)."""
+    info, extractor = session.session, session.config.extractor
+    frames = missing = 0
+    for _, _, bundle in session.frames([TOPIC_TRACKS, TOPIC_EMBEDDINGS]):
+        tracks = codec.tracks_from_pb(bundle[TOPIC_TRACKS]).ids if TOPIC_TRACKS in bundle else ()
+        embedded = codec.embeddings_from_pb(bundle[TOPIC_EMBEDDINGS]).ids if TOPIC_EMBEDDINGS in bundle else ()
+        unembedded = set(tracks) - set(embedded)
+        frames += bool(unembedded)
+        missing += len(unembedded)
+    embedded = "every track embedded" if not missing else f"{missing} tracks in {frames} frames not embedded"
+    cpu = session.cpu
+    return (
+        f"{session.path.name}: carpe {info.get('carpe_version', '?')}, started {info.get('started_at', '?')}, "
+        f"CPU {cpu.model if cpu else 'not recorded'}, extractor {extractor.model} {extractor.backend}"
+        + (f" (int8 recipe {extractor.int8_recipe})" if extractor.backend == "int8" else "")
+        + f", reid.embed_others_every={session.config.reid.embed_others_every}: {embedded}"
+    )
+
+
+def matrix_jobs(runs: list[CellRun]) -> list[Job]:
+    """The default row over every cell's targets (a job's variant is its cell), cells outer."""
+    jobs = []
+    for run in runs:
+        jobs += make_jobs(run.targets, {run.cell.name: VARIANTS[DEFAULT_ROW]}, run.sessions, run.cell.adapt)
+    return jobs
+
+
+def vc_wp(outcome: Outcome | None) -> str:
+    """A matrix cell: visible-correct % / wrong-person %, "-" for a target the cell has not, "error"."""
+    if outcome is None:
+        return "-"
+    r = outcome.result
+    moved = " *" if outcome.moved else ""
+    return "error" if r is None else f"{cell(r.visible_correct_pct)} / {cell(wrong_person_pct(r))}{moved}"
+
+
+def print_moves(outcomes: Iterable[Outcome], where: Callable[[Outcome], str]) -> None:
+    """Below a table: each moved pick (marked *), once per place and move: the refusals and the pick used."""
+    moves: dict[tuple[str, tuple[str, ...], str], list[str]] = {}
+    for o in outcomes:
+        if o.refusals:
+            moves.setdefault((where(o), o.refusals, o.spec), []).append(o.target)
+    if moves:
+        print(f"  * pick moved (refused: moved past the frame named, to the next unambiguous frame; <= {PICK_MOVES}x):")
+    for (place, refusals, spec), moved in moves.items():
+        steps = "; ".join(f"refused {brief_refusal(refusal)}" for refusal in refusals)
+        print(f"    {place}, {', '.join(dict.fromkeys(moved))}: {steps}; picked @{spec.rpartition('@')[2]}")
+
+
+def matrix_table(names: list[str], runs: list[CellRun], by_key: dict[tuple[str, str], Outcome]) -> str:
+    headers = ["target", *(run.cell.name + (" (no bar)" if run.cell.adapt else "") for run in runs)]
+    rows = [[name, *(vc_wp(by_key.get((name, run.cell.name))) for run in runs)] for name in names]
+    return render(headers, rows, markdown=True)
+
+
+def worst_cells(names: list[str], scored: dict[str, list[tuple[Target, EvalResult]]]) -> dict[str, dict]:
+    """Per target, over the cells with a bar: the cell of its lowest visible-correct and of its highest
+    wrong-person, with the value."""
+    worst: dict[str, dict] = {}
+    for name in names:
+        results = [(cell_name, r) for cell_name, pairs in scored.items() for t, r in pairs if t.name == name]
+        if not results:
+            continue
+        low = min(results, key=lambda item: item[1].visible_correct_pct or 0.0)
+        high = max(results, key=lambda item: wrong_person_pct(item[1]))
+        worst[name] = {
+            "visible_correct": {"cell": low[0], "value": low[1].visible_correct_pct or 0.0},
+            "wrong_person": {"cell": high[0], "value": wrong_person_pct(high[1])},
+        }
+    return worst
+
+
+def worst_table(worst: dict[str, dict]) -> str:
+    def where(entry: dict) -> str:
+        return f"{cell(entry['value'])} in {entry['cell']}"
+
+    headers = ["target", "lowest visible-correct %", "highest wrong-person %"]
+    rows = [[name, where(w["visible_correct"]), where(w["wrong_person"])] for name, w in worst.items()]
+    return render(headers, rows, markdown=True)
+
+
+def matrix_checks(
+    cells: list[Cell], summaries: dict[str, Summary], scored: dict[str, list[tuple[Target, EvalResult]]]
+) -> list[tuple[str, str]]:
+    """The issue's bars over the cells run (adaptation has none): (PASS, FAIL or SKIP, what)."""
+    barred = [c for c in cells if not c.adapt]
+    defaults = [c for c in barred if c.default_perception]
+    high = []  # per cell, the targets above the bar or without a result
+    for c in barred:
+        above = [f"{t.name} {cell(wrong_person_pct(r))}" for t, r in scored[c.name] if wrong_person_pct(r) >= 2]
+        above += [f"{name} error" for name in summaries[c.name].errors]
+        high += [f"{c.name}: {', '.join(above)}"] if above else []
+    found = [
+        (
+            "FAIL" if high else "PASS" if barred else "SKIP",
+            "every cell: every target wrong-person < 2 %" + (f"; not {'; '.join(high)}" if high else ""),
+        )
+    ]
+    for c in defaults:
+        s = summaries[c.name]
+        found.append((verdict(s.reentry, lambda v: v >= 85), f"{c.name}: PETS pairs mean >= 85: {cell(s.reentry)}"))
+        found.append((verdict(s.tud, lambda v: v >= 85), f"{c.name}: TUD mean >= 85: {cell(s.tud)}"))
+        low = [t.name for t, r in scored[c.name] if (r.visible_correct_pct or 0.0) < 50]
+        low += [f"{name} (error)" for name in s.errors]
+        found.append(
+            (
+                "FAIL" if s.errors else verdict(s.min_visible_correct, lambda v: v >= 50),
+                f"{c.name}: every target visible-correct >= 50: min {cell(s.min_visible_correct)}"
+                + (f", not {', '.join(low)}" if low else ""),
+            )
+        )
+    for c in barred:
+        if not c.default_perception:
+            s = summaries[c.name]
+            found.append((verdict(s.overall, lambda v: v >= 75), f"{c.name}: all mean >= 75: {cell(s.overall)}"))
+    delays = [d for c in defaults for _, r in scored[c.name] for d in recovered_delays(r)]
+    found.append(
+        (
+            verdict(mean(delays), lambda v: v <= 0.5),
+            f"re-ID delay mean <= 0.5 s, pooled over the default-perception cells "
+            f"({', '.join(c.name for c in defaults) or 'none run'}): {cell(mean(delays), '.2f')}",
+        )
+    )
+    return found
+
+
+def write_matrix_json(
+    path: Path,
+    runs: list[CellRun],
+    outcomes: list[Outcome],
+    summaries: dict[str, Summary],
+    found: list[tuple[str, str]],
+    worst: dict[str, dict],
+) -> None:
+    by_key = {(o.target, o.variant): o for o in outcomes}
+    cells = []
+    for run in runs:
+        c = run.cell
+        results = [result_record(t, by_key[(t.name, c.name)]) for t in run.targets]
+        cells.append(
+            {
+                "cell": c.name,
+                "perception": list(c.perception),
+                "camera": None if c.camera is None else {**asdict(c.camera), "folder": c.camera.folder},
+                "recorded": None if c.recorded is None else str(c.recorded),
+                "pick_delay_s": c.pick_delay_s,
+                "adapt": c.adapt,
+                "sessions": {name: str(p) for name, p in run.sessions.items()},
+                "notes": run.notes,
+                "summary": asdict(summaries[c.name]),
+                "results": results,
+            }
+        )
+    document = {
+        "row": DEFAULT_ROW,
+        "cells": cells,
+        "checks": [{"verdict": v, "what": what} for v, what in found],
+        "worst": worst,
+    }
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps(document, indent=1) + "\n", encoding="utf-8")
+    print(f"wrote {len(cells)} cells to {path}")
+
+
+def result_record(t: Target, outcome: Outcome) -> dict:
+    r = outcome.result
+    return {
+        "target": t.name,
+        "sequence": t.clip.name,
+        "ids": list(t.ids),
+        "spec": outcome.spec or t.spec,
+        "spec_asked": t.spec,
+        "pick_refusals": list(outcome.refusals),
+        "tuned": t.tuned,
+        "error": outcome.error,
+        "weight_swaps": outcome.swaps,
+        **({} if r is None else {"wrong_person_pct": wrong_person_pct(r), **r.to_dict()}),
+    }
+
+
+def choose_cells(names: Sequence[str], adapt: bool) -> list[Cell]:
+    """MATRIX (or the cells named by --cell), and with --adapt their other extractors adapted."""
+    known = {c.name: c for c in [*MATRIX, *adapted(MATRIX)]}
+    unknown = [name for name in names if name not in known]
+    if unknown:
+        sys.exit(f"--cell: no cell {unknown}; cells: {list(known)}")
+    cells = [c for c in MATRIX if not names or c.name in names]
+    if adapt:
+        cells += adapted(cells)
+    # an adapted cell named by --cell runs without --adapt
+    return cells + [known[name] for name in names if known[name].adapt and known[name] not in cells]
+
+
+def run_matrix(args: argparse.Namespace, everyone: list[Target], started: float) -> int:
+    cells = choose_cells(args.cell, args.adapt)
+    record: Recorder = lru_cache(maxsize=None)(ensure_session)  # the cells that share a recording check it once
+    chosen = (lambda t: re.search(args.targets, t.name) is not None) if args.targets else (lambda t: True)
+    runs = []
+    for c in cells:
+        runs.append(prepare_cell(c, everyone, chosen, record))
+        sessions = ", ".join(os.path.relpath(path, ROOT) for path in runs[-1].sessions.values())
+        print(f"cell {c.name}: {len(runs[-1].targets)} targets, replayed from {sessions or 'nothing'}")
+    recorded = time.perf_counter()
+    jobs = matrix_jobs(runs)
+    outcomes = run_jobs(jobs, args.workers)
+    replayed = time.perf_counter()
+    report_matrix(args, runs, outcomes)
+    print_wall_time(started, recorded, replayed, len(jobs), args.workers, "copies and sessions")
+    return 0
+
+
+def run_rows(args: argparse.Namespace, everyone: list[Target], started: float) -> int:
+    """--matrix --rows: every row of VARIANTS (or --only / --variant, with the default row) over every cell."""
+    variants = choose_variants(args.variant, args.only)
+    if DEFAULT_ROW not in variants:
+        variants = {DEFAULT_ROW: VARIANTS[DEFAULT_ROW], **variants}
+    cells = choose_cells(args.cell, adapt=False)
+    record: Recorder = lru_cache(maxsize=None)(ensure_session)
+    chosen = (lambda t: re.search(args.targets, t.name) is not None) if args.targets else (lambda t: True)
+    runs = [prepare_cell(c, everyone, chosen, record) for c in cells if not c.adapt]
+    for run in runs:
+        print(f"cell {run.cell.name}: {len(run.targets)} targets" + "".join(f"; note: {n}" for n in run.notes))
+    recorded = time.perf_counter()
+    jobs = [
+        replace(job, cell=run.cell.name)
+        for run in runs
+        for job in make_jobs(run.targets, variants, run.sessions, run.cell.adapt)
+    ]
+    outcomes = run_jobs(jobs, args.workers)
+    replayed = time.perf_counter()
+    report_rows(args, runs, variants, outcomes)
+    print_wall_time(started, recorded, replayed, len(jobs), args.workers, "copies and sessions")
+    return 0
+
+
+def report_rows(
+    args: argparse.Namespace, runs: list[CellRun], variants: dict[str, list[str]], outcomes: list[Outcome]
+) -> None:
+    """Per row and cell: all mean / max wrong-person; per row: the cells whose decisions differ from the default
+    row's (any record of any target: `digest`; whom it follows: `follow_digest`)."""
+    by_key = {(o.cell, o.variant, o.target): o for o in outcomes}
+    summaries: dict[str, dict[str, Summary]] = {}
+    differs: dict[str, dict[str, list[str]]] = {}  # row -> cell -> targets whose decision records differ
+    follows: dict[str, dict[str, list[str]]] = {}  # row -> cell -> targets followed otherwise (frame, track, box)
+    for row in variants:
+        for run in runs:
+            name = run.cell.name
+            mine = {t.name: by_key[(name, row, t.name)] for t in run.targets}
+            base = {t.name: by_key[(name, DEFAULT_ROW, t.name)] for t in run.targets}
+            scored = [(t, r) for t in run.targets if (r := mine[t.name].result) is not None]
+            summaries.setdefault(row, {})[name] = summarise(scored, [t for t, o in mine.items() if o.result is None])
+            differs.setdefault(row, {})[name] = [t for t in mine if mine[t].digest != base[t].digest]
+            follows.setdefault(row, {})[name] = [t for t in mine if mine[t].follow_digest != base[t].follow_digest]
+    print_moves([o for o in outcomes if o.variant == DEFAULT_ROW], lambda o: o.cell)
+    headers = ["row", *(run.cell.name for run in runs), "cells differing", "target-cells differing (followed)"]
+    rows = []
+    for row in variants:
+        line = [row.strip()]
+        for run in runs:
+            s = summaries[row][run.cell.name]
+            mark = "" if not differs[row][run.cell.name] else " ≠"
+            errors = f" e{len(s.errors)}" if s.errors else ""
+            line.append(f"{cell(s.overall)} / {cell(s.max_wrong_person)}{errors}{mark}")
+        changed = [name for name, targets in differs[row].items() if targets]
+        total = sum(len(t) for t in differs[row].values())
+        followed = sum(len(t) for t in follows[row].values())
+        line += [f"{len(changed)}/{len(runs)}", f"{total} ({followed})"]
+        rows.append(line)
+    print(
+        f"\nleave-one-out over the matrix: all mean visible-correct % / max wrong-person % per cell"
+        f" (eN: N targets without a result; ≠: decisions differ from the {DEFAULT_ROW} row's in this cell)"
+    )
+    print(render(headers, rows, markdown=True))
+    nothing = [row.strip() for row in variants if row != DEFAULT_ROW and not any(differs[row].values())]
+    records_only = [
+        row.strip()
+        for row in variants
+        if row != DEFAULT_ROW and any(differs[row].values()) and not any(follows[row].values())
+    ]
+    print(f"\nrows whose decisions equal the {DEFAULT_ROW} row's in every cell and target (change nothing anywhere):")
+    print("\n".join(f"  {row}" for row in nothing) or "  none")
+    if records_only:
+        print(
+            "rows that change decision records (distance, threshold, source) but never whom or which box is followed:"
+        )
+        print("\n".join(f"  {row}" for row in records_only))
+    if args.json is not None:
+        document = {
+            "cells": [run.cell.name for run in runs],
+            "rows": [
+                {
+                    "row": row,
+                    "overrides": variants[row],
+                    "changes_nothing": row != DEFAULT_ROW and not any(differs[row].values()),
+                    "cells": {
+                        name: {
+                            "summary": asdict(summaries[row][name]),
+                            "differing_targets": differs[row][name],
+                            "followed_otherwise": follows[row][name],
+                        }
+                        for name in summaries[row]
+                    },
+                }
+                for row in variants
+            ],
+            "outcomes": [
+                {
+                    "cell": o.cell,
+                    "row": o.variant,
+                    "target": o.target,
+                    "spec": o.spec,
+                    "pick_refusals": list(o.refusals),
+                    "error": o.error,
+                    "digest": o.digest,
+                    "follow_digest": o.follow_digest,
+                    **(
+                        {}
+                        if o.result is None
+                        else {"wrong_person_pct": wrong_person_pct(o.result), **o.result.to_dict()}
+                    ),
+                }
+                for o in outcomes
+            ],
+        }
+        args.json.parent.mkdir(parents=True, exist_ok=True)
+        args.json.write_text(json.dumps(document, indent=1) + "\n", encoding="utf-8")
+        print(f"wrote {len(variants)} rows x {len(runs)} cells to {args.json}")
+
+
+def report_matrix(args: argparse.Namespace, runs: list[CellRun], outcomes: list[Outcome]) -> None:
+    by_key = {(o.target, o.variant): o for o in outcomes}
+    names = list(dict.fromkeys(t.name for run in runs for t in run.targets))
+    scored = {run.cell.name: scored_results(run.cell.name, run.targets, by_key) for run in runs}
+    summaries = {
+        run.cell.name: summarise(
+            scored[run.cell.name], [t.name for t in run.targets if by_key[(t.name, run.cell.name)].result is None]
+        )
+        for run in runs
+    }
+    print("\ncells:")
+    for run in runs:
+        c = run.cell
+        what = [*c.perception]
+        what += [c.camera.describe()] if c.camera else []
+        what += [f"recorded elsewhere: {c.recorded.name}"] if c.recorded else []
+        what += [f"picked {c.pick_delay_s:g} s after the first clean frame"] if c.pick_delay_s else []
+        if c.adapt:
+            swaps = sum(by_key[(t.name, c.name)].swaps for t in run.targets)
+            what.append(f"online fine-tuning (`carpe replay --adapt` defaults): {swaps} weight swaps in all; no bar")
+        print(f"  {c.name}: {'; '.join(what) or 'the suite as it is'}")
+        for note in run.notes:
+            print(f"    note: {note}")
+    for run in runs:
+        if args.per_target in ("all", run.cell.name):
+            print(f"\n{run.cell.name}: per target (wrong-person / wrong: % of the frames reported)")
+            print(per_target_table(run.cell.name, run.targets, by_key))
+    print(f"\nmatrix ({DEFAULT_ROW} row): visible-correct % / wrong-person % (of the frames reported)")
+    print(matrix_table(names, runs, by_key))
+    print_moves(outcomes, lambda o: o.variant)
+    errors: dict[tuple[str, str], list[str]] = {}  # below the matrix, once per cell and error: they are long
+    for o in outcomes:
+        if o.error:
+            errors.setdefault((o.variant, o.error), []).append(o.target)
+    for (name, error), failed in errors.items():
+        print(f"  {name}, {', '.join(failed)}: {error}")
+    print("\nsummary per cell: mean visible-correct %, wrong-person % of the frames reported")
+    print(summary_table(summaries, markdown=True, label="cell"))
+    worst = worst_cells(names, {run.cell.name: scored[run.cell.name] for run in runs if not run.cell.adapt})
+    if worst:
+        print("\neach target's worst cell (cells with a bar)")
+        print(worst_table(worst))
+    found = matrix_checks([run.cell for run in runs], summaries, scored)
+    print("\nchecks:")
+    for verdict_text, what in found:
+        print(f"  {verdict_text}  {what}")
+    if args.json is not None:
+        write_matrix_json(args.json, runs, outcomes, summaries, found, worst)
 
 
 # --- command line ------------------------------------------------------------------------------------------
@@ -528,17 +1169,7 @@ def write_json(path: Path, targets: list[Target], variants: dict[str, list[str]]
     for outcome in outcomes:
         t = by_name[outcome.target]
         records.append(
-            {
-                "target": t.name,
-                "variant": outcome.variant,
-                "overrides": variants[outcome.variant],
-                "sequence": t.clip.name,
-                "ids": list(t.ids),
-                "spec": t.spec,
-                "tuned": t.tuned,
-                "error": outcome.error,
-                **(outcome.result.to_dict() if outcome.result is not None else {}),
-            }
+            {"variant": outcome.variant, "overrides": variants[outcome.variant], **result_record(t, outcome)}
         )
     path.parent.mkdir(parents=True, exist_ok=True)
     path.write_text(json.dumps(records, indent=1) + "\n", encoding="utf-8")
@@ -557,7 +1188,9 @@ def all_targets() -> tuple[list[Target], list[str]]:
     return targets, notes
 
 
-def make_jobs(targets: list[Target], variants: dict[str, list[str]], sessions: dict[str, Path]) -> list[Job]:
+def make_jobs(
+    targets: list[Target], variants: dict[str, list[str]], sessions: dict[str, Path], adapt: bool = False
+) -> list[Job]:
     """Variants outer, targets inner: the order of the JSON records."""
     return [
         Job(
@@ -570,6 +1203,7 @@ def make_jobs(targets: list[Target], variants: dict[str, list[str]], sessions: d
             t.ids,
             t.fps,
             t.num_frames,
+            adapt,
         )
         for name, overrides in variants.items()
         for t in targets
@@ -591,6 +1225,7 @@ def report(
         name: summarise(scored, [t.name for t in targets if by_key[(t.name, name)].result is None])
         for name, scored in scored_by_row.items()
     }
+    print_moves(outcomes, lambda o: "picks")
     print(f"\nsummary: mean visible-correct % over {len(targets)} targets, wrong-person % of the frames reported")
     print(summary_table(summaries, args.markdown))
     if DEFAULT_ROW in summaries:
@@ -599,6 +1234,14 @@ def report(
             print(f"  {verdict}  {text}")
     if args.json is not None:
         write_json(args.json, targets, variants, outcomes)
+
+
+def print_wall_time(started: float, recorded: float, replayed: float, jobs: int, workers: int, first: str) -> None:
+    """How long the recordings (`first`: what they were) and the replays took."""
+    print(
+        f"\nwall time {replayed - started:.1f} s: {first} {recorded - started:.1f} s, "
+        f"{jobs} replays {replayed - recorded:.1f} s on {workers} workers"
+    )
 
 
 def main() -> int:
@@ -616,7 +1259,21 @@ def main() -> int:
         default=[],
         help="record with this detector/tracker/extractor setting, e.g. extractor.backend=torch (repeatable)",
     )
+    parser.add_argument("--matrix", action="store_true", help="the default row over MATRIX's perceptions")
+    parser.add_argument("--cell", action="append", default=[], help="--matrix: run only this cell (repeatable)")
+    parser.add_argument(
+        "--rows", action="store_true", help="--matrix: every row of VARIANTS over every cell (leave-one-out; slow)"
+    )
+    parser.add_argument(
+        "--adapt", action="store_true", help="--matrix: also the other extractors with online fine-tuning (slow)"
+    )
     args = parser.parse_args()
+    if args.matrix and (args.perception or (not args.rows and (args.only or args.variant))):
+        parser.error("--matrix runs its rows over its own perceptions: no --perception; --only, --variant need --rows")
+    if not args.matrix and (args.cell or args.adapt or args.rows):
+        parser.error("--cell, --adapt and --rows are options of --matrix")
+    if args.rows and args.adapt:
+        parser.error("--rows runs the cells without online fine-tuning: no --adapt")
     started = time.perf_counter()
 
     variants = choose_variants(args.variant, args.only)
@@ -626,14 +1283,15 @@ def main() -> int:
         return 2
     everyone, notes = all_targets()
     print_targets(everyone, notes)
+    if args.matrix:
+        return (run_rows if args.rows else run_matrix)(args, everyone, started)
     targets = [t for t in everyone if args.targets is None or re.search(args.targets, t.name)]
     if not targets or not variants:
         print("nothing to run (check --targets / --only)", file=sys.stderr)
         return 2
 
-    # Each recording follows its clip's first target whatever --targets says: the perception is the same.
     sessions = {
-        clip.name: ensure_session(clip, next(t.spec for t in everyone if t.clip == clip), args.perception)
+        clip.name: record_clip(clip, everyone, args.perception)
         for clip in CLIPS
         if any(t.clip == clip for t in targets)
     }
@@ -643,10 +1301,7 @@ def main() -> int:
     replayed = time.perf_counter()
 
     report(args, targets, variants, outcomes)
-    print(
-        f"\nwall time {replayed - started:.1f} s: sessions {recorded - started:.1f} s, "
-        f"{len(jobs)} replays {replayed - recorded:.1f} s on {args.workers} workers"
-    )
+    print_wall_time(started, recorded, replayed, len(jobs), args.workers, "sessions")
     return 0
 
 

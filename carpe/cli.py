@@ -348,8 +348,28 @@ def models_verify(names):
         except store.ModelError as error:
             failed += 1
             click.echo(f"FAILED   {error}")
+    if not failed and (not names or "osnet_x0_25_msmt17" in names):
+        failed += _verify_int8()
     if failed:
         sys.exit(1)
+
+
+def _verify_int8() -> int:
+    """The int8 extractor's start-up check on this machine (measured once per model and CPU, then cached):
+    0 when it passes, 1 when the int8 model computes degraded embeddings here."""
+    from carpe.config import ExtractorConfig
+    from carpe.errors import CarpeError
+    from carpe.perception.extractor import QuantizedReidExtractor
+
+    config = ExtractorConfig()
+    label = f"{config.model} int8 {config.int8_recipe}"
+    try:
+        agreement = QuantizedReidExtractor(config).agreement
+    except CarpeError as error:
+        click.echo(f"FAILED   {label}: {error}")
+        return 1
+    click.echo(f"OK       {label}: {agreement.describe()}")
+    return 0
 
 
 @models.command("pull")

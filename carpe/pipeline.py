@@ -59,8 +59,11 @@ class Follower:
             reid_config = replace(config.reid, enabled=True)
         self.config = config
         self.reid = CarpeId(reid_config)
-        # a box target may wait up to 2 s for a track that matches it (see TargetResolver)
-        self.resolver = TargetResolver(target, box_window=max(10, int(round(2 * frame_rate))))
+        # a box target may wait up to 2 s for its person to stand clear; a track first seen on the box more than
+        # 0.2 s after the pick's frame is never the person (see TargetResolver)
+        self.resolver = TargetResolver(
+            target, box_window=max(10, int(round(2 * frame_rate))), box_gap=max(2, int(round(0.2 * frame_rate)))
+        )
         self.target = target
         self.state = ReidState()
         self.selected = False

@@ -3,8 +3,9 @@
 `--target 7`                 follow MOT ID 7 (as the paper's user picks from the database)
 `--target auto`              the largest person in the first frame that has people
 `--target face:NAME`         whoever shows NAME's enrolled face (eqs. 5-8 of Kuroiwa et al.)
-`--target box:X,Y,W,H@F`     the track that best overlaps this box at frame F (for evaluation
-                             against ground truth: a person picked at first appearance)
+`--target box:X,Y,W,H@F`     the person on this box at frame F, followed by their track until they stand
+                             clear of others (for evaluation against ground truth: a person picked at
+                             first appearance); never whoever comes to the box's place later
 """
 
 from __future__ import annotations
@@ -67,17 +68,42 @@ def parse_target(text: str) -> TargetSpec:
     raise TargetError(f"--target {text!r}: expected an ID, auto, face:NAME or box:X,Y,W,H@FRAME")
 
 
+@dataclass
+class _Stayer:
+    """A track that has stood on the pick's box, above every other track, in each frame it was tracked."""
+
+    since: int  # first frame it was tracked (on the box)
+    last: int  # last frame it was tracked
+
+
 class TargetResolver:
     """Turns a spec into a MOT ID, frame by frame, until it succeeds.
 
-    A box spec looks from its frame on (at most `box_window` frames): ByteTrack confirms a new track on
-    its second detection, so a person who appears at frame F may get a track only at F + 1, and a
-    person half hidden at F may be detected only later. The track must overlap the box by IoU >= 0.5,
-    the criterion `carpe eval` scores with: a lower bar picks the occluder of a half-hidden person.
+    A box spec names whoever stands on the box at its frame F; the box is a place, and only at F does that
+    place say who the person is. So a box pick follows the person, by the tracker's identities, through the
+    frames it waits, and never takes a track that merely stands where the box once was:
+
+    * a track is a candidate if it was first tracked within `box_gap` frames of F (ByteTrack confirms a new
+      person on their second detection) on the box (IoU >= `box_min_iou`, the criterion `carpe eval` scores
+      with: a lower bar picks the occluder of a half-hidden person) and above every other track;
+    * it stays one while, in every frame it is tracked, it is still on the box and above every other track,
+      and it is not untracked for more than `box_gap` frames in a row (a re-found track may be someone else);
+    * the pick is the first candidate alone on the box (no other track overlaps it by >= `box_rival_iou`: a
+      person half hidden behind another is not taken while the occluder's box covers theirs too).
+
+    A track that was tracked beside the box, or first after F + `box_gap`, and comes onto it later is someone
+    who walked into the place: never a candidate. Once no candidate is left (after F + `box_gap`) the pick
+    fails at once, with the frame and why; past F + `box_window` it fails as before. The result depends only on
+    the tracks of frames F.. (what a replay reads from a recording), so replays reproduce it.
     """
 
     def __init__(
-        self, spec: TargetSpec, box_min_iou: float = 0.5, box_window: int = 20, box_rival_iou: float = 0.3
+        self,
+        spec: TargetSpec,
+        box_min_iou: float = 0.5,
+        box_window: int = 20,
+        box_rival_iou: float = 0.3,
+        box_gap: int = 2,
     ) -> None:
         self.spec = spec
         self.box_min_iou = box_min_iou
@@ -85,7 +111,13 @@ class TargetResolver:
         # A second track overlapping the box by this much makes the frame ambiguous (a person half hidden
         # behind another: the occluder's box covers the pick too). Such frames are passed over.
         self.box_rival_iou = box_rival_iou
+        self.box_gap = min(box_gap, box_window)
         self.ambiguous: list[tuple[int, tuple[tuple[int, float], ...]]] = []  # (frame, ((track, IoU), ...))
+        self._stayers: dict[int, _Stayer] = {}
+        self._seen: dict[int, str] = {}  # every track seen from F on -> why it is no candidate ("" while it is)
+        self._dropped: list[str] = []  # candidates that stopped being one, and why
+        self._refused: list[str] = []  # tracks alone on the box that were no candidate, and why
+        self._watched: int | None = None  # the last frame seen (from F on)
 
     def resolve(self, tracks: Tracks) -> int | None:
         spec = self.spec
@@ -97,26 +129,91 @@ class TargetResolver:
             areas = (tracks.boxes[:, 2] - tracks.boxes[:, 0]) * (tracks.boxes[:, 3] - tracks.boxes[:, 1])
             return int(tracks.ids[int(np.argmax(areas))])  # argmax takes the first (lowest id) on ties
         if spec.kind == "box":
-            if tracks.frame_index < spec.frame:
-                return None
-            if tracks.frame_index > spec.frame + self.box_window:
-                raise TargetError(self.unresolved())
-            if len(tracks) == 0:
-                return None
-            assert spec.box is not None
-            ious = box_iou(np.asarray(spec.box, dtype=np.float64), tracks.boxes.astype(np.float64))
-            order = np.argsort(-ious, kind="stable")  # best first; ties: the lower id (tracks are sorted)
-            best = int(order[0])
-            if ious[best] < self.box_min_iou:
-                return None
-            if len(order) > 1 and ious[int(order[1])] >= self.box_rival_iou:
-                rivals = tuple(
-                    (int(tracks.ids[i]), round(float(ious[i]), 2)) for i in order if ious[i] >= self.box_rival_iou
-                )
-                self.ambiguous.append((tracks.frame_index, rivals))
-                return None
-            return int(tracks.ids[best])
+            return self._resolve_box(tracks)
         return None  # face targets are resolved by face fusion
+
+    def _resolve_box(self, tracks: Tracks) -> int | None:
+        spec = self.spec
+        frame = tracks.frame_index
+        if frame < spec.frame:
+            return None
+        if self._watched is None and frame > spec.frame:
+            raise TargetError(
+                f"--target {spec}: a box pick is followed from its frame {spec.frame} on, but this run's first frame "
+                f"is {frame} (a replay restored from a state snapshot taken while the pick was pending: start at or "
+                f"before frame {spec.frame})"
+            )
+        self._watched = frame
+        if frame > spec.frame + self.box_window:
+            raise TargetError(self.unresolved())
+        assert spec.box is not None
+        ious = box_iou(np.asarray(spec.box, dtype=np.float64), tracks.boxes.astype(np.float64))
+        order = np.argsort(-ious, kind="stable")  # best first; ties: the lower id (tracks are sorted)
+        ids = [int(i) for i in tracks.ids]
+        top = float(ious[order[0]]) if len(ids) else 0.0
+        top_id = ids[int(order[0])] if len(ids) else None
+        for index, track in enumerate(ids):
+            self._watch(track, float(ious[index]), top, top_id, frame)
+        for track, stayer in list(self._stayers.items()):
+            if frame - stayer.last > self.box_gap:
+                self._drop(track, f"was not tracked after frame {stayer.last}")
+        if len(ids) and top >= self.box_min_iou:
+            rivals = [int(i) for i in order[1:] if ious[i] >= self.box_rival_iou]
+            if not rivals:
+                assert top_id is not None
+                if top_id in self._stayers:
+                    return top_id
+                self._refused.append(f"track {top_id}, alone on it at frame {frame}, {self._seen[top_id]}")
+            else:
+                self.ambiguous.append(
+                    (frame, tuple((ids[i], round(float(ious[i]), 2)) for i in order if ious[i] >= self.box_rival_iou))
+                )
+        if frame > spec.frame + self.box_gap and not self._stayers:
+            raise TargetError(self._lost(frame))
+        return None
+
+    def _watch(self, track: int, overlap: float, top: float, top_id: int | None, frame: int) -> None:
+        """One track of a frame from F on: a candidate stays one, or stops being one (and why); a track seen for
+        the first time becomes one, or is recorded as no candidate (and why)."""
+        on = overlap >= self.box_min_iou
+        if track in self._stayers:
+            if not on:
+                self._drop(track, f"left it at frame {frame} (IoU {overlap:.2f})")
+            elif overlap < top:
+                self._drop(track, f"was overlapped more by track {top_id} at frame {frame} (two people on it)")
+            else:
+                self._stayers[track].last = frame
+            return
+        if track in self._seen:
+            return
+        last_start = self.spec.frame + self.box_gap
+        if frame > last_start:
+            self._seen[track] = f"was first tracked at frame {frame}, after frame {last_start}"
+        elif not on:
+            self._seen[track] = f"was beside it at frame {frame} (IoU {overlap:.2f})"
+        elif overlap < top:
+            self._seen[track] = f"was behind track {top_id} on it at frame {frame}"
+        else:
+            self._stayers[track] = _Stayer(frame, frame)
+            self._seen[track] = ""
+
+    def _drop(self, track: int, why: str) -> None:
+        stayer = self._stayers.pop(track)
+        self._seen[track] = f"had stood on it from frame {stayer.since}, then {why}"
+        self._dropped.append(f"track {track} (on it from frame {stayer.since}) {why}")
+
+    def _lost(self, frame: int) -> str:
+        spec = self.spec
+        if self._dropped:
+            why = "; ".join(self._dropped[-2:])
+        else:
+            why = (
+                f"no track was on it (IoU >= {self.box_min_iou}) above the others by frame {spec.frame + self.box_gap}"
+            )
+        text = f"--target {spec}: the person on the box was lost at frame {frame}: {why}"
+        if self._refused:
+            text += f"; {self._refused[-1]}, so it came to where the box was and is not taken"
+        return text + ": pick a frame where the person stands clear and is tracked"
 
     def unresolved(self) -> str:
         """Why the spec has not been resolved (yet), for an error or the run's summary."""
@@ -126,6 +223,9 @@ class TargetResolver:
                 f"--target {spec}: no track overlaps the box alone (IoU >= {self.box_min_iou}, and no other track "
                 f">= {self.box_rival_iou}) within {self.box_window} frames of frame {spec.frame}"
             )
+            if self._stayers:
+                named = ", ".join(f"track {t} (from frame {s.since})" for t, s in sorted(self._stayers.items()))
+                text += f"; still on it, never alone: {named}"
             if self.ambiguous:
                 frame, rivals = self.ambiguous[-1]
                 named = ", ".join(f"track {t} (IoU {v:.2f})" for t, v in rivals)

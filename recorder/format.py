@@ -8,6 +8,8 @@ from __future__ import annotations
 
 from pathlib import Path
 
+from carpe.cpu import CpuFeatures
+
 PROFILE = "carpe"
 
 # The carpe.v1 protobuf package (recorder/schemas/carpe_v1.proto); a reader refuses another version.
@@ -36,3 +38,16 @@ def part_path(path: Path, part: int, splitting: bool) -> Path:
     """SESSION.mcap, or SESSION_000.mcap, SESSION_001.mcap, ... when the session is split (as rosbag2 does): what
     the writer names and the reader looks for."""
     return path.with_name(f"{path.stem}_{part:03d}{path.suffix}") if splitting else path
+
+
+def cpu_record(features: CpuFeatures) -> dict[str, str]:
+    """The `carpe.cpu` metadata record of a session: the recording machine's kernel-selecting CPU features."""
+    return {"machine": features.machine, "features": ",".join(features.features), "model": features.model}
+
+
+def cpu_from_record(record: dict[str, str] | None) -> CpuFeatures | None:
+    """The CPU a session was recorded on (None: a session recorded before carpe kept it)."""
+    if not record or "machine" not in record:
+        return None
+    names = tuple(name for name in record.get("features", "").split(",") if name)
+    return CpuFeatures(record["machine"], names, record.get("model", ""))

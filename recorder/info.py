@@ -59,6 +59,7 @@ def session_info(session: Session) -> dict:
             {"topic": c.topic, "schema": c.schema, "encoding": c.encoding, "messages": c.messages}
             for c in session.channels
         ],
+        "cpu": None if session.cpu is None else session.cpu.to_dict() | {"describe": session.cpu.describe()},
         "models": {
             name: {"sha256": sha, "attached": any(a.startswith(f"models/{name}/") for a in attached)}
             for name, sha in sorted(session.models.items())
@@ -103,6 +104,8 @@ def format_info(info: dict) -> str:
     lines.append("  models")
     for name, model in info["models"].items():
         lines.append(f"    {name:<34} sha256 {model['sha256'][:16]}  {'attached' if model['attached'] else ''}")
+    cpu = info["cpu"]
+    lines.append(f"  cpu         {cpu['describe'] if cpu else 'not recorded (a session of an earlier carpe)'}")
     if info["attachments"]:
         lines.append("  attachments")
         for attachment in info["attachments"]:

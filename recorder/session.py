@@ -23,6 +23,7 @@ from mcap.records import Attachment
 from mcap.stream_reader import StreamReader
 
 from carpe.config import PipelineConfig, recorded_config_from_dict
+from carpe.cpu import CpuFeatures
 from carpe.errors import InputError
 from carpe.swap import WeightSwap
 from carpe.types import Decision
@@ -34,6 +35,7 @@ from recorder.format import (
     TOPIC_IMAGE,
     TOPIC_RAW_IMAGE,
     TOPIC_SWAP,
+    cpu_from_record,
     part_path,
 )
 from recorder.mcap_file import DAMAGED_FILE_ERRORS, damaged_file, file_problem
@@ -144,6 +146,11 @@ class Session:
     def models(self) -> dict[str, str]:
         """Model name -> sha256 of the weights the session was recorded with."""
         return {k: v for k, v in self.metadata.get("carpe.models", {}).items() if not k.endswith(".file")}
+
+    @property
+    def cpu(self) -> CpuFeatures | None:
+        """The CPU features of the machine that recorded it (None: recorded before carpe kept them)."""
+        return cpu_from_record(self.metadata.get("carpe.cpu"))
 
     @property
     def fps(self) -> float:

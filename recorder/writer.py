@@ -33,6 +33,7 @@ from mcap_protobuf.schema import register_schema
 
 from carpe import __version__
 from carpe.config import PipelineConfig, RecordConfig
+from carpe.cpu import cpu_features
 from carpe.errors import EnvironmentProblem
 from carpe.models import sha256_of
 from carpe.pipeline import FrameResult
@@ -57,6 +58,7 @@ from recorder.format import (
     TOPIC_STATE,
     TOPIC_SWAP,
     TOPIC_TRACKS,
+    cpu_record,
     part_path,
 )
 from recorder.schemas import carpe_v1_pb2 as pb
@@ -130,6 +132,8 @@ class SessionInfo:
             models[name] = sha256_of(path)
             models[f"{name}.file"] = path.name
         records = {"carpe.session": session, "carpe.config": config, "carpe.models": dict(sorted(models.items()))}
+        # the CPU features that select the models' kernels: a replay that re-embeds elsewhere can say it may differ
+        records["carpe.cpu"] = cpu_record(cpu_features())
         if self.lineage is not None:
             records["carpe.lineage"] = self.lineage
         return records

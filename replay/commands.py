@@ -95,6 +95,11 @@ def replay(
         first = summary.first_difference
         click.echo(
             f"verify: DIFFERS in {summary.differing_frames} of {summary.frames} frames; first at frame {first['frame']}"
+            + (
+                f" (expected where embeddings are recomputed on another CPU: {summary.other_cpu})"
+                if summary.other_cpu
+                else ""
+            )
         )
         click.echo(f"  recorded: {json.dumps(first['recorded'])}")
         click.echo(f"  replayed: {json.dumps(first['replayed'])}")

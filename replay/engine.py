@@ -32,7 +32,18 @@ from typing import TYPE_CHECKING, Any, Protocol
 
 import numpy as np
 
-from carpe.config import PipelineConfig, apply_overrides, load_config
+from carpe.config import (
+    FACE_FINDING,
+    FACE_MATCHING,
+    NO_OUTPUT,
+    PIPELINE_STAGES,
+    PipelineConfig,
+    ReidConfig,
+    apply_overrides,
+    load_config,
+    stage_of_setting,
+)
+from carpe.cpu import cpu_features
 from carpe.errors import UsageError
 from carpe.files import OutputExistsError, atomic_output
 from carpe.fusion import face_evidence
@@ -70,16 +81,9 @@ class Adapter(Protocol):
     def observe(self, result: FrameResult) -> None: ...
 
 
-STAGES = ("detector", "tracker", "extractor", "decision")
+STAGES = PIPELINE_STAGES  # each setting declares the stage it changes, in carpe/config.py
 # What each stage reads from the recording when the replay starts there.
 _INPUT_OF = {"detector": "frames", "tracker": "detections", "extractor": "tracks", "decision": "embeddings"}
-# Face settings that change which faces are found (recomputed from frames); the others change only matching.
-_FACE_FINDING = frozenset(
-    {"enabled", "detector_model", "score_threshold", "nms_iou", "min_face_size", "every_n_frames"}
-)
-_FACE_MATCHING = frozenset({"tolerance", "gallery"})
-# Settings that change no output: how the work is scheduled, and how a session is written.
-_NO_STAGE = frozenset({"detector.prefetch"})
 
 
 class ReplayError(UsageError):
@@ -102,15 +106,12 @@ def config_changes(recorded: PipelineConfig, variant: PipelineConfig) -> dict[st
 
 
 def stage_of(key: str) -> str | None:
-    """The stage whose output a config key changes (None: it changes no output)."""
-    section, _, name = key.partition(".")
-    if section == "record" or key in _NO_STAGE:
+    """The stage whose output a config key changes, as the setting declares it (carpe.config.setting): one of
+    STAGES, "faces" (which faces are found) or None (it changes no output). Face matching is the decision stage's."""
+    stage = stage_of_setting(key)
+    if stage == NO_OUTPUT:
         return None
-    if section in ("detector", "tracker", "extractor"):
-        return section
-    if section == "faces" and name in _FACE_FINDING:
-        return "faces"
-    return "decision"  # reid, camera, face matching and fusion
+    return "decision" if stage == FACE_MATCHING else stage
 
 
 @dataclass(frozen=True)
@@ -144,9 +145,9 @@ def make_plan(recorded: PipelineConfig, variant: PipelineConfig, from_stage: str
         earliest = min(earliest, STAGES.index(from_stage))
     # Faces depend on the frame alone: the recorded ones stand unless how faces are found has changed.
     faces = "recorded"
-    if "faces" in stages:
+    if FACE_FINDING in stages:
         faces = "recompute"
-    elif any(key.removeprefix("faces.") in _FACE_MATCHING for key in changes if key.startswith("faces.")):
+    elif any(stage_of_setting(key) == FACE_MATCHING for key in changes):
         faces = "rematch"
     return ReplayPlan(STAGES[earliest], faces, changes, forced)
 
@@ -162,6 +163,7 @@ class ReplaySummary:
     differing_frames: int = 0
     incomplete_frames: list[int] = field(default_factory=list)  # lacked a stage output (a recovered file's end)
     swaps: list[tuple[int, str]] = field(default_factory=list)  # weight swaps applied: (frame, weights sha256)
+    other_cpu: str | None = None  # embeddings recomputed on a CPU whose kernels differ from the recording's (why)
 
     @property
     def verified(self) -> bool:
@@ -234,6 +236,12 @@ class Replay:
         self.target_text = str(parse_target(target)) if self.target_changed else recorded_target
         self.recorded = self.session.config
         base = load_config(config_path) if config_path is not None else self.recorded
+        # Another target: there is no recorded decision to reproduce, so the decision settings the session predates
+        # take this carpe's defaults (they show in the plan as changes), not the values that reproduce it
+        predated = self._predated_decision_settings() if self.target_changed and config_path is None else []
+        if predated:
+            today = PipelineConfig().reid
+            base = apply_overrides(base, [f"reid.{key}={getattr(today, key)}" for key in predated])
         self.overrides = list(overrides)
         self.variant = apply_overrides(base, self.overrides) if self.overrides else base
         if any(item.split("=", 1)[0].strip() == "record.blur_faces" for item in self.overrides):
@@ -255,6 +263,11 @@ class Replay:
         self._all_snapshots: list[_Snapshot] | None = None
         self.origin = self._range_origin()  # the snapshot a range restores (None: from the first frame)
         self._run_origin: _Snapshot | None = None  # the one the current replay started from
+
+    def _predated_decision_settings(self) -> list[str]:
+        """The reid.* settings of this carpe that the session's recorded config lacks (it predates them)."""
+        recorded = json.loads(self.session.metadata["carpe.config"]["json"]).get("reid", {})
+        return [item.name for item in dataclasses.fields(ReidConfig) if item.name not in recorded]
 
     def _embedded_enough(self, plan: ReplayPlan, asked: str | None) -> ReplayPlan:
         """A recording that embedded only what its own decisions needed (reid.embed_others_every > 0) serves the
@@ -327,8 +340,31 @@ class Replay:
         before = [s for s in snapshots if s.frame < self.start]
         return max(before, key=lambda s: s.frame) if before else None
 
+    @property
+    def other_cpu(self) -> str | None:
+        """Why this replay's recomputed embeddings may differ from the recording's: it re-embeds (from the extractor
+        stage or earlier) on a CPU with other kernel-selecting features than the recording machine's. None: it
+        reads the recorded embeddings, or runs on a machine like the recording's."""
+        if self.plan.from_stage == "decision":
+            return None
+        here = cpu_features()
+        recorded = self.session.cpu
+        if recorded is None:
+            return f"the session does not name its CPU (an earlier carpe); this one is {here.describe()}"
+        if recorded.kernel_key() == here.kernel_key():
+            return None
+        return f"recorded on {recorded.describe()}; replayed on {here.describe()}"
+
     def describe(self) -> str:
-        """The plan, and with a range, how it starts."""
+        """The plan, with a range how it starts, and re-embedding on another CPU, that the embeddings may differ."""
+        text = self._describe_plan()
+        if self.other_cpu is not None:
+            text += (
+                f"\n  embeddings are recomputed on another CPU and may differ from the recording's: {self.other_cpu}"
+            )
+        return text
+
+    def _describe_plan(self) -> str:
         text = self.plan.describe()
         if self.start is None and self.end is None:
             return text
@@ -585,7 +621,7 @@ class Replay:
         into place at the end), compare with the recorded decisions when `verify`."""
         from tqdm import tqdm
 
-        summary = ReplaySummary(self.plan)
+        summary = ReplaySummary(self.plan, other_cpu=self.other_cpu)
         try:
             with ExitStack() as stack:
                 pipeline = self.build_pipeline(stack)

@@ -27,6 +27,69 @@ needs_tud = pytest.mark.skipif(
 )
 needs_faces = pytest.mark.skipif(not FACES.is_dir(), reason=f"face data not found at {FACES} (set CARPE_DATA)")
 
+# scripts/test (the README's test command, what CI runs) sets CARPE_REQUIRE_DATA=1 unless CARPE_ALLOW_SKIPS=1: a green
+# run with the data-gated tests skipped would prove nothing. Then a missing data folder or model file stops the run at
+# once with one line, and a test that skips fails with its reason, unless the reason is one of MACHINE_SKIPS (what
+# this machine cannot do, not data it lacks).
+REQUIRE_DATA = os.environ.get("CARPE_REQUIRE_DATA") == "1"
+MACHINE_SKIPS = ("no mount namespace here", "needs /proc")
+_HOW = (
+    "put the shared data and models beside the checkout (../shared/data, ../shared/models) or point CARPE_DATA / "
+    "CARPE_MODELS at them; CARPE_ALLOW_SKIPS=1 runs without them, skipping the tests that need them"
+)
+_SKIPPED = "skipped under CARPE_REQUIRE_DATA=1 (CARPE_ALLOW_SKIPS=1 lets it skip)"
+
+
+def missing_data() -> str | None:
+    """What CARPE_REQUIRE_DATA=1 finds missing, as one line (None: the data folder and every model file are there)."""
+    if not DATA.is_dir():
+        return f"data folder {DATA} not found: {_HOW}"
+    from carpe import models
+
+    missing = [models.entry(name).filename for name in sorted(models.REGISTRY) if models.find(name) is None]
+    if missing:
+        folders = ", ".join(str(folder) for folder in models.search_dirs())
+        return f"model file(s) {', '.join(missing)} not found in {folders}: {_HOW}"
+    return None
+
+
+def pytest_configure(config) -> None:
+    if REQUIRE_DATA and (problem := missing_data()):
+        raise pytest.UsageError(f"CARPE_REQUIRE_DATA=1: {problem}")
+
+
+def _required_failure(excinfo) -> pytest.ExceptionInfo | None:
+    """A skip that CARPE_REQUIRE_DATA=1 turns into a failure (with its reason), or None."""
+    if not REQUIRE_DATA or excinfo is None or not excinfo.errisinstance(pytest.skip.Exception):
+        return None
+    reason = str(excinfo.value.msg)
+    if any(allowed in reason for allowed in MACHINE_SKIPS):
+        return None
+    try:
+        pytest.fail(f"{_SKIPPED}: {reason}", pytrace=False)
+    except pytest.fail.Exception:
+        return pytest.ExceptionInfo.from_current()
+
+
+@pytest.hookimpl(hookwrapper=True)
+def pytest_runtest_makereport(item, call):
+    failure = _required_failure(call.excinfo)
+    if failure is not None:
+        call.excinfo = failure
+    yield
+
+
+@pytest.hookimpl(hookwrapper=True)
+def pytest_make_collect_report(collector):
+    outcome = yield
+    report = outcome.get_result()
+    if REQUIRE_DATA and report.skipped and isinstance(report.longrepr, tuple):  # a module-level skip (importorskip)
+        reason = report.longrepr[2].removeprefix("Skipped: ")
+        if not any(allowed in reason for allowed in MACHINE_SKIPS):
+            report.outcome = "failed"
+            report.longrepr = f"{_SKIPPED}: {reason}"
+
+
 PETS_BOX = "box:633,242,42,81"  # gt person 19 in frame 0, x y w h; gt person 1 is the same person later
 PETS_TARGET = f"{PETS_BOX}@0"  # gt persons 1 + 19, picked at first appearance
 TUD_TARGET = "box:181,95,76,227@0"  # gt person 2

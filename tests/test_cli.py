@@ -62,7 +62,9 @@ def test_models_verify_checks_every_registered_file():
     if any(models.find(name) is None for name in models.REGISTRY):
         pytest.skip("not every model file is present here")
     assert result.exit_code == 0, result.output
-    assert result.output.count("OK ") == len(models.REGISTRY)
+    # every file, then the int8 extractor's start-up check on this machine (its measured agreement, and the CPU)
+    assert result.output.count("OK ") == len(models.REGISTRY) + 1
+    assert "int8 v4: int8 vs float cosine on 64 calibration crops: mean" in result.output.splitlines()[-1]
 
 
 def _corrupt_yolox(tmp_path, monkeypatch):

@@ -2,11 +2,22 @@
 
 from __future__ import annotations
 
+import dataclasses
 from pathlib import Path
 
 import pytest
 
-from carpe.config import PAPER_REID, ConfigError, PipelineConfig, apply_overrides, load_config, paper_reid
+from carpe.config import (
+    PAPER_REID,
+    SETTING_STAGES,
+    ConfigError,
+    PipelineConfig,
+    apply_overrides,
+    load_config,
+    paper_reid,
+    setting,
+    stage_of_setting,
+)
 
 CONFIGS = Path(__file__).resolve().parents[1] / "configs"
 
@@ -61,3 +72,47 @@ def test_a_config_recorded_before_a_setting_existed_keeps_what_it_did():
     assert recorded_config_from_dict(old).reid.head is False  # replays decide as it was recorded
     assert recorded_config_from_dict(PipelineConfig().to_dict()).reid.head is True  # a session of now: as written
     assert PipelineConfig().reid.head is True  # new runs have the head
+
+
+def undeclared_stages(config: type) -> list[str]:
+    """'section.key' of every setting of `config`'s sections that declares no stage, or one not in SETTING_STAGES."""
+    return [
+        f"{section.name}.{item.name}"
+        for section in dataclasses.fields(config)
+        for item in dataclasses.fields(section.default_factory())
+        if item.metadata.get("stage") not in SETTING_STAGES
+    ]
+
+
+def test_every_setting_declares_the_stage_it_changes():
+    """The replay planner starts at the stage a setting declares (`setting(default, stage)`): a new setting must say
+    which stage it changes, a new faces.* one whether faces are found again or only re-matched."""
+    assert undeclared_stages(PipelineConfig) == [], "declare each with carpe.config.setting(default, stage)"
+
+    @dataclasses.dataclass(frozen=True)
+    class Section:
+        declared: int = setting(1, "tracker")
+        plain: int = 2  # no stage: the check names it
+
+    @dataclasses.dataclass(frozen=True)
+    class Config:
+        section: Section = dataclasses.field(default_factory=Section)
+
+    assert undeclared_stages(Config) == ["section.plain"]
+    assert stage_of_setting("faces.tolerance") == "face-matching" and stage_of_setting("record.compression") == "none"
+    with pytest.raises(ValueError, match="expected one of"):
+        setting(1, "decisions")
+    with pytest.raises(ConfigError, match="unknown key 'nope'"):
+        stage_of_setting("reid.nope")
+
+
+def test_a_removed_setting_replays_when_it_agreed_with_its_successor_and_is_refused_otherwise() -> None:
+    from carpe.config import REMOVED, recorded_config_from_dict
+
+    assert REMOVED["reid"] == {"head_trust": "head_accept"}
+    recorded = PipelineConfig().to_dict()
+    recorded["reid"]["head_trust"] = recorded["reid"]["head_accept"]  # what every session recorded it as
+    assert recorded_config_from_dict(recorded) == PipelineConfig()
+    recorded["reid"]["head_trust"] = 0.3
+    with pytest.raises(ConfigError, match=r"recorded with reid.head_trust=0.3, which this carpe removed"):
+        recorded_config_from_dict(recorded)

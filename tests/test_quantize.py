@@ -7,6 +7,7 @@ import pytest
 
 from carpe import models
 from carpe.config import ExtractorConfig
+from carpe.cpu import cpu_features
 from carpe.errors import CarpeError
 from carpe.perception import quantize
 from carpe.perception.extractor import QuantizedReidExtractor, build_extractor, crops_of
@@ -63,7 +64,11 @@ def test_int8_embeddings_are_the_float_models_and_do_not_depend_on_the_batch(int
     torch_extractor = build_extractor(ExtractorConfig(backend="torch"))
     fast, exact = int8.extract(frame, tracks), torch_extractor.extract(frame, tracks)
     cosine = np.sum(fast.vectors * exact.vectors, axis=1)
-    # over every PETS gt crop measured 0.996 on average, 0.989 at worst
+    # measured here, on this CPU: the default recipe cannot saturate, so the bar holds on every CPU (over every PETS
+    # and TUD track crop: benchmarks/int8_agreement.py)
+    print(
+        f"int8 ({int8.recipe.name}) vs float cosine of six PETS crops on {cpu_features().describe()}: {cosine.round(4)}"
+    )
     assert cosine.mean() > 0.99 and cosine.min() > 0.98, cosine
     # a crop's embedding is the same alone or beside others: embedding fewer tracks changes nobody's
     crops = crops_of(frame, tracks)
@@ -96,3 +101,56 @@ def test_missing_calibration_sequences_are_one_clear_error(tmp_path, monkeypatch
     (tmp_path / "seq" / "gt" / "gt.txt").write_text("not,a,gt\n")
     with pytest.raises(CarpeError, match="MOT17 ground-truth|columns"):
         quantize.calibration_crops(str(tmp_path / "seq"))
+
+
+@needs_calibration
+def test_the_start_up_check_passes_the_default_recipe_here_and_says_what_it_measured(int8) -> None:
+    agreement = int8.agreement
+    print(agreement.describe())
+    assert agreement.recipe == quantize.V4.name and agreement.cpu == cpu_features().describe()
+    assert agreement.crops == quantize.CALIBRATION_CROPS
+    assert agreement.ok and agreement.mean >= quantize.CHECK_MEAN_FLOOR, agreement.describe()
+
+
+def _damaged_copy(model: bytes) -> bytes:
+    """The int8 model with the quantized weights of every convolution of the last stage reversed in order."""
+    import onnx
+    from onnx import numpy_helper
+
+    graph = onnx.load_from_string(model)
+    damaged = 0
+    for index, tensor in enumerate(graph.graph.initializer):
+        values = numpy_helper.to_array(tensor)
+        if values.dtype == np.int8 and values.ndim == 4 and tensor.name.startswith("onnx::Conv") and values.size > 4096:
+            graph.graph.initializer[index].CopyFrom(numpy_helper.from_array(values[::-1].copy(), tensor.name))
+            damaged += 1
+    assert damaged, "no int8 convolution weights found to damage"
+    return graph.SerializeToString()
+
+
+@needs_calibration
+def test_the_start_up_check_refuses_a_damaged_int8_model_and_says_why(int8, tmp_path, monkeypatch) -> None:
+    calibration = quantize.calibration_crops("")
+    name = int8.weights_hash
+    real = (models.cache_dir() / "int8" / f"osnet_x0_25-{name[:16]}.onnx").read_bytes()
+    monkeypatch.setenv("CARPE_CACHE", str(tmp_path / "cache"))
+    cached = models.cache_dir() / "int8" / f"osnet_x0_25-{name[:16]}.onnx"
+    cached.parent.mkdir(parents=True)
+    cached.write_bytes(_damaged_copy(real))  # as if the cache had been damaged, or the kernels were wrong here
+    (models.cache_dir() / "calibration").mkdir()
+    np.save(
+        models.cache_dir() / "calibration" / f"default-MOT17-02-FRCNN-MOT17-04-FRCNN-{quantize.CALIBRATION_CROPS}.npy",
+        calibration.crops,
+    )
+    with pytest.raises(quantize.Int8Degraded) as refused:
+        QuantizedReidExtractor(ExtractorConfig())
+    message = str(refused.value)
+    print(message)
+    assert "degraded embeddings on this machine" in message and "extractor.backend=torch" in message
+    assert "probably damaged" in message  # 7-bit weights cannot saturate: the file, not the CPU
+    assert cpu_features().describe() in message  # names avx2 / avx512 / vnni / amx (or neon ...) as they are here
+    # the verdict is kept with the model: a second start refuses without measuring again
+    assert list((models.cache_dir() / "int8").glob(f"osnet_x0_25-{name[:16]}.check-*.json"))
+    monkeypatch.setattr(quantize, "agreement", lambda *a, **k: pytest.fail("measured again"))
+    with pytest.raises(quantize.Int8Degraded):
+        QuantizedReidExtractor(ExtractorConfig())

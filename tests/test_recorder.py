@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import threading
+import time
 from dataclasses import replace
 from pathlib import Path
 
@@ -271,12 +272,46 @@ def test_drop_policy_records_every_dropped_frame(live, tmp_path):
     assert session.recording["dropped_frames"] == str(len(dropped)) == str(summary.dropped)
 
 
-def test_block_policy_loses_nothing_with_a_slow_writer(live, tmp_path):
-    recorder = Recorder(tmp_path / "block.mcap", _info(RecordConfig(backpressure="block", queue_frames=1)))
-    for result in live["results"][:20]:
+SLOW_WRITE_S = 0.05  # what each frame costs the slow writer below; the frame loop hands one over in microseconds
+
+
+def _record_with_a_slow_writer(results, path: Path, backpressure: str):
+    """`results` recorded through a one-frame queue to a writer thread that takes SLOW_WRITE_S per frame:
+    the summary, and the seconds the frame loop spent in record()."""
+    recorder = Recorder(path, _info(RecordConfig(backpressure=backpressure, queue_frames=1)))
+    write_frame = recorder.writer.write_frame
+
+    def slow_write(result):
+        time.sleep(SLOW_WRITE_S)
+        write_frame(result)
+
+    recorder.writer.write_frame = slow_write
+    start = time.perf_counter()
+    for result in results:
         recorder.record(result)
-    assert recorder.close().dropped == 0
-    assert [d.frame for d, _ in Session(tmp_path / "block.mcap").decisions()] == list(range(20))
+    handing = time.perf_counter() - start
+    return recorder.close(), handing
+
+
+def test_block_policy_loses_nothing_with_a_slow_writer(live, tmp_path):
+    """The loop waits for the writer: frame 19 is queued only once the writer took frame 18, after 18 slow writes."""
+    summary, handing = _record_with_a_slow_writer(live["results"][:20], tmp_path / "block.mcap", "block")
+    assert handing >= 18 * SLOW_WRITE_S  # the writer was slow, and the loop waited for it
+    assert summary.dropped == 0 and summary.frames == 20
+    session = Session(tmp_path / "block.mcap")
+    assert [d.frame for d, _ in session.decisions()] == list(range(20))
+    assert TOPIC_DROPPED not in _messages_by_topic(tmp_path / "block.mcap")
+    assert session.recording["dropped_frames"] == "0"
+
+
+def test_drop_policy_drops_frames_with_the_same_slow_writer(live, tmp_path):
+    """The counterpart: the same writer under "drop" loses frames (the loop never waits), each one counted."""
+    summary, _ = _record_with_a_slow_writer(live["results"][:20], tmp_path / "drop.mcap", "drop")
+    assert summary.dropped > 0 and summary.frames + summary.dropped == 20
+    written = [d.frame for d, _ in Session(tmp_path / "drop.mcap").decisions()]
+    dropped = [m.frame for *_, m in _messages_by_topic(tmp_path / "drop.mcap")[TOPIC_DROPPED]]
+    assert len(dropped) == summary.dropped and sorted(written + dropped) == list(range(20))
+    assert Session(tmp_path / "drop.mcap").recording["dropped_frames"] == str(summary.dropped)
 
 
 def test_existing_file_is_not_overwritten_and_bad_folder_is_a_clear_error(live, tmp_path):

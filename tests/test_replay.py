@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import os
 import subprocess
 import sys
@@ -15,7 +16,7 @@ from carpe.cli import main
 from carpe.config import ConfigError, PipelineConfig, apply_overrides
 from recorder.session import Session
 from replay.diff import diff_sessions
-from replay.engine import Replay, ReplayError, make_plan
+from replay.engine import STAGES, Replay, ReplayError, make_plan, stage_of
 from replay.testing import assert_reproduces, assert_variant
 from tests.conftest import PETS_GT, PETS_TARGET, PETS_VIDEO, needs_pets, record_session
 
@@ -45,6 +46,25 @@ def test_the_earliest_changed_stage_is_where_a_replay_starts(overrides, stage, f
     plan = _plan(*overrides)
     assert (plan.from_stage, plan.faces) == (stage, faces)
     assert set(plan.changes) == {o.split("=")[0] for o in overrides}
+
+
+def test_a_change_of_one_setting_starts_where_the_setting_declares():
+    """Every setting, changed alone: the plan follows its declared stage (carpe.config.setting), faces.* included."""
+    base = PipelineConfig()
+    valid = {"compression": "lz4", "image_format": "raw", "backpressure": "drop", "blur_faces": "all"}  # record.*
+    for section in dataclasses.fields(base):
+        values = getattr(base, section.name)
+        for item in dataclasses.fields(values):
+            value = getattr(values, item.name)
+            other = not value if isinstance(value, bool) else valid.get(item.name, value + type(value)(1))
+            plan = make_plan(base, apply_overrides(base, [f"{section.name}.{item.name}={other}"]))
+            declared = item.metadata["stage"]
+            assert list(plan.changes) == [f"{section.name}.{item.name}"]
+            assert plan.from_stage == (declared if declared in STAGES else "decision"), item.name
+            assert plan.faces == {"faces": "recompute", "face-matching": "rematch"}.get(declared, "recorded")
+            assert stage_of(f"{section.name}.{item.name}") == {"none": None, "face-matching": "decision"}.get(
+                declared, declared
+            )
 
 
 def test_from_stage_forces_an_earlier_start_never_a_later_one():

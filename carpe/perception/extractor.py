@@ -188,19 +188,30 @@ class QuantizedReidExtractor(_Extractor):
         self.config = config
         self.model_path = Path(model_path) if model_path is not None else models.resolve(config.model)
         self._calibration = quantize.calibration_crops(config.calibration)
+        self.recipe = quantize.recipe(config.int8_recipe)
         source_hash = models.sha256_of(self.model_path)
-        self._load(quantize.cached_int8(self.model_path, source_hash, self._calibration), source_hash)
+        # the start-up check: on this machine's CPU the int8 model must agree with the float module (once per
+        # model and CPU; kept beside the cached model), else Int8Degraded says why
+        self.agreement = self._load(self.model_path, source_hash, check=True)
         self.dim = int(self._embed([np.zeros((CROP_HEIGHT, CROP_WIDTH, 3), np.uint8)]).shape[1])
 
-    def _load(self, int8_model: bytes, source_hash: str) -> None:
+    def _load(self, weights: Path | bytes, source_hash: str, check: bool) -> quantize.Agreement | None:
+        int8_model = quantize.cached_int8(weights, source_hash, self._calibration, self.recipe)
+        name = quantize.int8_name(source_hash, self._calibration, self.recipe)
+        agreement = None
+        if check:
+            agreement = quantize.checked_agreement(int8_model, weights, self._calibration, name, self.recipe)
         self.session = cpu_session(int8_model, self.config.threads)
-        self.weights_hash = quantize.int8_name(source_hash, self._calibration)
+        self.weights_hash = name
+        return agreement
 
     def swap_weights(self, checkpoint: bytes, weights_hash: str) -> None:
         """New OSNet x0.25 weights (an online adaptation swap: a checkpoint and its sha256), quantized with the
-        same calibration crops."""
-        # quantized here unless the adaptation process already did (adapt.online warms the cache)
-        self._load(quantize.cached_int8(checkpoint, weights_hash, self._calibration), weights_hash)
+        same calibration crops and recipe."""
+        # quantized here unless the adaptation process already did (adapt.online warms the cache). Not checked
+        # again: the start-up check is of this CPU's kernels under the recipe, which new weights do not change
+        # (7-bit weights cannot saturate, whatever their values).
+        self._load(checkpoint, weights_hash, check=False)
 
     def _embed(self, crops: list[np.ndarray]) -> np.ndarray:
         # the float parts of the int8 model run on this thread: the float flags it was calibrated with, whatever

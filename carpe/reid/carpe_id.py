@@ -97,6 +97,11 @@ class ReidState:
     strikes: int = _field("int", 0)  # consecutive frames the kept target was above the drop gate
     head: HeadState = _field("head", EMPTY_HEAD, later=True)  # the learned target model (carpe/reid/head.py)
     head_strikes: int = _field("int", 0, later=True)  # consecutive frames the kept target scored below reid.head_drop
+    # frames since the target was last followed (decided by face, kept ID or re-identification): how long it has
+    # been away, which raises the evidence re-identification needs (`_frames_needed`)
+    away: int = _field("int", 0, later=True)
+    # consecutive frames the kept ID has been held in doubt, not reported (`_keep_verdict`)
+    doubt: int = _field("int", 0, later=True)
 
     @property
     def blacklisted_ids(self) -> frozenset[int]:
@@ -169,6 +174,94 @@ class ReidOutcome:
     event: str = ""  # "", "init", "kept", "reid", "face", "face-switch", "drop", "pending"
 
 
+@dataclass(frozen=True)
+class HeadView:
+    """The learned head's scores of one frame's tracks, or no say (`scores` None: the head is off or has not
+    seen both labels yet). With no say every test below is False: the head neither vetoes, drops, doubts nor
+    confirms."""
+
+    ids: list[int]
+    scores: np.ndarray | None
+
+    @property
+    def has_say(self) -> bool:
+        return self.scores is not None
+
+    def score(self, track_id: int) -> float:
+        assert self.scores is not None, "the head has no say"
+        return float(self.scores[self.ids.index(track_id)])
+
+    def below(self, track_id: int, level: float) -> bool:
+        """The head has a say and scores the track below `level` (a veto, a drop strike, a doubt)."""
+        return self.scores is not None and self.score(track_id) < level
+
+    def sure(self, track_id: int, strong: float, margin: float) -> bool:
+        """The head scores the track >= `strong`, by `margin` over every other track in view (0 when alone)."""
+        if self.scores is None:
+            return False
+        score = self.score(track_id)
+        others = [float(v) for t, v in zip(self.ids, self.scores, strict=True) if t != track_id]
+        return score >= strong and score - max(others, default=0.0) >= margin
+
+    def leads(self, track_id: int, level: float, among: list[int]) -> bool:
+        """The track scores >= `level` and above every other track of `among`."""
+        if self.scores is None:
+            return False
+        score = self.score(track_id)
+        return score >= level and all(score > self.score(t) for t in among if t != track_id)
+
+
+@dataclass(frozen=True)
+class _FrameView:
+    """One frame as the rules read it (built once per step by `CarpeId._view`)."""
+
+    ids: list[int]  # ascending, the Tracks order
+    row: dict[int, int]  # track id -> row of vectors, boxes and dists
+    boxes: np.ndarray
+    vectors: np.ndarray
+    dists: np.ndarray  # eq. (1) distance of each track to the target model (inf before it exists)
+    head: HeadView
+    head_units: np.ndarray | None  # float32 unit rows the head scores and learns from (None: the head is off)
+    units: _Units  # float64 unit rows for the blacklist's looks, made on demand
+
+
+@dataclass(frozen=True)
+class Identity:
+    """Who a rule says the target is this frame (None: nobody), on what evidence, and the event it logs."""
+
+    target: int | None
+    source: DecisionSource
+    event: str = ""
+    holding: bool = False  # the kept ID is held but not reported (in doubt): no re-identification this frame
+
+
+NOBODY = Identity(None, "none")
+# Frames in a row a kept ID may be held in doubt before it is let go (the head's own drop, below head_drop for
+# head_drop_frames, usually comes first).
+DOUBT_LIMIT = 10
+
+
+@dataclass(frozen=True)
+class KeepVerdict:
+    """Whether the kept MOT ID is let go, and the counts that carry over to the next frame: strikes, and the
+    frames in a row it has been held in doubt (0: it is reported)."""
+
+    drop: bool
+    strikes: int
+    head_strikes: int
+    doubt: int
+
+
+@dataclass(frozen=True)
+class Proposal:
+    """Re-identification's candidate of one frame (None: nobody), its eq. (1) distance (None: not finite) and
+    whether it may be confirmed at once (both models agree on it with a margin)."""
+
+    chosen: int | None
+    distance: float | None
+    instant: bool
+
+
 NO_FACES = FaceEvidence()
 
 
@@ -234,7 +327,8 @@ class CarpeId:
 
     def needs(self, state: ReidState, ids: np.ndarray, frame_index: int, face_target: int | None = None) -> np.ndarray:
         """Which of a frame's tracks (`ids`) the next step can use an embedding of, from the state before it: a
-        bool mask (reid.embed_others_every = N). While the target is kept in view with no candidate waiting: the
+        bool mask (reid.embed_others_every = N). With compare_everyone, every track while a candidate waits (it is
+        compared with everyone in view before it is adopted). While the target is kept in view with no candidate waiting: the
         target, the track a recognised target face is on, and each other track every N frames. Otherwise every
         candidate (each track not blacklisted) every frame, and the blacklisted ones every N frames, which is
         when a blacklisted ID can show that it no longer holds its distractor. "MOT only" (enabled = False)
@@ -245,6 +339,8 @@ class CarpeId:
             return (ids == tracked) | (ids == face_target) if face_target is not None else ids == tracked
         if every <= 0:
             return np.ones(len(ids), dtype=bool)
+        if state.pending_id is not None and self.config.compare_everyone:
+            return np.ones(len(ids), dtype=bool)  # a waiting candidate is compared with everyone in view
         mask = (ids + frame_index) % every == 0
         if tracked is None or state.pending_id is not None or not np.any(ids == tracked):
             mask |= ~np.isin(ids, list(state.blacklisted_ids))
@@ -267,251 +363,308 @@ class CarpeId:
         vectors: np.ndarray,
         faces: FaceEvidence = NO_FACES,
     ) -> tuple[ReidState, ReidOutcome]:
-        """One frame of Algorithm 1. `ids` ascending (Tracks order); `vectors[i]` belongs to `ids[i]`."""
-        cfg = self.config
-        ids = [int(i) for i in ids]
-        if len(vectors) and not np.all(np.isfinite(vectors)):
-            bad = [ids[i] for i in range(len(ids)) if not np.all(np.isfinite(vectors[i]))]
-            raise InputError(f"re-identifier: non-finite embedding for track(s) {bad}")
-        row = {track_id: index for index, track_id in enumerate(ids)}
-        dists = self.distances(state, vectors)
+        """One frame of Algorithm 1. `ids` ascending (Tracks order); `vectors[i]` belongs to `ids[i]`.
+
+        The rules, in order: who is the target by face or by the kept ID (`_identify`), else whom
+        re-identification adopts (`_reacquire`), then what this frame teaches (`_learn_from`)."""
+        view = self._view(state, ids, boxes, vectors)
         threshold_used = state.lambda_d
-        excluded = set(faces.other_tracks)
-        # the learned head's score of every track, from the head before this frame's learning (NaN: no say)
-        head_on = cfg.enabled and cfg.head
-        head_units = learned.unit_rows(vectors) if head_on and ids else None
-        head_scores = learned.scores(state.head, head_units) if head_units is not None else np.full(len(ids), np.nan)
-
-        target: int | None = None
-        source: DecisionSource = "none"
-        event = ""
-
-        # 1. A recognised target face decides (Kuroiwa et al., eqs. 5-8).
-        if faces.target_track is not None and faces.target_track in row:
-            target = faces.target_track
-            source = "face"
-            if state.tracked_id is not None and state.tracked_id != target:
-                # The face contradicts the followed ID: what was learnt under it (its blacklist) is
-                # suspect, and the old ID is someone else if it is still in view.
-                old = row.get(state.tracked_id)
-                state = self._new_tenure(state, None if old is None else vectors[old])
-                event = "face-switch"
-            else:
-                event = "face"
-            state = replace(state, tracked_id=target, pending_id=None, pending_count=0, strikes=0)
-            state = self._unblacklist(state, target)
-        # 2. The stored MOT ID (lines 9-11), unless it now holds another enrolled person's face or it has
-        #    drifted far from the model for drop_frames frames (a documented addition).
-        elif state.tracked_id is not None and state.tracked_id in row:
-            tracked = state.tracked_id
-            if tracked in excluded:
-                state = self._drop(state)
-                event = "drop"
-            elif state.mu is None:
-                target, source, event = tracked, "mot", "init"
-            else:
-                strikes = state.strikes
-                # like re-identification, the gate waits for the warm-up: a lambda_d from a few distances is too
-                # tight to drop on (adapted extractors, whose first distances are alike, tripped it at frame 3)
-                armed = cfg.drop_gate > 0 and state.warm and state.updates >= cfg.warmup_updates
-                gate = cfg.drop_gate * state.lambda_d if armed else math.inf
-                strikes = strikes + 1 if dists[row[tracked]] > gate else 0
-                # the head catches what the statistics absorb: the ID handed to a person it learnt as a distractor
-                score = head_scores[row[tracked]]
-                head_strikes = state.head_strikes + 1 if score < cfg.head_drop else 0  # NaN (no say) compares False
-                # ... and the ID handed over while the target shows up elsewhere: the kept ID in doubt (below
-                # head_accept) and another track that both models are sure of (below lambda_d, head sure)
-                switch = (
-                    cfg.head_switch
-                    and score < cfg.head_accept
-                    and self._sure_rival(state, ids, dists, head_scores, tracked)
-                )
-                if strikes >= cfg.drop_frames or 0 < cfg.head_drop_frames <= head_strikes or switch:
-                    state = self._drop(state)
-                    event = "drop"
-                else:
-                    state = replace(state, strikes=strikes, head_strikes=head_strikes)
-                    target, source, event = tracked, "mot", "kept"
-
-        # 3. Re-identification (lines 12-19) when the target is not in view under its ID.
-        units = _Units(vectors)  # each track's unit vector, made when a blacklist check first needs it
-        blacklisted = self._blocked(state, ids, units)  # after 1-2, which may have changed the blacklist
+        state, found = self._identify(state, view, faces)
+        blocked = self._blocked_candidates(state, view)
         min_dist: float | None = None
-        warm = state.warm and state.updates >= cfg.warmup_updates
-        if blacklisted and head_on and cfg.head_unblocks and warm:
-            # a tracker that hands a distractor's ID to the target: when both models say "target" (below lambda_d,
-            # and the head sure of it), the look-bound blacklist, which can miss a hand-over between look-alikes, yields
-            assert state.lambda_d is not None
-            blacklisted = frozenset(
-                t
-                for t in blacklisted
-                if t not in row or not (dists[row[t]] < state.lambda_d and self._head_sure(ids, head_scores, t))
-            )
-        early = head_on and cfg.head_alone and state.head.fitted  # the head may re-identify before the warm-up
-        if target is None and cfg.enabled and (warm or early):
-            chosen, min_dist, state = self._reidentify(state, ids, dists, blacklisted | excluded, head_scores, warm)
-            if chosen is not None:
-                target, source, event = chosen, "reid", "reid"
-                state = replace(state, tracked_id=chosen, tenure=state.tenure + 1, strikes=0)
-            elif state.pending_id is not None:
-                event = "pending"
-
+        if found.target is None and not found.holding:
+            state, found, min_dist = self._reacquire(state, view, blocked | set(faces.other_tracks), found)
         distance = None
-        if target is not None and state.mu is not None:
-            distance = float(dists[row[target]])
-
+        if found.target is not None and state.mu is not None:
+            distance = float(view.dists[view.row[found.target]])
         candidates = tuple(
             Candidate(
                 track_id=track_id,
-                distance=None if not math.isfinite(dists[i]) else float(dists[i]),
-                blacklisted=track_id in blacklisted,
+                distance=None if not math.isfinite(view.dists[i]) else float(view.dists[i]),
+                blacklisted=track_id in blocked,
                 face_name=faces.face_names.get(track_id),
             )
-            for i, track_id in enumerate(ids)
-            if track_id != target
+            for i, track_id in enumerate(view.ids)
+            if track_id != found.target
+        )
+        if found.target is not None:
+            state = self._learn_from(state, view, found, distance, threshold_used, min_dist)
+        state = replace(state, away=0 if found.target is not None else state.away + 1)
+        return state, ReidOutcome(found.target, found.source, distance, threshold_used, candidates, found.event)
+
+    def _view(self, state: ReidState, ids: np.ndarray, boxes: np.ndarray, vectors: np.ndarray) -> _FrameView:
+        """This frame as the rules read it: the tracks, their eq. (1) distances and the head's say."""
+        cfg = self.config
+        id_list = [int(i) for i in ids]
+        if len(vectors) and not np.all(np.isfinite(vectors)):
+            bad = [id_list[i] for i in range(len(id_list)) if not np.all(np.isfinite(vectors[i]))]
+            raise InputError(f"re-identifier: non-finite embedding for track(s) {bad}")
+        # the learned head's score of every track, from the head before this frame's learning
+        head_on = cfg.enabled and cfg.head
+        head_units = learned.unit_rows(vectors) if head_on and id_list else None
+        scores = None  # no say: the head is off, or has not seen both labels yet
+        if head_on and state.head.fitted:
+            scores = learned.scores(state.head, head_units) if head_units is not None else np.zeros(0)
+        return _FrameView(
+            ids=id_list,
+            row={track_id: index for index, track_id in enumerate(id_list)},
+            boxes=boxes,
+            vectors=vectors,
+            dists=self.distances(state, vectors),
+            head=HeadView(id_list, scores),
+            head_units=head_units,
+            units=_Units(vectors),  # each track's unit vector, made when a blacklist check first needs it
         )
 
-        # Target model update (lines 21-29) and the blacklist manager (section III-B).
-        if target is not None:
-            x = np.asarray(vectors[row[target]], dtype=np.float64)
-            # the head's doubt (a score below head_trust; NaN, no say, is no doubt) stops both models learning
-            doubted = float(head_scores[row[target]]) < cfg.head_trust
-            trusted = self._trusted(source, distance, threshold_used)
-            if state.mu is None:
-                state = self._initialise(state, x)
-            elif self._may_update(source, distance, threshold_used) and not doubted:
-                own = distance if distance is not None else 0.0
-                # Gap: line 26 feeds min_dist, still MAX_FLOAT when the target kept its ID. "own" uses the
-                # target's own distance; "paper" updates the threshold only on re-identification frames.
-                threshold_input = own if cfg.target_distance == "own" else min_dist
-                state = self._update(state, x, own, threshold_input)
-            if cfg.blacklist and trusted:
-                state = self._blacklist_others(state, target, ids, boxes, units, row)
-            if head_units is not None and trusted and not doubted:
-                state = self._learn(state, target, ids, boxes, head_units, row)
+    # -- rule 1 and 2: the face, then the kept MOT ID ---------------------------------------------------
 
-        outcome = ReidOutcome(
-            target_id=target,
-            source=source,
-            distance=distance,
-            threshold=threshold_used,
-            candidates=candidates,
-            event=event,
+    def _identify(self, state: ReidState, view: _FrameView, faces: FaceEvidence) -> tuple[ReidState, Identity]:
+        """A recognised target face decides (Kuroiwa et al., eqs. 5-8); else the stored MOT ID (lines 9-11),
+        unless it now holds another enrolled person's face or `_keep_verdict` lets it go."""
+        if faces.target_track is not None and faces.target_track in view.row:
+            return self._follow_face(state, view, faces.target_track)
+        tracked = state.tracked_id
+        if tracked is None or tracked not in view.row:
+            return state, NOBODY
+        if tracked in faces.other_tracks:
+            return self._drop(state), Identity(None, "none", "drop")
+        if state.mu is None:
+            return state, Identity(tracked, "mot", "init")
+        verdict = self._keep_verdict(state, view, tracked)
+        if verdict.drop:
+            return self._drop(state), Identity(None, "none", "drop")
+        state = replace(state, strikes=verdict.strikes, head_strikes=verdict.head_strikes, doubt=verdict.doubt)
+        if verdict.doubt:  # held, not reported: the tracker may have handed the ID to someone else
+            return state, Identity(None, "none", "doubt", holding=True)
+        return state, Identity(tracked, "mot", "kept")
+
+    def _follow_face(self, state: ReidState, view: _FrameView, target: int) -> tuple[ReidState, Identity]:
+        """The face names the target. If it contradicts the followed ID, what was learnt under that ID (its
+        blacklist) is suspect, and the old ID is someone else if it is still in view."""
+        event = "face"
+        if state.tracked_id is not None and state.tracked_id != target:
+            old = view.row.get(state.tracked_id)
+            state = self._new_tenure(state, None if old is None else view.vectors[old])
+            event = "face-switch"
+        state = replace(state, tracked_id=target, pending_id=None, pending_count=0, strikes=0)
+        return self._unblacklist(state, target), Identity(target, "face", event)
+
+    def _keep_verdict(self, state: ReidState, view: _FrameView, tracked: int) -> KeepVerdict:
+        """Whether the kept ID still holds the target, and whether it is reported. Documented additions let it go:
+        - the statistics: its distance above drop_gate * lambda_d for drop_frames frames in a row (armed after
+          the warm-up: a lambda_d from a few distances is too tight to drop on);
+        - the head's hand-over test: it scores the kept ID below head_drop for head_drop_frames frames;
+        - the head's switch test: the kept ID in doubt (below head_accept) while another track is the target
+          to both models (`_sure_rival`);
+        - doubt held too long: with hold_doubted, a kept ID the head scores below head_accept (the level
+          re-identification asks of a candidate) is held without being reported, and let go after DOUBT_LIMIT
+          such frames in a row. Reporting asks what adopting asks; letting go (head_drop, lower) asks more:
+          hysteresis."""
+        cfg = self.config
+        armed = cfg.drop_gate > 0 and self._warm(state)
+        gate = cfg.drop_gate * state.lambda_d if armed else math.inf
+        strikes = state.strikes + 1 if view.dists[view.row[tracked]] > gate else 0
+        head_strikes = state.head_strikes + 1 if view.head.below(tracked, cfg.head_drop) else 0
+        switch = (
+            cfg.head_switch and view.head.below(tracked, cfg.head_accept) and self._sure_rival(state, view, tracked)
         )
-        return state, outcome
+        doubted = cfg.hold_doubted and view.head.below(tracked, cfg.head_accept)
+        doubt = state.doubt + 1 if doubted else 0
+        drop = strikes >= cfg.drop_frames or 0 < cfg.head_drop_frames <= head_strikes or switch or doubt > DOUBT_LIMIT
+        return KeepVerdict(drop, strikes, head_strikes, doubt)
+
+    def _sure_rival(self, state: ReidState, view: _FrameView, tracked: int) -> bool:
+        """Another track of this frame's view than `tracked` that both models call the target: below lambda_d
+        (after the warm-up) and the head sure of it."""
+        if not self._warm(state):
+            return False
+        assert state.lambda_d is not None
+        return any(
+            t != tracked and view.dists[i] < state.lambda_d and self._head_sure(view, t) for i, t in enumerate(view.ids)
+        )
+
+    # -- rule 3: re-identification (lines 12-19) ----------------------------------------------------------
+
+    def _blocked_candidates(self, state: ReidState, view: _FrameView) -> frozenset[int]:
+        """The blacklisted IDs that may not be re-identified this frame (after rules 1-2, which may have changed
+        the blacklist): those still showing their distractor's look (`_blocked`), except, with head_unblocks,
+        one both models call the target (below lambda_d, the head sure): a tracker that hands a distractor's ID
+        to the target between look-alikes can fool the look check."""
+        cfg = self.config
+        blocked = self._blocked(state, view.ids, view.units)
+        if not (blocked and view.head.has_say and cfg.head_unblocks and self._warm(state)):
+            return blocked
+        assert state.lambda_d is not None
+        return frozenset(
+            t
+            for t in blocked
+            if t not in view.row or not (view.dists[view.row[t]] < state.lambda_d and self._head_sure(view, t))
+        )
+
+    def _warm(self, state: ReidState) -> bool:
+        """The statistical model has had its warm-up: it may re-identify."""
+        return state.warm and state.updates >= self.config.warmup_updates
+
+    def _reacquire(
+        self, state: ReidState, view: _FrameView, blocked: frozenset[int] | set[int], found: Identity
+    ) -> tuple[ReidState, Identity, float | None]:
+        """Re-identification when the target is not in view under its ID: after the warm-up, or before it when
+        the head may re-identify alone. Returns the state, who was adopted (or `found`, maybe with "pending"),
+        and the statistics' min_dist (for the paper's threshold update)."""
+        cfg = self.config
+        warm = self._warm(state)
+        early = view.head.has_say and cfg.head_alone  # the head may re-identify before the warm-up
+        if not (cfg.enabled and (warm or early)):
+            return state, found, None
+        proposal = self._propose(state, view, blocked, warm)
+        state, adopted = self._confirm(state, view, blocked, proposal)
+        if adopted is not None:
+            state = replace(state, tracked_id=adopted, tenure=state.tenure + 1, strikes=0)
+            return state, Identity(adopted, "reid", "reid"), proposal.distance
+        if state.pending_id is not None:
+            found = Identity(None, found.source, "pending")
+        return state, found, None
+
+    def _propose(self, state: ReidState, view: _FrameView, blocked: frozenset[int] | set[int], warm: bool) -> Proposal:
+        """This frame's candidate: the statistics' (`_statistical_choice`), else, with head_alone, the head's."""
+        chosen, instant = self._statistical_choice(state, view, blocked) if warm else (None, False)
+        if chosen is None and self.config.head_alone:
+            chosen = self._head_choice(view, blocked)
+        if chosen is None:
+            return Proposal(None, None, False)
+        distance = float(view.dists[view.row[chosen]])
+        return Proposal(chosen, distance if math.isfinite(distance) else None, instant)
+
+    def _statistical_choice(
+        self, state: ReidState, view: _FrameView, blocked: frozenset[int] | set[int]
+    ) -> tuple[int | None, bool]:
+        """Lines 12-19: the nearest non-blocked track below lambda_d (ties: lowest id), with the documented
+        additions: a ratio test against the runner-up, a clear winner above lambda_d, the head's veto (a
+        candidate it scores below head_accept) and its instant confirmation (`_head_sure`). Returns the
+        candidate (or None) and whether it may be confirmed at once."""
+        cfg = self.config
+        assert state.lambda_d is not None
+        best_id, best = None, math.inf
+        for index, track_id in enumerate(view.ids):
+            if track_id not in blocked and float(view.dists[index]) < best:
+                best_id, best = track_id, float(view.dists[index])
+        # the runner-up is anyone else in this frame's view, blacklisted or not: how far the other people are
+        others = (float(d) for t, d in zip(view.ids, view.dists, strict=True) if t != best_id)
+        second = min(others, default=math.inf)
+        accepted = best < state.lambda_d
+        if accepted and cfg.ratio_test < 1.0 and math.isfinite(second) and best > cfg.ratio_test * second:
+            accepted = False  # not clearly better than the runner-up (1.0 = the paper)
+        clear = math.isfinite(second) and best <= cfg.clear_winner_ratio * second
+        if not accepted and cfg.clear_winner_gate > 0 and best < cfg.clear_winner_gate * state.lambda_d and clear:
+            accepted = True  # above lambda_d, but much nearer the model than everybody else (0 = the paper: never)
+        if best_id is None or not accepted or view.head.below(best_id, cfg.head_accept):
+            return None, False
+        if cfg.compare_everyone and view.head.has_say and not view.head.leads(best_id, cfg.head_accept, view.ids):
+            return None, False  # someone else in view, blacklisted or not, looks more like the target to the head
+        return best_id, self._head_sure(view, best_id)
+
+    def _head_choice(self, view: _FrameView, blocked: frozenset[int] | set[int]) -> int | None:
+        """head_alone: the head's highest-scoring free track (ties: the lowest id), when it is sure of it; when
+        it is also the statistics' nearest (two cues agree, above lambda_d or before the warm-up), a smaller
+        margin and head_accept will do."""
+        cfg = self.config
+        if not view.head.has_say:
+            return None
+        free = [(i, t) for i, t in enumerate(view.ids) if t not in blocked]
+        if not free:
+            return None
+        top = -max((view.head.score(t), -t) for _, t in free)[1]
+        finite = [(float(view.dists[i]), t) for i, t in free if math.isfinite(view.dists[i])]
+        agree = bool(finite) and min(finite)[1] == top
+        margin = cfg.head_agree_margin if agree else cfg.head_margin
+        # head_agree_accept (sessions recorded before it was dropped): agreeing cues also lower the level to
+        # head_accept, which let a stranger above lambda_d in at a score of 0.55 (README, "Following safely")
+        strong = cfg.head_accept if agree and cfg.head_agree_accept else None
+        return top if self._head_sure(view, top, margin, strong) else None
+
+    def _confirm(
+        self, state: ReidState, view: _FrameView, blocked: frozenset[int] | set[int], proposal: Proposal
+    ) -> tuple[ReidState, int | None]:
+        """Documented addition: the same candidate must win confirm_frames frames in a row (1 = the paper), or
+        sure_confirm_frames when both models agree on it with a margin. With head_hold, a frame without a
+        candidate keeps the waiting one's count while the head still leads with it (a frame of doubt)."""
+        cfg = self.config
+        chosen = proposal.chosen
+        if chosen is None:
+            if cfg.head_hold and self._still_leading(state.pending_id, view, blocked):
+                return state, None
+            return replace(state, pending_id=None, pending_count=0), None
+        count = state.pending_count + 1 if state.pending_id == chosen else 1
+        if count < self._frames_needed(state, proposal.instant):
+            return replace(state, pending_id=chosen, pending_count=count), None
+        return replace(state, pending_id=None, pending_count=0), chosen
+
+    def _frames_needed(self, state: ReidState, instant: bool) -> int:
+        """Frames in a row a candidate must win: confirm_frames (sure_confirm_frames when both models agree on
+        it), plus one for every evidence_away_frames frames the target has been away (at most
+        evidence_max_frames in all): the longer it is gone, the likelier someone else now looks like it."""
+        cfg = self.config
+        base = cfg.sure_confirm_frames if instant else cfg.confirm_frames
+        if cfg.evidence_away_frames <= 0:
+            return base
+        return max(base, min(cfg.evidence_max_frames, base + state.away // cfg.evidence_away_frames))
+
+    def _still_leading(self, pending: int | None, view: _FrameView, blocked: frozenset[int] | set[int]) -> bool:
+        """The candidate waiting for confirmation is in view, not blocked, scores >= head_accept and is still the
+        head's first choice (a frame of doubt, not a rival)."""
+        if pending is None or pending not in view.row or pending in blocked:
+            return False
+        return view.head.leads(pending, self.config.head_accept, [t for t in view.ids if t not in blocked])
+
+    def _head_sure(
+        self, view: _FrameView, track_id: int, margin: float | None = None, strong: float | None = None
+    ) -> bool:
+        """The head scores `track_id` >= `strong` (head_strong), by `margin` (head_margin) over everybody else in
+        this frame's view (0 when alone)."""
+        cfg = self.config
+        return view.head.sure(
+            track_id, cfg.head_strong if strong is None else strong, cfg.head_margin if margin is None else margin
+        )
+
+    # -- after the decision: what this frame teaches -------------------------------------------------------
+
+    def _learn_from(
+        self,
+        state: ReidState,
+        view: _FrameView,
+        found: Identity,
+        distance: float | None,
+        threshold_used: float | None,
+        min_dist: float | None,
+    ) -> ReidState:
+        """Target model update (lines 21-29), the blacklist manager (section III-B) and the head's learning.
+        The head's doubt (a score below head_accept; no say is no doubt) stops both models learning: only with
+        hold_doubted off can a doubted target be reported, and so reach here."""
+        cfg = self.config
+        target = found.target
+        assert target is not None
+        x = np.asarray(view.vectors[view.row[target]], dtype=np.float64)
+        doubted = view.head.below(target, cfg.head_accept)
+        trusted = self._trusted(found.source, distance, threshold_used)
+        if state.mu is None:
+            state = self._initialise(state, x)
+        elif self._may_update(found.source, distance, threshold_used) and not doubted:
+            own = distance if distance is not None else 0.0
+            # Gap: line 26 feeds min_dist, still MAX_FLOAT when the target kept its ID. "own" uses the
+            # target's own distance; "paper" updates the threshold only on re-identification frames.
+            threshold_input = own if cfg.target_distance == "own" else min_dist
+            state = self._update(state, x, own, threshold_input)
+        if cfg.blacklist and trusted:
+            state = self._blacklist_others(state, target, view.ids, view.boxes, view.units, view.row)
+        if view.head_units is not None and trusted and not doubted:
+            state = self._learn(state, target, view.ids, view.boxes, view.head_units, view.row)
+        return state
 
     # -- the pieces of Algorithm 1 ------------------------------------------------------------------
 
     def _scale(self, var: np.ndarray | None) -> np.ndarray:
         assert var is not None
         return np.sqrt(var) if self.config.distance_scale == "std" else var
-
-    def _reidentify(
-        self,
-        state: ReidState,
-        ids: list[int],
-        dists: np.ndarray,
-        blocked: frozenset[int] | set[int],
-        head_scores: np.ndarray,
-        warm: bool,
-    ) -> tuple[int | None, float | None, ReidState]:
-        """Lines 12-19 (the nearest non-blacklisted track below lambda_d, ties: lowest id), with the learned
-        head's word: it vetoes a candidate it scores below head_accept, confirms at once one that both models
-        pick by a margin, and alone (head_alone) proposes one it is sure of, to be confirmed over confirm_frames.
-        `warm`: the statistical model has had its warm-up (else only the head may propose)."""
-        cfg = self.config
-        chosen: int | None = None
-        chosen_dist: float | None = None
-        instant = False
-        if warm:
-            assert state.lambda_d is not None
-            best_id, best = None, math.inf
-            for index, track_id in enumerate(ids):
-                if track_id not in blocked and float(dists[index]) < best:
-                    best_id, best = track_id, float(dists[index])
-            # the runner-up is anyone else in view, blacklisted or not: it is how far the other people are
-            second = min((float(d) for t, d in zip(ids, dists, strict=True) if t != best_id), default=math.inf)
-            clear = math.isfinite(second) and best <= cfg.clear_winner_ratio * second
-            accepted = best < state.lambda_d
-            # Documented addition: the best must be clearly better than the runner-up (1.0 = the paper).
-            if accepted and cfg.ratio_test < 1.0 and math.isfinite(second) and best > cfg.ratio_test * second:
-                accepted = False
-            # Documented addition: above lambda_d but below clear_winner_gate * lambda_d, a candidate is still
-            # accepted when it is much nearer the model than everybody else in view (0 = the paper: never).
-            if not accepted and cfg.clear_winner_gate > 0 and best < cfg.clear_winner_gate * state.lambda_d and clear:
-                accepted = True
-            if best_id is not None and accepted:
-                score = float(head_scores[ids.index(best_id)])
-                if score < cfg.head_accept:  # NaN (no head yet) compares False: no veto
-                    accepted = False
-                else:
-                    instant = self._head_sure(ids, head_scores, best_id)
-            if accepted:
-                chosen, chosen_dist = best_id, best
-        if chosen is None and cfg.head_alone:
-            ranked = [(float(head_scores[i]), -t) for i, t in enumerate(ids) if t not in blocked]
-            ranked = [item for item in ranked if math.isfinite(item[0])]
-            if ranked:
-                top = -max(ranked)[1]  # the highest score; ties: the lowest id
-                # the statistics' nearest too (two cues agree, above lambda_d or before the warm-up): a smaller margin will do
-                free = [(float(dists[i]), t) for i, t in enumerate(ids) if t not in blocked and math.isfinite(dists[i])]
-                nearest = min(free)[1] if free else None
-                agree = nearest == top
-                margin = cfg.head_agree_margin if agree else cfg.head_margin
-                if self._head_sure(ids, head_scores, top, margin, cfg.head_accept if agree else None):
-                    chosen = top
-                    distance = float(dists[ids.index(top)])
-                    chosen_dist = distance if math.isfinite(distance) else None
-        if chosen is None:
-            if cfg.head_hold and self._still_leading(state.pending_id, ids, head_scores, blocked):
-                return None, None, state  # a wavering frame of the waiting candidate: it keeps its count
-            return None, None, replace(state, pending_id=None, pending_count=0)
-        # Documented addition: the same candidate must win confirm_frames frames in a row (1 = the paper),
-        # unless both models agree on it with a margin (the head's `_head_sure` on a candidate the statistics took).
-        count = state.pending_count + 1 if state.pending_id == chosen else 1
-        if count < (cfg.sure_confirm_frames if instant else cfg.confirm_frames):
-            return None, None, replace(state, pending_id=chosen, pending_count=count)
-        return chosen, chosen_dist, replace(state, pending_id=None, pending_count=0)
-
-    def _still_leading(
-        self, pending: int | None, ids: list[int], head_scores: np.ndarray, blocked: frozenset[int] | set[int]
-    ) -> bool:
-        """The candidate waiting for confirmation is in view, not blocked, scores >= head_accept and is still the
-        head's first choice (a frame of doubt, not a rival)."""
-        if pending is None or pending not in ids or pending in blocked:
-            return False
-        score = float(head_scores[ids.index(pending)])
-        others = [float(v) for t, v in zip(ids, head_scores, strict=True) if t != pending and t not in blocked]
-        return score >= self.config.head_accept and all(score > v for v in others)
-
-    def _sure_rival(
-        self, state: ReidState, ids: list[int], dists: np.ndarray, head_scores: np.ndarray, tracked: int
-    ) -> bool:
-        """Another track than `tracked` that both models call the target: below lambda_d (after the warm-up) and
-        the head sure of it."""
-        if state.lambda_d is None or state.updates < self.config.warmup_updates:
-            return False
-        return any(
-            t != tracked and dists[i] < state.lambda_d and self._head_sure(ids, head_scores, t)
-            for i, t in enumerate(ids)
-        )
-
-    def _head_sure(
-        self,
-        ids: list[int],
-        head_scores: np.ndarray,
-        track_id: int,
-        margin: float | None = None,
-        strong: float | None = None,
-    ) -> bool:
-        """The head scores `track_id` >= `strong` (head_strong), by `margin` (head_margin) over everybody else in
-        view (0 when alone)."""
-        cfg = self.config
-        score = float(head_scores[ids.index(track_id)])
-        if not score >= (cfg.head_strong if strong is None else strong):
-            return False
-        others = [float(v) for t, v in zip(ids, head_scores, strict=True) if t != track_id]
-        return score - max(others, default=0.0) >= (cfg.head_margin if margin is None else margin)
 
     def _learn(
         self, state: ReidState, target: int, ids: list[int], boxes: np.ndarray, units: np.ndarray, row: dict[int, int]
@@ -685,7 +838,7 @@ class CarpeId:
         """
         if self.config.drop_forgets_blacklist:
             state = self._new_tenure(replace(state, tracked_id=None))
-        return replace(state, tracked_id=None, strikes=0, head_strikes=0, pending_id=None, pending_count=0)
+        return replace(state, tracked_id=None, strikes=0, head_strikes=0, doubt=0, pending_id=None, pending_count=0)
 
     @staticmethod
     def _unblacklist(state: ReidState, track_id: int) -> ReidState:

@@ -1,0 +1,158 @@
+"""The decision rules one by one, on hand-made states: each verdict checked against values worked out by hand.
+
+The head here is a hand-set ridge head on 4-d embeddings: score = unit(x) . w + b with w = (1, 0, 0, 0), b = 0, so
+a track's score is the first coordinate of its unit vector."""
+
+from __future__ import annotations
+
+import ast
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from carpe.config import ReidConfig
+from carpe.reid import carpe_id as C
+from carpe.reid.carpe_id import CarpeId, HeadView, ReidState, replace
+from carpe.reid.head import HeadState
+
+ROOT = Path(__file__).resolve().parents[1]
+HEAD = HeadState(weights=np.array([1.0, 0.0, 0.0, 0.0, 0.0]))  # w = e1, bias 0
+
+
+def scored(score: float) -> np.ndarray:
+    """A unit 4-d embedding whose head score is `score` (its first coordinate)."""
+    return np.array([score, np.sqrt(1.0 - score**2), 0.0, 0.0])
+
+
+def warm_state(tracked: int | None, **changes) -> ReidState:
+    """A warm model: mu = e2 with unit variance, lambda_d = 2 (distances of e2-like vectors are small)."""
+    mu = np.array([0.0, 1.0, 0.0, 0.0])
+    base = ReidState(
+        tracked_id=tracked, mu=mu, var=np.ones(4), mu_d=1.0, var_d=0.25, lambda_d=2.0, n_f=50, n_d=50, updates=50
+    )
+    return replace(base, head=HEAD, **changes)
+
+
+def frame(*people: tuple[int, float, float]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(track id, head score, x) per person: ids, boxes (10 x 30 at x), embeddings."""
+    ids = np.array([p[0] for p in people], dtype=np.int64)
+    boxes = np.array([[p[2], 0.0, p[2] + 10.0, 30.0] for p in people], dtype=np.float64)
+    vectors = np.array([scored(p[1]) for p in people])
+    return ids, boxes, vectors
+
+
+def test_the_head_with_no_say_neither_vetoes_nor_confirms() -> None:
+    silent = HeadView([1, 2], None)
+    assert not silent.has_say
+    assert not silent.below(1, 0.5) and not silent.sure(1, 0.0, 0.0) and not silent.leads(1, 0.0, [1, 2])
+    view = HeadView([1, 2, 3], np.array([0.8, 0.45, 0.3]))
+    assert view.below(2, 0.5) and not view.below(1, 0.5)
+    assert view.sure(1, 0.6, 0.35) and not view.sure(1, 0.6, 0.36)  # 0.8 - 0.45 = 0.35
+    assert view.leads(2, 0.4, [2, 3]) and not view.leads(2, 0.4, [1, 2, 3])
+    assert HeadView([7], np.array([0.7])).sure(7, 0.6, 0.7)  # alone: the margin is over 0
+
+
+def test_a_kept_id_the_head_doubts_is_held_not_reported_and_nobody_else_is_taken() -> None:
+    reid = CarpeId(ReidConfig())
+    state = warm_state(1)
+    # the kept ID scores 0.48: below head_accept (0.5), above head_drop (0.45); 2, at 0.7, would be a candidate,
+    # but the head is not sure of it (0.7 - 0.48 < head_margin 0.3), so it is no rival that lets the kept ID go
+    ids, boxes, vectors = frame((1, 0.48, 0.0), (2, 0.7, 100.0))
+    after, outcome = reid.step(state, ids, boxes, vectors)
+    assert outcome.target_id is None and outcome.event == "doubt"
+    assert after.tracked_id == 1 and after.doubt == 1 and after.pending_id is None
+    # confirmed again (0.7 >= head_accept): reported, doubt cleared
+    ids, boxes, vectors = frame((1, 0.7, 0.0))
+    after, outcome = reid.step(after, ids, boxes, vectors)
+    assert outcome.target_id == 1 and outcome.event == "kept" and after.doubt == 0
+    # the paper's behaviour (and sessions recorded before hold_doubted): reported
+    old = CarpeId(ReidConfig(hold_doubted=False))
+    _, outcome = old.step(state, *frame((1, 0.48, 0.0)))
+    assert outcome.target_id == 1
+
+
+def test_a_kept_id_held_in_doubt_too_long_is_let_go() -> None:
+    reid = CarpeId(ReidConfig(head_drop_frames=0))  # only the doubt limit lets it go here
+    state = warm_state(1)
+    events = []
+    for _ in range(C.DOUBT_LIMIT + 1):
+        state, outcome = reid.step(state, *frame((1, 0.48, 0.0)))
+        events.append(outcome.event)
+    assert events == ["doubt"] * C.DOUBT_LIMIT + ["drop"] and state.tracked_id is None and state.doubt == 0
+
+
+def test_an_agreeing_head_choice_above_lambda_needs_head_strong() -> None:
+    cfg = ReidConfig(confirm_frames=1)
+    # track 5 alone, far from the model (distance above lambda_d: not the statistics' pick), the head at 0.55
+    state = warm_state(None, var=np.full(4, 0.01))  # sigma 0.1: a score of 0.55 lies ~5.7 from mu = e2
+    ids, boxes, vectors = frame((5, 0.55, 0.0))
+    assert CarpeId(cfg).distances(state, vectors)[0] > state.lambda_d
+    _, outcome = CarpeId(cfg).step(state, ids, boxes, vectors)
+    assert outcome.target_id is None  # 0.55 < head_strong 0.6
+    _, outcome = CarpeId(ReidConfig(confirm_frames=1, head_agree_accept=True)).step(state, ids, boxes, vectors)
+    assert outcome.target_id == 5 and outcome.source == "reid"  # before: head_accept 0.5 was enough
+    _, outcome = CarpeId(cfg).step(state, *frame((5, 0.65, 0.0)))
+    assert outcome.target_id == 5  # 0.65 >= head_strong, alone (margin over 0)
+
+
+@pytest.mark.parametrize(
+    ("away", "instant", "every", "cap", "needed"),
+    [
+        (0, False, 10, 10, 3),
+        (25, False, 10, 10, 5),
+        (25, True, 10, 10, 3),
+        (500, False, 10, 8, 8),
+        (99, False, 0, 10, 3),
+    ],
+)
+def test_the_evidence_a_candidate_needs_grows_with_how_long_the_target_has_been_away(
+    away, instant, every, cap, needed
+) -> None:
+    # confirm_frames 3, sure_confirm_frames 1: + away // every, at most cap
+    reid = CarpeId(ReidConfig(evidence_away_frames=every, evidence_max_frames=cap))
+    assert reid._frames_needed(replace(warm_state(None), away=away), instant) == needed
+
+
+def test_the_frames_away_are_counted_until_the_target_is_followed_again() -> None:
+    reid = CarpeId(ReidConfig())
+    state = warm_state(1, away=0)
+    state, _ = reid.step(state, *frame((2, 0.1, 100.0)))  # the target is not in view
+    state, _ = reid.step(state, *frame((2, 0.1, 100.0)))
+    assert state.away == 2
+    state, outcome = reid.step(state, *frame((1, 0.9, 0.0)))
+    assert outcome.target_id == 1 and state.away == 0
+
+
+def test_no_function_of_the_decision_layer_is_longer_than_60_lines() -> None:
+    long = []
+    for path in sorted((ROOT / "carpe" / "reid").glob("*.py")):
+        for node in ast.walk(ast.parse(path.read_text())):
+            if isinstance(node, ast.FunctionDef | ast.AsyncFunctionDef) and node.end_lineno - node.lineno + 1 > 60:
+                long.append(f"{path.name}:{node.name} ({node.end_lineno - node.lineno + 1} lines)")
+    assert not long, long
+
+
+def test_a_waiting_candidate_is_compared_with_everyone_in_view() -> None:
+    reid = CarpeId(ReidConfig(embed_others_every=5))
+    # 2 is blacklisted; with no candidate waiting it is embedded 1 frame in 5 ((id + frame) % 5 == 0: frame 3)
+    state = warm_state(None, blacklist=((2, 0),), blacklist_looks=(scored(0.9),))
+    ids = np.array([2, 5], dtype=np.int64)
+    assert reid.needs(state, ids, 0).tolist() == [False, True] and reid.needs(state, ids, 3).tolist() == [True, True]
+    waiting = replace(state, pending_id=5, pending_count=1)
+    assert reid.needs(waiting, ids, 0).tolist() == [True, True]  # everyone, while 5 waits
+    assert CarpeId(ReidConfig(embed_others_every=5, compare_everyone=False)).needs(waiting, ids, 0).tolist() == [
+        False,
+        True,
+    ]
+
+
+def test_a_candidate_that_someone_else_in_view_outscores_on_the_head_is_not_adopted() -> None:
+    # 5 is the statistics' pick (near mu = e2, not blacklisted); 2 is blacklisted (blocked: it still shows its
+    # look) but the head scores it higher: two people look like the target, and "no target" is the answer
+    state = warm_state(None, blacklist=((2, 0),), blacklist_looks=(scored(0.8),))
+    ids, boxes, vectors = frame((2, 0.8, 100.0), (5, 0.6, 0.0))
+    _, outcome = CarpeId(ReidConfig(confirm_frames=1)).step(state, ids, boxes, vectors)
+    assert outcome.target_id is None
+    _, outcome = CarpeId(ReidConfig(confirm_frames=1, compare_everyone=False)).step(state, ids, boxes, vectors)
+    assert outcome.target_id == 5  # compared with the free tracks alone, 5 would be taken
