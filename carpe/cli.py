@@ -58,6 +58,7 @@ class RunParts:
 
     recorder_factory: Callable | None = None  # see carpe.runner.RecorderFactory
     adapter_factory: Callable | None = None  # pipeline -> online adapter
+    switches_factory: Callable | None = None  # pipeline -> live target switches (see carpe.runner.run_pipeline)
     source_options: Mapping[str, Any] = dataclasses.field(default_factory=dict)  # for carpe.sources.open_source
     with_baseline: bool = False  # also decide with the MOT-only baseline (for scoring)
     after: tuple[Callable[[Any], None], ...] = ()  # called with the RunSummary of a complete run
@@ -231,6 +232,7 @@ def run(
         with_baseline=bool(baseline_path) or parts.with_baseline,
         recorder_factory=parts.recorder_factory,
         adapter_factory=parts.adapter_factory,
+        switches_factory=parts.switches_factory,
     )
     click.echo(summary.describe())
     if summary.interrupted:

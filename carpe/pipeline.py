@@ -9,7 +9,7 @@ from __future__ import annotations
 import queue
 import threading
 import time
-from collections import defaultdict
+from collections import defaultdict, deque
 from collections.abc import Iterable, Iterator
 from dataclasses import dataclass, replace
 from functools import cached_property
@@ -23,7 +23,7 @@ from carpe.errors import InputError, UsageError
 from carpe.fusion import face_evidence
 from carpe.reid.carpe_id import NO_FACES, CarpeId, FaceEvidence, ReidOutcome, ReidState
 from carpe.swap import WeightSwap
-from carpe.targets import TargetResolver, TargetSpec
+from carpe.targets import TargetError, TargetResolver, TargetSpec, TargetSwitch
 from carpe.types import Decision, Detections, Embeddings, Faces, Frame, Tracks
 
 
@@ -43,6 +43,7 @@ class FrameResult:
     faces_ran: bool  # face recognition ran on this frame (faces.every_n_frames); else `faces` is empty
     baseline: Decision | None = None  # the "MOT only" decision of the same frame, when asked for
     swap: WeightSwap | None = None  # new extractor weights applied before this frame (online adaptation)
+    switch: TargetSwitch | None = None  # the target changed before this frame (a live switch)
 
 
 class Follower:
@@ -58,15 +59,53 @@ class Follower:
         elif reid_enabled:
             reid_config = replace(config.reid, enabled=True)
         self.config = config
+        self.frame_rate = frame_rate
         self.reid = CarpeId(reid_config)
-        # a box target may wait up to 2 s for its person to stand clear; a track first seen on the box more than
-        # 0.2 s after the pick's frame is never the person (see TargetResolver)
-        self.resolver = TargetResolver(
-            target, box_window=max(10, int(round(2 * frame_rate))), box_gap=max(2, int(round(0.2 * frame_rate)))
-        )
+        self.resolver = self._resolver(target)
         self.target = target
         self.state = ReidState()
         self.selected = False
+        self.switched = False  # the target was switched mid-run: a pick that fails ends in "no target", not an error
+        self.pick_failure = ""  # why the switched-to target could not be picked
+        # (stamp, tracks) of the last frames: a live pick names the frame its operator saw, a few frames back
+        self.recent: deque[tuple[int, Tracks]] = deque(maxlen=self.resolver.box_window)
+
+    def _resolver(self, target: TargetSpec) -> TargetResolver:
+        # a box target may wait up to 2 s for its person to stand clear; a track first seen on the box more than
+        # 0.2 s after the pick's frame is never the person (see TargetResolver)
+        rate = self.frame_rate
+        return TargetResolver(target, box_window=max(10, int(round(2 * rate))), box_gap=max(2, int(round(0.2 * rate))))
+
+    def retarget(self, target: TargetSpec) -> None:
+        """Follow `target` from the next step on, from scratch: the followed identity, its model and the
+        blacklist belong to the person followed until now. A box or point of a frame already decided (the one its
+        operator saw) is resolved on that frame's tracks and those after it, which `recent` holds."""
+        self.target = target
+        self.resolver = self._resolver(target)
+        self.state = ReidState()
+        self.selected = False
+        self.switched = True
+        self.pick_failure = ""
+        if target.placed and self.recent and target.frame <= self.recent[-1][1].frame_index:
+            self._pick_in_recent(target)
+
+    def _pick_in_recent(self, target: TargetSpec) -> None:
+        held = [tracks for _, tracks in self.recent if tracks.frame_index >= target.frame]
+        if not held or held[0].frame_index != target.frame:
+            first = self.recent[0][1].frame_index
+            self.pick_failure = f"--target {target}: frame {target.frame} is not among the last frames held ({first} on)"
+            return
+        for tracks in held:
+            chosen = self._resolve(tracks)
+            if chosen is not None:  # the person picked back then: followed now by their track
+                self.resolver = TargetResolver(TargetSpec("id", track_id=chosen))
+                return
+            if self.pick_failure:
+                return
+
+    def frame_of_stamp(self, stamp_ns: int) -> int | None:
+        """The index of a recent frame stamped `stamp_ns` (a clicked point names the image it was clicked on)."""
+        return next((tracks.frame_index for stamp, tracks in self.recent if stamp == stamp_ns), None)
 
     def needs(self, tracks: Tracks, frame_index: int, faces: FaceEvidence) -> np.ndarray:
         """Which of this frame's tracks the next step needs an embedding of (a bool mask; CarpeId.needs). Before
@@ -79,14 +118,15 @@ class Follower:
 
     def step(self, frame: Frame, tracks: Tracks, embeddings: Embeddings, faces: FaceEvidence) -> tuple[Decision, str]:
         """One frame. `embeddings` must hold (at least) the tracks `needs` names, asked before this step."""
+        self.recent.append((frame.stamp_ns, tracks))
         wanted = self.needs(tracks, frame.index, faces)
         view = tracks.only(wanted)
         vectors = _rows_of(embeddings, view, frame.index)
         if not self.selected:
             if self.target.kind == "face":
                 self.selected = faces.target_track is not None
-            else:
-                chosen = self.resolver.resolve(tracks)
+            elif not self.pick_failure:
+                chosen = self._resolve(tracks)
                 if chosen is not None:
                     self.state = CarpeId.select(self.state, chosen)
                     self.selected = True
@@ -94,6 +134,17 @@ class Follower:
             faces = NO_FACES  # "MOT only": the first ID, whatever faces say later
         self.state, outcome = self.reid.step(self.state, view.ids, view.boxes, vectors, faces)
         return self._decision(frame, tracks, outcome), outcome.event
+
+    def _resolve(self, tracks: Tracks) -> int | None:
+        """The resolver's pick; after a live switch a pick that cannot be made is "no target" from then on (the run
+        goes on, and says why in `pick_failure`), where the run's own --target is an error."""
+        try:
+            return self.resolver.resolve(tracks)
+        except TargetError as error:
+            if not self.switched:
+                raise
+            self.pick_failure = str(error)
+            return None
 
     def _decision(self, frame: Frame, tracks: Tracks, outcome: ReidOutcome) -> Decision:
         box = None
@@ -223,6 +274,7 @@ class Pipeline:
         embeddings: Embeddings | None = None,
         faces: Faces | None | object = COMPUTE,
         swap: WeightSwap | None = None,
+        switch: TargetSwitch | None = None,
     ) -> FrameResult:
         """All stages on one frame.
 
@@ -230,9 +282,12 @@ class Pipeline:
         frames_with_detections; a replay's read from a recording), and what follows it is computed.
         `faces`: COMPUTE runs face recognition as configured; None says it did not run on this frame.
         `swap`: new extractor weights and the re-calibration that goes with them, applied first.
+        `switch`: follow another target from this frame on (its frame must be this one; see `check_target`).
         """
         if swap is not None:
             self.apply_swap(swap)
+        if switch is not None:
+            self.retarget(switch, frame.index)
         clock = time.perf_counter  # timing for the benchmark only; never read by a decision
         t0 = clock()
         if detections is None:
@@ -279,6 +334,7 @@ class Pipeline:
             faces_ran=faces_ran,
             baseline=baseline,
             swap=swap,
+            switch=switch,
         )
 
     def needs(self, tracks: Tracks, frame_index: int, faces: FaceEvidence) -> np.ndarray:
@@ -287,6 +343,29 @@ class Pipeline:
         if self.baseline is not None:
             wanted = wanted | self.baseline.needs(tracks, frame_index, faces)
         return wanted
+
+    def check_target(self, target: TargetSpec) -> None:
+        """A TargetError when this pipeline cannot follow `target` (a face with no face recognition running, a
+        name not in the gallery): a live switch to it is refused before it is made."""
+        if target.kind != "face":
+            return
+        recognizer = self.face_recognizer
+        if recognizer is None:
+            raise TargetError(f"{target}: face recognition is off in this run (start it with --gallery)")
+        if target.name not in recognizer.gallery.names:
+            raise TargetError(
+                f"{target}: {target.name!r} is not enrolled (enrolled: {', '.join(recognizer.gallery.names)})"
+            )
+
+    def retarget(self, switch: TargetSwitch, frame_index: int) -> None:
+        """Both followers follow `switch.target` from frame `frame_index` on."""
+        if switch.frame != frame_index:
+            raise ValueError(f"a target switch for frame {switch.frame} applied at frame {frame_index}")
+        self.target = switch.target
+        self.target_name = switch.target.name if switch.target.kind == "face" else None
+        for follower in (self.follower, self.baseline):
+            if follower is not None:
+                follower.retarget(switch.target)
 
     def apply_swap(self, swap: WeightSwap) -> None:
         """New extractor weights from now on, and both followers re-calibrated to them. A replay that reads

@@ -39,6 +39,8 @@ class RunSummary:
     # the frame loop's time per frame (adaptation's poll and harvest included; the prefetching detector's hidden)
     frame_seconds: list[float] = field(default_factory=list)
     unpicked: str = ""  # why the target was never picked (the run then reported no target in any frame)
+    switches: list[tuple[int, str, str]] = field(default_factory=list)  # live target switches: (frame, target, origin)
+    ended: str = ""  # why a live source ended, when it says (e.g. its publisher stopped)
 
     @property
     def tracks_per_frame(self) -> float:
@@ -57,12 +59,18 @@ class RunSummary:
         ]
         if self.wall_s > 0:
             lines.append(f"  end-to-end: {self.frames / self.wall_s:.1f} frames/s over {self.wall_s:.1f} s")
+        if self.ended:
+            lines.append(f"  the source ended: {self.ended}")
+        if self.switches:
+            named = ", ".join(f"{target} at frame {frame}" for frame, target, _ in self.switches)
+            lines.append(f"  target switched {len(self.switches)} time(s): {named}")
         if self.swaps:
             lines.append(f"  adaptation: {describe_swaps(self.swaps)}")
         if self.recording is not None:
             lines.append(f"  {self.recording.describe()}")
         if self.unpicked:
-            lines.append(f"  WARNING: the target was never picked, so no frame has one: {self.unpicked}")
+            since = "since the last switch" if self.switches else "in any frame"
+            lines.append(f"  WARNING: the target was never picked, so no frame {since} has one: {self.unpicked}")
         return "\n".join(lines)
 
 
@@ -137,12 +145,18 @@ def run_pipeline(
     on_frame=None,
     recorder_factory: RecorderFactory | None = None,
     adapter_factory: Callable[[Pipeline], Any] | None = None,
+    switches_factory: Callable[[Pipeline], Any] | None = None,
 ) -> RunSummary:
     """`source_spec` is a source spec (see `open_source`) or an opened source (e.g. a ROS 2 bag).
 
     `adapter_factory(pipeline)`: online adaptation (`carpe run --adapt`), a context manager
     with `poll(frame) -> WeightSwap | None` (called before each frame) and `observe(result)` (after it),
-    e.g. `adapt.online.BackgroundAdapter`."""
+    e.g. `adapt.online.BackgroundAdapter`.
+    `switches_factory(pipeline)`: live target switches, a context manager with `poll(frame) -> TargetSwitch | None`
+    (called before each frame; the switch it returns is for that frame), e.g. a ROS 2 topic's.
+
+    A source with `stop()` (a live one that waits for frames) is told to stop before the run's outputs close, so that
+    Ctrl-C never waits on a camera that sends nothing."""
     config = load_config(config_path, overrides or [])
     target = parse_target(target_text)
     source = open_source(source_spec, fps) if isinstance(source_spec, str) else source_spec
@@ -165,20 +179,25 @@ def run_pipeline(
 
             video_out = stack.enter_context(AnnotatedVideoWriter(video_path, info.fps, info.width, info.height))
         adapter = stack.enter_context(adapter_factory(pipeline)) if adapter_factory else None
+        switches = stack.enter_context(switches_factory(pipeline)) if switches_factory else None
         bar = stack.enter_context(tqdm(total=total, unit="frame", disable=not progress, desc="carpe run"))
         frames = source if max_frames is None else itertools.islice(source, max_frames)
         started = time.perf_counter()  # throughput report only
+        detected = pipeline.frames_with_detections(frames)
         try:
-            for frame, detections in pipeline.frames_with_detections(frames):
+            for frame, detections in detected:
                 begin = time.perf_counter()  # latency report only
                 swap = adapter.poll(frame.index) if adapter is not None else None
-                result: FrameResult = pipeline.process(frame, detections, swap=swap)
+                switch = switches.poll(frame.index) if switches is not None else None
+                result: FrameResult = pipeline.process(frame, detections, swap=swap, switch=switch)
                 with stops.held():  # this frame reaches every output, or none
                     if adapter is not None:
                         adapter.observe(result)
                     summary.frame_seconds.append(time.perf_counter() - begin)
                     if swap is not None:
                         summary.swaps.append((frame.index, swap.weights_sha256))
+                    if switch is not None:
+                        summary.switches.append((frame.index, str(switch.target), switch.origin))
                     summary.frames += 1
                     summary.track_count += len(result.tracks)
                     record = result.decision.to_json_dict()
@@ -203,19 +222,28 @@ def run_pipeline(
             # Ctrl-C or SIGTERM ends the run cleanly: the with-block closes every writer, so nothing is lost.
             summary.interrupted = True
             summary.stopped_by = "SIGTERM" if isinstance(stop, _Terminated) else "SIGINT"
+        finally:
+            if hasattr(source, "stop"):
+                source.stop()  # a live source waiting for a frame returns at once, so the prefetch thread ends
+            detected.close()
+        summary.ended = str(getattr(source, "ended", "") or "")
         if recorder is not None:
-            ended = f"stopped by {summary.stopped_by}" if summary.interrupted else "end of source"
+            ended = f"stopped by {summary.stopped_by}" if summary.interrupted else (summary.ended or "end of source")
             if max_frames is not None and summary.frames >= max_frames:
                 ended = "max frames"
             summary.recording = recorder.close(ended)
     summary.wall_s = time.perf_counter() - started
-    if not pipeline.follower.selected:
+    follower = pipeline.follower
+    if summary.switches and not follower.selected:
+        why = follower.pick_failure or follower.resolver.unresolved()
+        summary.unpicked = f"after the target switch at frame {summary.switches[-1][0]}: {why}"
+    elif not follower.selected:
         if target.kind == "box" and summary.frames <= target.frame + 1:
             summary.unpicked = (
                 f"--target {target}: the source ended at frame {summary.frames - 1}, before a track could match "
                 f"the box of frame {target.frame} (a new track is confirmed on its second frame)"
             )
         else:
-            summary.unpicked = pipeline.follower.resolver.unresolved()
+            summary.unpicked = follower.resolver.unresolved()
     summary.latency_ms = pipeline.latency_summary()
     return summary

@@ -6,11 +6,17 @@
 `--target box:X,Y,W,H@F`     the person on this box at frame F, followed by their track until they stand
                              clear of others (for evaluation against ground truth: a person picked at
                              first appearance); never whoever comes to the box's place later
+`--target point:X,Y@F`       the person under this image point at frame F (a click on the image): of the
+                             tracks whose box holds it, the one whose feet are lowest in the image, who
+                             stands in front of the others
+
+A live run can be told to follow someone else mid-run (`TargetSwitch`, e.g. from a ROS 2 topic): the switch
+applies before the frame it names, and is recorded so that a replay makes it at the same frame.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -25,11 +31,20 @@ class TargetError(UsageError):
 
 @dataclass(frozen=True)
 class TargetSpec:
-    kind: str  # "id" | "auto" | "face" | "box"
+    kind: str  # "id" | "auto" | "face" | "box" | "point"
     track_id: int | None = None
     name: str | None = None
-    box: tuple[float, float, float, float] | None = None  # x1 y1 x2 y2
+    box: tuple[float, float, float, float] | None = None  # x1 y1 x2 y2; for "point", the point twice (x y x y)
     frame: int = 0
+
+    @property
+    def placed(self) -> bool:
+        """A pick by a place in one frame's image (box or point), resolved against that frame's tracks."""
+        return self.kind in ("box", "point")
+
+    def at_frame(self, frame: int) -> TargetSpec:
+        """The same pick made on `frame` (a live switch names the frame it applies to)."""
+        return replace(self, frame=frame) if self.placed else self
 
     def __str__(self) -> str:
         if self.kind == "id":
@@ -40,6 +55,9 @@ class TargetSpec:
             assert self.box is not None
             x1, y1, x2, y2 = self.box
             return f"box:{x1:g},{y1:g},{x2 - x1:g},{y2 - y1:g}@{self.frame}"
+        if self.kind == "point":
+            assert self.box is not None
+            return f"point:{self.box[0]:g},{self.box[1]:g}@{self.frame}"
         return "auto"
 
 
@@ -65,7 +83,27 @@ def parse_target(text: str) -> TargetSpec:
         if w <= 0 or h <= 0 or frame < 0:
             raise TargetError(f"--target {text!r}: width and height must be > 0 and FRAME >= 0")
         return TargetSpec("box", box=(x, y, x + w, y + h), frame=frame)
-    raise TargetError(f"--target {text!r}: expected an ID, auto, face:NAME or box:X,Y,W,H@FRAME")
+    if text.startswith("point:"):
+        point_part, _, frame_part = text[len("point:") :].partition("@")
+        try:
+            x, y = (float(v) for v in point_part.split(","))
+            frame = int(frame_part) if frame_part else 0
+        except ValueError:
+            raise TargetError(f"--target {text!r}: expected point:X,Y@FRAME with numbers") from None
+        if not (np.isfinite(x) and np.isfinite(y)) or frame < 0:
+            raise TargetError(f"--target {text!r}: X and Y must be finite and FRAME >= 0")
+        return TargetSpec("point", box=(x, y, x, y), frame=frame)
+    raise TargetError(f"--target {text!r}: expected an ID, auto, face:NAME, box:X,Y,W,H@FRAME or point:X,Y@FRAME")
+
+
+@dataclass(frozen=True)
+class TargetSwitch:
+    """Follow `target` from frame `frame` on (before that frame's decision), as `origin` asked during a live run
+    (e.g. "ros2:/carpe/select_target"). What was following is forgotten: the new target starts afresh."""
+
+    frame: int
+    target: TargetSpec
+    origin: str = ""
 
 
 @dataclass
@@ -130,7 +168,26 @@ class TargetResolver:
             return int(tracks.ids[int(np.argmax(areas))])  # argmax takes the first (lowest id) on ties
         if spec.kind == "box":
             return self._resolve_box(tracks)
+        if spec.kind == "point":
+            return self._resolve_point(tracks)
         return None  # face targets are resolved by face fusion
+
+    def _resolve_point(self, tracks: Tracks) -> int | None:
+        """The track under the point at its frame: of the boxes that hold it, the lowest bottom edge (the person in
+        front: on a floor seen from above the feet of whoever is nearer lie lower in the image); ties, the lower id."""
+        spec = self.spec
+        frame = tracks.frame_index
+        if frame < spec.frame:
+            return None
+        assert spec.box is not None
+        x, y = spec.box[0], spec.box[1]
+        boxes = tracks.boxes
+        under = (boxes[:, 0] <= x) & (x <= boxes[:, 2]) & (boxes[:, 1] <= y) & (y <= boxes[:, 3])
+        if frame > spec.frame or not under.any():
+            raise TargetError(f"--target {spec}: no tracked person under the point at frame {spec.frame}")
+        candidates = np.flatnonzero(under)
+        front = candidates[np.argsort(-boxes[candidates, 3], kind="stable")[0]]  # tracks are sorted: lower id first
+        return int(tracks.ids[front])
 
     def _resolve_box(self, tracks: Tracks) -> int | None:
         spec = self.spec
@@ -238,4 +295,6 @@ class TargetResolver:
             return f"--target {spec}: the face was never recognised inside a person box"
         if spec.kind == "id":
             return f"--target {spec}: MOT ID {spec.track_id} never appeared"
+        if spec.kind == "point":
+            return f"--target {spec}: the source ended before frame {spec.frame}"
         return f"--target {spec}: nobody was detected"

@@ -57,6 +57,9 @@ class Frame:
     stamp_ns: int
     image: np.ndarray  # H x W x 3, uint8, BGR
     depth: np.ndarray | None = None  # H x W, metres (float32), when the source has depth
+    # stamps of the frames a live source skipped just before this one (the pipeline was busy: it took the newest),
+    # frames index - len(skipped) .. index - 1; nothing decided on them, the recorder notes them
+    skipped: tuple[int, ...] = ()
 
     def __post_init__(self) -> None:
         image = np.ascontiguousarray(self.image, dtype=np.uint8)

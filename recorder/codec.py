@@ -13,6 +13,7 @@ from carpe.errors import InputError
 from carpe.reid.carpe_id import STATE_FIELD_KINDS, ReidState
 from carpe.reid.head import EMPTY_HEAD, HeadState, as_rows
 from carpe.swap import Recalibration, WeightSwap
+from carpe.targets import TargetSwitch, parse_target
 from carpe.types import Candidate, Decision, Detections, Embeddings, Faces, TargetPose, Tracks
 from recorder.schemas import carpe_v1_pb2 as pb
 
@@ -304,3 +305,11 @@ def swap_from_pb(msg: pb.WeightSwap, checkpoint: bytes) -> WeightSwap:
             f"the swap names {msg.weights_sha256[:12]} (a damaged or substituted attachment)"
         )
     return swap
+
+
+def switch_to_pb(switch: TargetSwitch, stamp_ns: int) -> pb.TargetSwitch:
+    return pb.TargetSwitch(frame=switch.frame, stamp_ns=stamp_ns, target=str(switch.target), origin=switch.origin)
+
+
+def switch_from_pb(msg: pb.TargetSwitch) -> TargetSwitch:
+    return TargetSwitch(frame=int(msg.frame), target=parse_target(msg.target), origin=msg.origin)

@@ -30,6 +30,7 @@ TOPIC_STATE = "/carpe/reid_state"
 TOPIC_POSE = "/carpe/target_pose"
 TOPIC_DROPPED = "/carpe/dropped_frames"
 TOPIC_SWAP = "/carpe/adapt/swap"
+TOPIC_SWITCH = "/carpe/target_switch"
 # Written for every recorded frame (with the default JPEG images).
 PER_FRAME_TOPICS = (TOPIC_IMAGE, TOPIC_ANNOTATIONS, TOPIC_DETECTIONS, TOPIC_TRACKS, TOPIC_EMBEDDINGS, TOPIC_DECISION)
 

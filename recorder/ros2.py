@@ -165,7 +165,8 @@ def _compressed_to_bgr(message: Any, where: str) -> np.ndarray:
     return image
 
 
-def _to_bgr(message_type: str, message: Any, where: str) -> np.ndarray:
+def image_to_bgr(message_type: str, message: Any, where: str) -> np.ndarray:
+    """A sensor_msgs Image or CompressedImage (any object with their fields) as H x W x 3 BGR, or a SourceError."""
     if message_type == COMPRESSED_IMAGE_TYPE:
         return _compressed_to_bgr(message, where)
     return _raw_to_bgr(message, where)
@@ -219,7 +220,7 @@ class RosBagSource:
             sample = list(islice(self._messages(reader), _FPS_SAMPLE))
         if not sample:
             raise SourceError(f"{self.what} {self.path}: topic {self.topic} has no messages")
-        first = _to_bgr(self.message_type, sample[0][1], f"{self.path.name}:{self.topic} frame 0")
+        first = image_to_bgr(self.message_type, sample[0][1], f"{self.path.name}:{self.topic} frame 0")
         self.fps = float(fps) if fps is not None else self._fps_from_stamps([stamp for stamp, _ in sample])
         prefix = "ros1" if self.ros1 else "ros2"
         self.info = SourceInfo(
@@ -231,7 +232,7 @@ class RosBagSource:
         with self._errors(), AnyReader([self.path]) as reader:
             for index, (stamp, message) in enumerate(self._messages(reader)):
                 where = f"{self.path.name}:{self.topic} frame {index}"
-                yield Frame(index=index, stamp_ns=stamp, image=_to_bgr(self.message_type, message, where))
+                yield Frame(index=index, stamp_ns=stamp, image=image_to_bgr(self.message_type, message, where))
 
     def _errors(self):
         return _bag_errors(self.what, self.path)

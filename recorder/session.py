@@ -26,6 +26,7 @@ from carpe.config import PipelineConfig, recorded_config_from_dict
 from carpe.cpu import CpuFeatures
 from carpe.errors import InputError
 from carpe.swap import WeightSwap
+from carpe.targets import TargetError, TargetSwitch
 from carpe.types import Decision
 from recorder import codec
 from recorder.format import (
@@ -35,6 +36,7 @@ from recorder.format import (
     TOPIC_IMAGE,
     TOPIC_RAW_IMAGE,
     TOPIC_SWAP,
+    TOPIC_SWITCH,
     cpu_from_record,
     part_path,
 )
@@ -295,6 +297,15 @@ class Session:
                 raise SessionError(f"{self.path}: {error}") from None
         return swaps
 
+    def switches(self) -> dict[int, TargetSwitch]:
+        """The live target switches by the frame they apply to (what a replay makes at the same frames)."""
+        if not self.count(TOPIC_SWITCH):
+            return {}
+        try:
+            return {int(m.frame): codec.switch_from_pb(m) for _, _, m in self.messages([TOPIC_SWITCH])}
+        except TargetError as error:
+            raise SessionError(f"{self.path}: a recorded target switch does not parse: {error}") from None
+
     def decisions(self, topic: str = TOPIC_DECISION) -> list[tuple[Decision, str]]:
         """Every recorded Decision with the re-identifier's event of its frame."""
         return [codec.decision_from_pb(message) for _, _, _, message in self.raw_messages([topic])]
@@ -367,6 +378,12 @@ class SplitSession(Session):
         for part in self.parts:
             swaps.update(part.swaps())
         return swaps
+
+    def switches(self) -> dict[int, TargetSwitch]:
+        switches: dict[int, TargetSwitch] = {}
+        for part in self.parts:
+            switches.update(part.switches())
+        return switches
 
 
 def open_session(path: str | Path) -> Session:

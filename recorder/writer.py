@@ -57,6 +57,7 @@ from recorder.format import (
     TOPIC_RAW_IMAGE,
     TOPIC_STATE,
     TOPIC_SWAP,
+    TOPIC_SWITCH,
     TOPIC_TRACKS,
     cpu_record,
     part_path,
@@ -192,7 +193,8 @@ class _UnbufferedFile:
 class RecordingSummary:
     paths: list[Path] = field(default_factory=list)
     frames: int = 0
-    dropped: int = 0
+    dropped: int = 0  # frames the session does not hold, whatever the cause (DroppedFrame messages)
+    skipped_by_source: int = 0  # of those, the frames a live source skipped (the pipeline took a newer one)
     messages: int = 0
     bytes: int = 0
     ended: str = ""
@@ -201,8 +203,9 @@ class RecordingSummary:
     def describe(self) -> str:
         files = ", ".join(str(p) for p in self.paths)
         blurred = f", faces blurred {self.faces_blurred}" if self.faces_blurred is not None else ""
+        skipped = f", {self.skipped_by_source} of them skipped by the source" if self.skipped_by_source else ""
         return (
-            f"recorded {self.frames} frames ({self.dropped} dropped), {self.messages} messages, "
+            f"recorded {self.frames} frames ({self.dropped} dropped{skipped}), {self.messages} messages, "
             f"{self.bytes / 1e6:.1f} MB{blurred}: {files}"
         )
 
@@ -288,6 +291,7 @@ class SessionWriter:
         recording = {
             "frames": str(self.summary.frames),
             "dropped_frames": str(self.summary.dropped),
+            "skipped_by_source": str(self.summary.skipped_by_source),
             "backpressure": self.config.backpressure,
             "queue_frames": str(self.config.queue_frames),
             "ended": ended,
@@ -345,17 +349,23 @@ class SessionWriter:
             )
             self._swap_attachments.add(name)
 
-    def write_dropped(self, frame_index: int, stamp_ns: int) -> None:
+    def write_dropped(self, frame_index: int, stamp_ns: int, cause: str = "recorder") -> None:
+        """A frame the session does not hold: the recorder's queue was full, or (cause "source") a live source
+        skipped it."""
         self._maybe_split(stamp_ns)
-        message = pb.DroppedFrame(frame=frame_index, stamp_ns=stamp_ns, queue_size=self.config.queue_frames)
+        queue_size = self.config.queue_frames if cause == "recorder" else 0
+        message = pb.DroppedFrame(frame=frame_index, stamp_ns=stamp_ns, queue_size=queue_size, cause=cause)
         self.write_message(TOPIC_DROPPED, message, stamp_ns, frame_index)
         self.summary.dropped += 1
+        self.summary.skipped_by_source += cause == "source"
 
     def write_frame(self, result: FrameResult, image=None) -> None:
         """Every message of one frame, all at the frame's source time stamp. `image`: a recorded
         foxglove image message to write as it is (a replay's), instead of encoding `result.frame`."""
         frame = result.frame
         stamp, index = frame.stamp_ns, frame.index
+        for back, skipped_stamp in enumerate(frame.skipped):
+            self.write_dropped(index - len(frame.skipped) + back, skipped_stamp, cause="source")
         self._maybe_split(stamp)
         first_of_part = self._part_start_ns is None
         if first_of_part:
@@ -371,6 +381,8 @@ class SessionWriter:
             self.write_message(TOPIC_RAW_IMAGE, foxglove.raw_image(self._shown_frame(result)), stamp, index)
         if result.swap is not None:
             self.write_swap(result.swap, stamp)
+        if result.switch is not None:
+            self.write_message(TOPIC_SWITCH, codec.switch_to_pb(result.switch, stamp), stamp, index)
         faces = result.faces if result.faces_ran else None
         self.write_message(
             TOPIC_ANNOTATIONS, foxglove.annotations(frame, result.tracks, result.decision, faces), stamp, index
@@ -426,6 +438,8 @@ def snapshot_reason(result: FrameResult, first_of_part: bool, every: int) -> str
         return "event"
     if result.swap is not None:
         return "swap"  # the re-identifier was re-calibrated to new weights
+    if result.switch is not None:
+        return "switch"  # the re-identifier starts afresh on another target
     if result.frame.index % every == 0:
         return "periodic"
     return ""
@@ -462,7 +476,8 @@ class Recorder:
             info = dataclasses.replace(info, models={**info.models, **face_blur.model_files})
         self.writer = SessionWriter(path, info, overwrite, face_blur=face_blur)
         self._queue: queue.Queue = queue.Queue(maxsize=self.config.queue_frames)
-        self._dropped: list[tuple[int, int]] = []  # frames dropped since the last queued one (frame loop only)
+        # frames dropped since the last queued one, (index, stamp, cause) (frame loop only)
+        self._dropped: list[tuple[int, int, str]] = []
         self._error: BaseException | None = None
         self._closed = False
         self._thread = threading.Thread(target=self._work, name="carpe-recorder", daemon=True)
@@ -478,7 +493,10 @@ class Recorder:
             self._queue.put_nowait(item)
             self._dropped.clear()
         except queue.Full:
-            self._dropped.append((result.frame.index, result.frame.stamp_ns))
+            frame = result.frame
+            first = frame.index - len(frame.skipped)
+            self._dropped.extend((first + back, stamp, "source") for back, stamp in enumerate(frame.skipped))
+            self._dropped.append((frame.index, frame.stamp_ns, "recorder"))
 
     def _work(self) -> None:
         while True:
@@ -489,8 +507,8 @@ class Recorder:
                 continue  # keep draining so that the frame loop never blocks on a dead writer
             result, dropped = item
             try:
-                for index, stamp in dropped:
-                    self.writer.write_dropped(index, stamp)
+                for index, stamp, cause in dropped:
+                    self.writer.write_dropped(index, stamp, cause)
                 self.writer.write_frame(result)
             except BaseException as error:  # reported to the frame loop by record() / close()
                 self._error = error
@@ -515,8 +533,8 @@ class Recorder:
         self._thread.join()
         self._raise_if_failed()
         try:
-            for index, stamp in self._dropped:
-                self.writer.write_dropped(index, stamp)
+            for index, stamp, cause in self._dropped:
+                self.writer.write_dropped(index, stamp, cause)
             return self.writer.close(ended)
         except OSError as error:
             self._error = error

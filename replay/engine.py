@@ -27,6 +27,7 @@ import tempfile
 from collections.abc import Callable, Iterator
 from contextlib import ExitStack
 from dataclasses import dataclass, field
+from functools import cached_property
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, Protocol
 
@@ -51,7 +52,7 @@ from carpe.pipeline import COMPUTE, FrameResult, Pipeline
 from carpe.reid.carpe_id import NO_FACES, CarpeId
 from carpe.reid.head import one_blas_thread
 from carpe.swap import WeightSwap
-from carpe.targets import parse_target
+from carpe.targets import TargetSwitch, parse_target
 from carpe.types import Decision, Detections, Faces, Frame
 from recorder import codec
 from recorder.format import (
@@ -64,6 +65,7 @@ from recorder.format import (
     TOPIC_RAW_IMAGE,
     TOPIC_STATE,
     TOPIC_SWAP,
+    TOPIC_SWITCH,
     TOPIC_TRACKS,
 )
 from recorder.session import Session, decode_image, message_class, open_session
@@ -355,9 +357,19 @@ class Replay:
             return None
         return f"recorded on {recorded.describe()}; replayed on {here.describe()}"
 
+    @cached_property
+    def switches(self) -> dict[int, TargetSwitch]:
+        """The recorded live target switches this replay makes at their frames: none when --target names another
+        target (it is followed throughout)."""
+        return {} if self.target_changed else self.session.switches()
+
     def describe(self) -> str:
         """The plan, with a range how it starts, and re-embedding on another CPU, that the embeddings may differ."""
         text = self._describe_plan()
+        if self.switches:
+            text += f"; the {len(self.switches)} recorded target switch(es) made at their frames"
+        elif self.target_changed and self.session.count(TOPIC_SWITCH):
+            text += f"; the recording's {self.session.count(TOPIC_SWITCH)} target switch(es) not made (--target)"
         if self.other_cpu is not None:
             text += (
                 f"\n  embeddings are recomputed on another CPU and may differ from the recording's: {self.other_cpu}"
@@ -545,7 +557,8 @@ class Replay:
             embeddings = codec.embeddings_from_pb(bundle[TOPIC_EMBEDDINGS]) if start >= 3 else None
             faces = self._faces(bundle, pipeline)
             swap = adapter.poll(index) if adapter is not None else swaps.get(index)
-            result = pipeline.process(frame, detections, tracks, embeddings, faces, swap=swap)
+            switch = self.switches.get(index)
+            result = pipeline.process(frame, detections, tracks, embeddings, faces, swap=swap, switch=switch)
             if adapter is not None:
                 adapter.observe(result)
             reported_any = reported_any or reported
@@ -562,6 +575,9 @@ class Replay:
     def _restore(self, pipeline: Pipeline, origin: _Snapshot, swaps: dict[int, WeightSwap]) -> None:
         """The follower's state after `origin.frame`, and the weights in force then (the last recorded swap at or
         before it: its re-calibration is in the snapshot already, its weights go to an extractor that runs)."""
+        made = [self.switches[frame] for frame in sorted(self.switches) if frame <= origin.frame]
+        if made:  # the target in force then; the snapshot holds the state of following it
+            pipeline.retarget(made[-1], made[-1].frame)
         pipeline.follower.state, pipeline.follower.selected = codec.state_from_pb(origin.message)
         in_force = [swaps[frame] for frame in sorted(swaps) if frame <= origin.frame]
         if in_force and "extractor" in pipeline.__dict__:  # loaded: this replay computes the embeddings
@@ -589,6 +605,8 @@ class Replay:
             swap = swaps.get(index)
             if swap is not None and swap.recalibration is not None:
                 baseline.state = CarpeId.recalibrate(baseline.state, swap.recalibration)
+            if index in self.switches:
+                baseline.retarget(self.switches[index].target)
             tracks = codec.tracks_from_pb(bundle[TOPIC_TRACKS])
             faces = self._faces(bundle, pipeline)
             evidence = NO_FACES if faces is None else face_evidence(faces, tracks, pipeline.target_name)

@@ -203,14 +203,28 @@ class LearnedHead(_message.Message):
     def __init__(self, dim: _Optional[int] = ..., pos_short: _Optional[bytes] = ..., neg_short: _Optional[bytes] = ..., pos_long: _Optional[bytes] = ..., neg_long: _Optional[bytes] = ..., pos_seen: _Optional[int] = ..., neg_seen: _Optional[int] = ..., weights: _Optional[bytes] = ...) -> None: ...
 
 class DroppedFrame(_message.Message):
-    __slots__ = ("frame", "stamp_ns", "queue_size")
+    __slots__ = ("frame", "stamp_ns", "queue_size", "cause")
     FRAME_FIELD_NUMBER: _ClassVar[int]
     STAMP_NS_FIELD_NUMBER: _ClassVar[int]
     QUEUE_SIZE_FIELD_NUMBER: _ClassVar[int]
+    CAUSE_FIELD_NUMBER: _ClassVar[int]
     frame: int
     stamp_ns: int
     queue_size: int
-    def __init__(self, frame: _Optional[int] = ..., stamp_ns: _Optional[int] = ..., queue_size: _Optional[int] = ...) -> None: ...
+    cause: str
+    def __init__(self, frame: _Optional[int] = ..., stamp_ns: _Optional[int] = ..., queue_size: _Optional[int] = ..., cause: _Optional[str] = ...) -> None: ...
+
+class TargetSwitch(_message.Message):
+    __slots__ = ("frame", "stamp_ns", "target", "origin")
+    FRAME_FIELD_NUMBER: _ClassVar[int]
+    STAMP_NS_FIELD_NUMBER: _ClassVar[int]
+    TARGET_FIELD_NUMBER: _ClassVar[int]
+    ORIGIN_FIELD_NUMBER: _ClassVar[int]
+    frame: int
+    stamp_ns: int
+    target: str
+    origin: str
+    def __init__(self, frame: _Optional[int] = ..., stamp_ns: _Optional[int] = ..., target: _Optional[str] = ..., origin: _Optional[str] = ...) -> None: ...
 
 class WeightSwap(_message.Message):
     __slots__ = ("frame", "stamp_ns", "weights_sha256", "attachment", "round", "steps", "loss", "targets", "distractors", "trained_until", "mu", "var", "mu_d", "var_d", "lambda_d", "looks")
