@@ -30,7 +30,8 @@ from ros2node.messages import CompressedImage, Image, ros_type_of
 IMAGE_CLASSES = {ros_type_of(cls): cls for cls in (Image, CompressedImage)}
 _POLL_S = 0.1  # how often a wait looks at stop() (Ctrl-C) and its deadline
 _FPS_PROBE_S = 2.0  # how long the source waits for a second frame to measure the frame rate (no --fps given)
-DEFAULT_FPS = 30.0  # the nominal rate when the topic gives a single frame in _FPS_PROBE_S (as a camera index does)
+DEFAULT_FPS = 30.0
+_BACKLOG = 4  # every-frame mode: samples taken off DDS ahead of the frame loop  # the nominal rate when the topic gives a single frame in _FPS_PROBE_S (as a camera index does)
 SPEC_PREFIX = "ros2:"
 
 
@@ -108,12 +109,14 @@ class Ros2CameraSource:
         self._inbox: deque[_Sample] = deque()
         self._arrived = threading.Condition()
         self._received = 0  # samples taken off the topic (the next one's index)
-        self._thread: threading.Thread | None = None
-        if not every_frame:
-            self._thread = threading.Thread(target=self._drain, name="carpe-ros2-camera", daemon=True)
-            self._thread.start()
-        first = self._first_samples(fps)
-        image = self._decode(first[0])
+        self._thread = threading.Thread(target=self._drain, name="carpe-ros2-camera", daemon=True)
+        self._thread.start()
+        try:
+            first = self._first_samples(fps)
+            image = self._decode(first[0])
+        except BaseException:
+            self.stop()
+            raise
         self.frame_id = str(first[0].message.header.frame_id)
         self.fps = float(fps) if fps is not None else self._fps_of(first)
         qos = "reliable" if (reliable or every_frame) else "sensor data (best effort)"
@@ -175,15 +178,12 @@ class Ros2CameraSource:
 
     def _peek(self, count: int, seconds: float) -> list[_Sample]:
         deadline = None if seconds == 0 else time.monotonic() + seconds
-        while True:
-            with self._arrived:
-                if self.every_frame:
-                    self._take_into_inbox(count - len(self._inbox))
-                if len(self._inbox) >= count:
-                    return list(self._inbox)[:count]
+        with self._arrived:
+            while len(self._inbox) < count:
                 if self._stop.is_set() or (deadline is not None and time.monotonic() >= deadline):
-                    return list(self._inbox)
+                    break
                 self._arrived.wait(_POLL_S)
+            return list(self._inbox)[:count]
 
     def _fps_of(self, first: list[_Sample]) -> float:
         if len(first) < 2:
@@ -195,12 +195,6 @@ class Ros2CameraSource:
 
     # -- reading ---------------------------------------------------------------------------------------
 
-    def _take_into_inbox(self, wanted: int) -> None:
-        """Move up to `wanted` samples from DDS to the inbox (every-frame mode, under the condition's lock)."""
-        if wanted > 0:
-            for sample in self._reader.take(N=wanted):
-                self._accept(sample)
-
     def _accept(self, sample: Any) -> None:
         info = getattr(sample, "sample_info", None)
         if info is not None and not info.valid_data:
@@ -209,7 +203,9 @@ class Ros2CameraSource:
         self._inbox.append(_Sample(sample, int(stamp.sec) * 1_000_000_000 + int(stamp.nanosec)))
 
     def _drain(self) -> None:
-        """Newest-frame mode: take samples as they arrive; the inbox holds what the frame loop has not taken yet."""
+        """Take samples as they arrive. Newest-frame mode: the inbox holds what the frame loop has not taken yet (it
+        takes the newest). Every-frame mode: at most _BACKLOG; past that the samples stay in DDS (keep all), whose
+        flow control then holds the publisher back."""
         from cyclonedds.core import InstanceState, ReadCondition, SampleState, ViewState, WaitSet
         from cyclonedds.util import duration
 
@@ -217,8 +213,13 @@ class Ros2CameraSource:
         waitset = WaitSet(self.participant)
         waitset.attach(condition)
         while not self._stop.is_set():
+            room = _BACKLOG - len(self._inbox) if self.every_frame else 64
+            if room <= 0:
+                with self._arrived:
+                    self._arrived.wait(_POLL_S)  # the frame loop notifies when it takes one
+                continue
             waitset.wait(duration(seconds=_POLL_S))
-            samples = self._reader.take(N=64)
+            samples = self._reader.take(N=room)
             if samples:
                 with self._arrived:
                     for sample in samples:
@@ -238,8 +239,6 @@ class Ros2CameraSource:
         deadline = None if self.wait_s == 0 else time.monotonic() + self.wait_s
         with self._arrived:
             while True:
-                if self.every_frame:
-                    self._take_into_inbox(1)
                 if self._inbox:
                     break
                 if self._stop.is_set():
@@ -251,6 +250,7 @@ class Ros2CameraSource:
                 self._arrived.wait(_POLL_S)
             if self.every_frame:  # in order, none skipped
                 pending = [self._inbox.popleft()]
+                self._arrived.notify_all()  # room for the reader thread
             else:  # the newest; the others were replaced by it
                 pending = list(self._inbox)
                 self._inbox.clear()
@@ -269,6 +269,5 @@ class Ros2CameraSource:
     def stop(self) -> None:
         """End the frames now (Ctrl-C): a wait returns within a tenth of a second."""
         self._stop.set()
-        if self._thread is not None:
+        if self._thread.is_alive():
             self._thread.join()
-            self._thread = None

@@ -113,8 +113,13 @@ def ros2() -> None:
 )
 @click.option("--ns", "namespace", default="/carpe", show_default=True, help="carpe's namespace, for --window.")
 @click.option("--max-frames", type=click.IntRange(min=1), default=None, help="Stop after this many frames.")
+@click.option(
+    "--preload",
+    is_flag=True,
+    help="Decode every frame first (the player then costs what a camera driver does: DDS only; for measuring).",
+)
 @one_line_errors
-def ros2_play(source, topic, fps, reliable, compressed, stamps, frame_id, window, namespace, max_frames):
+def ros2_play(source, topic, fps, reliable, compressed, stamps, frame_id, window, namespace, max_frames, preload):
     """Publish SOURCE (a video, an image sequence, a bag) as a ROS 2 camera topic."""
     from carpe.sources import open_source
     from ros2node.player import play

@@ -77,10 +77,15 @@ class _Decided:
         self._thread.start()
 
     def _work(self) -> None:
+        from cyclonedds.core import InstanceState, ReadCondition, SampleState, ViewState, WaitSet
+        from cyclonedds.util import duration
+
+        waitset = WaitSet(self._reader.participant)
+        waitset.attach(ReadCondition(self._reader, SampleState.Any | ViewState.Any | InstanceState.Any))
         while not self._stop.is_set():
+            waitset.wait(duration(milliseconds=100))
             samples = self._reader.take(N=100)
             if not samples:
-                time.sleep(0.002)
                 continue
             with self._changed:
                 for sample in samples:
@@ -116,10 +121,13 @@ def play(
     namespace: str = "/carpe",
     max_frames: int | None = None,
     wait_reader_s: float = 30.0,
+    preload: bool = False,
     participant: Any = None,
     on_sent: Callable[[int, int], None] | None = None,
 ) -> PlaySummary:
-    """Publish `source`'s frames on `topic` (see the module docstring). `on_sent(index, stamp_ns)` after each."""
+    """Publish `source`'s frames on `topic` (see the module docstring). `on_sent(index, stamp_ns)` after each.
+    `preload`: decode every frame (and encode it, compressed) before the first is sent, so that the player's own
+    work is only DDS's, as a camera driver's is (for measuring carpe, not the video decoder)."""
     from cyclonedds.domain import DomainParticipant
     from cyclonedds.pub import DataWriter
     from cyclonedds.topic import Topic
@@ -136,10 +144,14 @@ def play(
     try:
         if not _wait(lambda: len(writer.get_matched_subscriptions()) > 0, wait_reader_s):
             raise UsageError(f"{topic}: no reader within {wait_reader_s:g} s")
+        frames = source if max_frames is None else itertools.islice(source, max_frames)
+        if preload:
+            frames = [(f, image_message(f.image, 0, frame_id, compressed)) for f in frames]
+        else:
+            frames = ((f, None) for f in frames)
         started = time.monotonic()
         sent_stamps: list[int] = []
-        frames = source if max_frames is None else itertools.islice(source, max_frames)
-        for index, frame in enumerate(frames):
+        for index, (frame, ready) in enumerate(frames):
             if decided is not None:  # hold back while `window` frames wait for carpe's decision
                 outstanding = lambda: sum(s > decided.newest_ns for s in sent_stamps[-window:]) < window  # noqa: E731
                 if not decided.wait_until(outstanding, 60.0):
@@ -147,7 +159,11 @@ def play(
             if rate and rate > 0:
                 _sleep_until(started + index / rate)
             stamp_ns = time.time_ns() if stamps == "now" else int(frame.stamp_ns)
-            writer.write(image_message(frame.image, stamp_ns, frame_id, compressed))
+            if ready is None:
+                writer.write(image_message(frame.image, stamp_ns, frame_id, compressed))
+            else:
+                ready.header.stamp = _stamp(stamp_ns)
+                writer.write(ready)
             sent_stamps.append(stamp_ns)
             summary.frames += 1
             if on_sent is not None:

@@ -1,6 +1,7 @@
 """The layering rule, read from the source: no module imports a layer above its own.
 
-carpe (the method, the live pipeline) < recorder (the session format) < replay < adapt. Every import counts,
+carpe (the method, the live pipeline) < recorder (the session format) < ros2node (a ROS 2 robot's topics) < replay
+< adapt. Every import counts,
 the lazy ones inside functions included; a higher layer reaches a lower one's command line only through the
 entry points in pyproject.toml.
 """
@@ -14,7 +15,7 @@ from pathlib import Path
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
-LAYERS = ("carpe", "recorder", "replay", "adapt")  # lowest first
+LAYERS = ("carpe", "recorder", "ros2node", "replay", "adapt")  # lowest first
 
 
 def imported_modules(path: Path) -> list[tuple[int, str]]:

@@ -328,7 +328,7 @@ def test_a_bug_is_not_reported_as_a_bad_bag(tmp_path, monkeypatch):
         def broken(*args, error=error):
             raise error
 
-        monkeypatch.setattr(ros2, "_to_bgr", broken)
+        monkeypatch.setattr(ros2, "image_to_bgr", broken)
         with pytest.raises(type(error), match="bug"):
             RosBagSource(tmp_path / "good")
 
