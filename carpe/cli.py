@@ -174,7 +174,7 @@ def main() -> None:
     "target_text",
     default="auto",
     show_default=True,
-    help="Whom to follow: a MOT ID, auto, face:NAME or box:X,Y,W,H@FRAME.",
+    help="Whom to follow: a MOT ID, auto, face:NAME, box:X,Y,W,H@FRAME or point:X,Y@FRAME.",
 )
 @click.option("--config", "config_path", type=click.Path(dir_okay=False), help="Pipeline config (TOML).")
 @click.option(
@@ -212,7 +212,15 @@ def run(
     **extension_values,
 ):
     """Run the live pipeline on SOURCE: a video file, an image-sequence folder, a camera index, or any source kind
-    a layer registers (a ROS 2 bag, a LeRobot dataset folder)."""
+    a layer registers (a ROS 1/2 bag, a LeRobot dataset folder, a live ROS 2 topic `ros2:/camera/image_raw`).
+
+    \b
+    On a ROS 2 robot (no ROS installation needed: carpe speaks DDS itself): the same ROS_DOMAIN_ID and network as
+    the robot; `carpe ros2 topics` lists what is published. The decisions go out under --ros2-ns (/carpe):
+    target_pose (geometry_msgs/PoseStamped, only while the target is reported with a position), tracks
+    (vision_msgs/Detection2DArray, class_id "target" marks it), target_present (std_msgs/Bool, every frame);
+    select_target (std_msgs/String, a --target spec) and select_point (geometry_msgs/PointStamped, an image pixel)
+    switch the target live. On the robot: `ros2 topic echo /carpe/target_pose`."""
     from carpe.runner import run_pipeline
     from carpe.sources import open_source
 

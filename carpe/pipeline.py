@@ -10,7 +10,7 @@ import queue
 import threading
 import time
 from collections import defaultdict, deque
-from collections.abc import Iterable, Iterator
+from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass, replace
 from functools import cached_property
 from pathlib import Path
@@ -93,7 +93,9 @@ class Follower:
         held = [tracks for _, tracks in self.recent if tracks.frame_index >= target.frame]
         if not held or held[0].frame_index != target.frame:
             first = self.recent[0][1].frame_index
-            self.pick_failure = f"--target {target}: frame {target.frame} is not among the last frames held ({first} on)"
+            self.pick_failure = (
+                f"--target {target}: frame {target.frame} is not among the last frames held ({first} on)"
+            )
             return
         for tracks in held:
             chosen = self._resolve(tracks)
@@ -252,13 +254,17 @@ class Pipeline:
             files.update(self.face_recognizer.encoder.model_files)
         return files
 
-    def frames_with_detections(self, frames: Iterable[Frame]) -> Iterator[tuple[Frame, Detections]]:
-        """(frame, detections) pairs; with detector.prefetch the detector runs one frame ahead in a thread."""
+    def frames_with_detections(
+        self, frames: Iterable[Frame], stop_input: Callable[[], None] | None = None
+    ) -> Iterator[tuple[Frame, Detections]]:
+        """(frame, detections) pairs; with detector.prefetch the detector runs one frame ahead in a thread.
+        `stop_input`: what makes `frames` return when it waits for a frame (a live source's stop), called when the
+        consumer stops early (Ctrl-C), so that the thread ends."""
         if not self.config.detector.prefetch:
             for frame in frames:
                 yield frame, self._timed_detect(frame)
             return
-        yield from prefetched(frames, self._timed_detect, depth=2)
+        yield from prefetched(frames, self._timed_detect, depth=2, stop_input=stop_input)
 
     def _timed_detect(self, frame: Frame) -> Detections:
         start = time.perf_counter()  # timing for the benchmark only; never read by a decision
@@ -384,11 +390,12 @@ class Pipeline:
         return {stage: float(np.median(values) * 1000.0) for stage, values in self.timings.items() if values}
 
 
-def prefetched(items: Iterable, work, depth: int = 2) -> Iterator[tuple]:
+def prefetched(items: Iterable, work, depth: int = 2, stop_input: Callable[[], None] | None = None) -> Iterator[tuple]:
     """Yield (item, work(item)) in order, computing work() for the next items in a background thread.
 
     Order is preserved and every item is processed exactly once, so the results are those of a plain loop.
-    An exception in the worker is re-raised in the consumer.
+    An exception in the worker is re-raised in the consumer. When the consumer stops early, `stop_input()` is
+    called before the worker is joined (an `items` that waits for its next item must then return).
     """
     results: queue.Queue = queue.Queue(maxsize=depth)
     stop = threading.Event()
@@ -408,7 +415,12 @@ def prefetched(items: Iterable, work, depth: int = 2) -> Iterator[tuple]:
     thread.start()
     try:
         while True:
-            entry = results.get()
+            try:
+                # in slices: a signal delivered to another thread (a DDS library's) does not wake a blocked wait, and
+                # Python runs its handler (Ctrl-C) only when this thread runs
+                entry = results.get(timeout=0.1)
+            except queue.Empty:
+                continue
             if entry is done:
                 return
             if isinstance(entry, BaseException):
@@ -416,6 +428,8 @@ def prefetched(items: Iterable, work, depth: int = 2) -> Iterator[tuple]:
             yield entry
     finally:
         stop.set()
+        if stop_input is not None and thread.is_alive():
+            stop_input()
         while thread.is_alive():  # unblock a worker waiting on a full queue, then let it finish
             try:
                 results.get(timeout=0.05)

@@ -183,7 +183,7 @@ def run_pipeline(
         bar = stack.enter_context(tqdm(total=total, unit="frame", disable=not progress, desc="carpe run"))
         frames = source if max_frames is None else itertools.islice(source, max_frames)
         started = time.perf_counter()  # throughput report only
-        detected = pipeline.frames_with_detections(frames)
+        detected = pipeline.frames_with_detections(frames, stop_input=getattr(source, "stop", None))
         try:
             for frame, detections in detected:
                 begin = time.perf_counter()  # latency report only

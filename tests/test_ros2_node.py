@@ -253,13 +253,13 @@ def test_a_publisher_that_stops_ends_the_run_cleanly_and_the_session_replays(tmp
         "--record",
         str(tmp_path / "s.mcap"),
     )
-    player = _play(domain, "--reliable", "--stamps", "source", "--window", "2", "--fps", "0", "--max-frames", "15")
-    assert _finish(player)[0] == 0
+    play = ("--reliable", "--stamps", "source", "--window", "2", "--fps", "0", "--max-frames", "15", "--compressed")
+    assert _finish(_play(domain, *play))[0] == 0
     code, out, err = _finish(run)
     assert code == 0, err[-2000:]
-    assert "15 frames at 10 fps" in out
+    assert "ros2:/cam/image (sensor_msgs/msg/CompressedImage" in out and "15 frames at 10 fps" in out
     assert "the source ended: no frame on ros2:/cam/image for 3 s after frame 14 (its publisher stopped?)" in out
-    assert open_session(tmp_path / "s.mcap").metadata["carpe.recording"]["ended"].startswith("no frame on ros2:")
+    assert open_session(tmp_path / "s.mcap").recording["ended"].startswith("no frame on ros2:")
     assert Replay(tmp_path / "s.mcap").run(verify=True).verified
 
 
@@ -325,4 +325,21 @@ def test_the_target_is_switched_live_from_the_select_topics_and_a_replay_makes_t
         reported = [f for f in frames_on if decisions[f]["box"] is not None]
         on = [f for f in reported if box_iou(np.asarray(gt[f]), np.asarray([decisions[f]["box"]]))[0] >= 0.5]
         assert len(on) >= 0.95 * len(reported) and len(reported) >= 0.8 * len(frames_on)
+    assert Replay(tmp_path / "s.mcap").run(verify=True).verified
+
+
+@needs_pets
+def test_ctrl_c_while_the_camera_is_silent_ends_the_run_at_once_with_every_output_closed(tmp_path):
+    domain = next(_domains)
+    outputs = ["--record", str(tmp_path / "s.mcap"), "--decisions", str(tmp_path / "d.jsonl")]
+    run = _carpe(domain, "run", "ros2:/cam/image", "--ros2-every-frame", "--fps", "10", "--ros2-wait", "0", *outputs)
+    play = ("--reliable", "--stamps", "source", "--window", "2", "--fps", "0", "--max-frames", "12")
+    assert _finish(_play(domain, *play))[0] == 0  # every frame decided: carpe now waits for one that never comes
+    stopped = time.monotonic()
+    run.send_signal(signal.SIGINT)
+    code, out, err = _finish(run, timeout=30)
+    assert code == 130 and time.monotonic() - stopped < 10, err[-2000:]
+    assert "12 frames at 10 fps (interrupted" in out
+    assert open_session(tmp_path / "s.mcap").recording["ended"] == "stopped by SIGINT"
+    assert len((tmp_path / "d.jsonl").read_text().splitlines()) == 12
     assert Replay(tmp_path / "s.mcap").run(verify=True).verified
