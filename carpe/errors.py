@@ -29,3 +29,18 @@ class ModelError(CarpeError, RuntimeError):
 
 class EnvironmentProblem(CarpeError):
     """The machine cannot do what is asked: an unwritable folder, a full disk, a camera that does not open."""
+
+
+class OutputError(UsageError):
+    """An output cannot be written as asked: it exists (without --overwrite), or its folder is missing or read-only.
+    Checked before any work starts (carpe.files.check_output)."""
+
+
+# Exit statuses of every command (the README's table; `carpe --help` says them too).
+EXIT_OK = 0  # done, and what was asked holds
+EXIT_ERROR = 1  # refused or failed, one `Error: ...` line: a bad value, input or output, or the machine
+EXIT_USAGE = 2  # the command line itself (click): an unknown option, a missing argument
+EXIT_NOTHING = 3  # it ran to its end, but there is no result to trust: the target was never picked, no frame was done
+EXIT_DIFFERS = 4  # a check ran and failed: `--verify` found decisions that differ from the recording's
+EXIT_SIGINT = 130  # stopped by Ctrl-C; every output holds what was done until then
+EXIT_SIGTERM = 143  # stopped by SIGTERM, likewise

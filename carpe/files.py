@@ -92,3 +92,28 @@ def _sync_folder(folder: Path) -> None:
         os.fsync(descriptor)
     finally:
         os.close(descriptor)
+
+
+def check_output(path: str | Path | None, option: str, overwrite: bool, folder: bool = False) -> None:
+    """Before any work: `path` (an output of option `option`, e.g. "--decisions") can be written. One rule for every
+    command: an existing output is refused unless --overwrite (a folder: unless it is empty); the folder it goes in
+    must exist and be writable. Raises carpe.errors.OutputError with one line naming the option and the path."""
+    from carpe.errors import OutputError
+
+    if path is None:
+        return
+    out = Path(path)
+    if out.exists():
+        if folder and out.is_dir() and not any(out.iterdir()):
+            pass  # an empty folder counts as free
+        elif out.is_dir() and not folder:
+            raise OutputError(f"{option} {out}: is a folder")
+        elif not overwrite:
+            raise OutputError(f"{option} {out}: exists (pass --overwrite to replace it)")
+        elif folder:
+            raise OutputError(f"{option} {out}: a folder that is not empty is never replaced")
+    parent = out.parent if str(out.parent) else Path(".")
+    if not parent.is_dir():
+        raise OutputError(f"{option} {out}: its folder {parent} does not exist")
+    if not os.access(parent, os.W_OK | os.X_OK):
+        raise OutputError(f"{option} {out}: its folder {parent} is not writable")
