@@ -25,7 +25,7 @@ from typing import Any
 from carpe.sources import SourceError, SourceInfo
 from carpe.types import Frame
 from ros2node import wire
-from ros2node.messages import CompressedImage, Image, ros_type_of
+from ros2node.messages import CompressedImage, Image, nanoseconds_of, ros_type_of
 
 IMAGE_CLASSES = {ros_type_of(cls): cls for cls in (Image, CompressedImage)}
 _POLL_S = 0.1  # how often a wait looks at stop() (Ctrl-C) and its deadline
@@ -200,7 +200,7 @@ class Ros2CameraSource:
         if info is not None and not info.valid_data:
             return  # an instance's disposal or a writer going away, not a frame
         stamp = sample.header.stamp
-        self._inbox.append(_Sample(sample, int(stamp.sec) * 1_000_000_000 + int(stamp.nanosec)))
+        self._inbox.append(_Sample(sample, nanoseconds_of(stamp)))
 
     def _drain(self) -> None:
         """Take samples as they arrive. Newest-frame mode: the inbox holds what the frame loop has not taken yet (it

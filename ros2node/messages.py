@@ -360,3 +360,14 @@ def _uint8_sequences(cls: type) -> tuple[str, ...]:
         for name, (kind, detail) in field_definitions
         if kind in (Nodetype.SEQUENCE, Nodetype.ARRAY) and detail[0] == (Nodetype.BASE, ("uint8", 0))
     )
+
+
+def time_of(stamp_ns: int) -> Time:
+    """A stamp in nanoseconds as builtin_interfaces/Time."""
+    seconds, nanoseconds = divmod(int(stamp_ns), 1_000_000_000)
+    return Time(sec=seconds, nanosec=nanoseconds)
+
+
+def nanoseconds_of(stamp: Time) -> int:
+    """builtin_interfaces/Time in nanoseconds."""
+    return int(stamp.sec) * 1_000_000_000 + int(stamp.nanosec)

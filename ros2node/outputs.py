@@ -38,7 +38,7 @@ from ros2node.messages import (
     PoseStamped,
     PoseWithCovariance,
     Quaternion,
-    Time,
+    time_of,
 )
 
 DEFAULT_NAMESPACE = "/carpe"
@@ -77,11 +77,6 @@ def facing(point: tuple[float, float, float], optical: bool) -> Quaternion:
         return Quaternion(x=0.0, y=0.0, z=math.sin(yaw / 2), w=math.cos(yaw / 2))
     yaw = math.atan2(x, z)  # about +y (down): turning right from +z towards +x
     return Quaternion(x=0.0, y=math.sin(yaw / 2), z=0.0, w=math.cos(yaw / 2))
-
-
-def stamp_of(stamp_ns: int) -> Time:
-    seconds, nanoseconds = divmod(int(stamp_ns), 1_000_000_000)
-    return Time(sec=seconds, nanosec=nanoseconds)
 
 
 def tracks_message(result: FrameResult, header: Header) -> Detection2DArray:
@@ -156,7 +151,7 @@ class DecisionPublisher:
         self._present = writer("target_present", Bool)
 
     def record(self, result: FrameResult) -> None:
-        header = Header(stamp=stamp_of(result.frame.stamp_ns), frame_id=self.frame_id)
+        header = Header(stamp=time_of(result.frame.stamp_ns), frame_id=self.frame_id)
         self._tracks.write(tracks_message(result, header))
         pose = pose_message(result, header, self.camera)
         if pose is not None:

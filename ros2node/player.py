@@ -23,7 +23,7 @@ import numpy as np
 
 from carpe.errors import UsageError
 from ros2node import wire
-from ros2node.messages import CompressedImage, Detection2DArray, Header, Image, Time
+from ros2node.messages import CompressedImage, Detection2DArray, Header, Image, nanoseconds_of, time_of
 
 _POLL_S = 0.05
 
@@ -41,14 +41,9 @@ class PlaySummary:
         return f"published {self.frames} frames on {self.topic} in {self.seconds:.1f} s ({rate:.1f} frames/s){decided}"
 
 
-def _stamp(ns: int) -> Time:
-    seconds, nanoseconds = divmod(int(ns), 1_000_000_000)
-    return Time(sec=seconds, nanosec=nanoseconds)
-
-
 def image_message(image: np.ndarray, stamp_ns: int, frame_id: str, compressed: bool, quality: int = 90) -> Any:
     """A BGR frame as the message a camera driver publishes."""
-    header = Header(stamp=_stamp(stamp_ns), frame_id=frame_id)
+    header = Header(stamp=time_of(stamp_ns), frame_id=frame_id)
     if compressed:
         import cv2
 
@@ -90,7 +85,7 @@ class _Decided:
             with self._changed:
                 for sample in samples:
                     stamp = sample.header.stamp
-                    self.newest_ns = max(self.newest_ns, int(stamp.sec) * 1_000_000_000 + int(stamp.nanosec))
+                    self.newest_ns = max(self.newest_ns, nanoseconds_of(stamp))
                     self.count += 1
                 self._changed.notify_all()
 
@@ -162,7 +157,7 @@ def play(
             if ready is None:
                 writer.write(image_message(frame.image, stamp_ns, frame_id, compressed))
             else:
-                ready.header.stamp = _stamp(stamp_ns)
+                ready.header.stamp = time_of(stamp_ns)
                 writer.write(ready)
             sent_stamps.append(stamp_ns)
             summary.frames += 1

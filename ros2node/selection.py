@@ -19,7 +19,7 @@ from typing import Any
 from carpe.pipeline import Pipeline
 from carpe.targets import TargetError, TargetSpec, TargetSwitch, parse_target
 from ros2node import wire
-from ros2node.messages import PointStamped, String
+from ros2node.messages import PointStamped, String, nanoseconds_of
 
 
 def _stderr(line: str) -> None:
@@ -86,7 +86,7 @@ class TargetSelection:
             self.log(f"{self.point_topic}: ignored: {error}")
             return None
         stamp = message.header.stamp
-        return spec, self.pipeline.follower.frame_of_stamp(int(stamp.sec) * 1_000_000_000 + int(stamp.nanosec))
+        return spec, self.pipeline.follower.frame_of_stamp(nanoseconds_of(stamp))
 
     def _tell_pick_failure(self) -> None:
         """A switched-to target that could not be picked is said once (the run goes on with no target)."""

@@ -67,6 +67,17 @@ def _play(domain: int, *args: str) -> subprocess.Popen:
     return _carpe(domain, "ros2", "play", str(PETS_VIDEO), "--topic", "/cam/image", *args)
 
 
+def _play_paced(domain: int, frames: int, *args: str) -> subprocess.Popen:
+    """PETS, reliable, with its own stamps, never more than two frames ahead of carpe's decisions."""
+    paced = ("--reliable", "--stamps", "source", "--window", "2", "--fps", "0", "--max-frames", str(frames))
+    return _play(domain, *paced, *args)
+
+
+def _run_topic(domain: int, *args: str) -> subprocess.Popen:
+    """`carpe run` on /cam/image, every frame in order, at PETS' rate."""
+    return _carpe(domain, "run", "ros2:/cam/image", "--ros2-every-frame", "--fps", "10", "--quiet", *args)
+
+
 def _listen(domain: int, out: Path, *selections: str) -> subprocess.Popen:
     command = [sys.executable, str(LISTENER), "/carpe", str(out), *selections]
     listener = subprocess.Popen(command, env=_env(domain), cwd=ROOT, stdout=subprocess.PIPE, text=True)
@@ -134,27 +145,10 @@ def topic_run(tmp_path_factory):
     folder = tmp_path_factory.mktemp("ros2")
     domain = next(_domains)
     listener = _listen(domain, folder / "wire.jsonl")
-    run = _carpe(
-        domain,
-        "run",
-        "ros2:/cam/image",
-        "--ros2-every-frame",
-        "--fps",
-        "10",
-        "--target",
-        PETS_TARGET,
-        *[a for key in CAMERA for a in ("--set", key)],
-        "--max-frames",
-        str(FRAMES),
-        "--quiet",
-        "--decisions",
-        str(folder / "decisions.jsonl"),
-        "--record",
-        str(folder / "session.mcap"),
-    )
-    player = _play(
-        domain, "--reliable", "--stamps", "source", "--window", "2", "--fps", "0", "--max-frames", str(FRAMES)
-    )
+    settings = [a for key in CAMERA for a in ("--set", key)]
+    outputs = ["--decisions", str(folder / "decisions.jsonl"), "--record", str(folder / "session.mcap")]
+    run = _run_topic(domain, "--target", PETS_TARGET, *settings, "--max-frames", str(FRAMES), *outputs)
+    player = _play_paced(domain, FRAMES)
     code, out, err = _finish(run)
     assert code == 0, err[-3000:]
     assert _finish(player)[0] == 0
@@ -240,21 +234,8 @@ def test_a_topic_of_another_type_is_refused_with_its_type():
 @needs_pets
 def test_a_publisher_that_stops_ends_the_run_cleanly_and_the_session_replays(tmp_path):
     domain = next(_domains)
-    run = _carpe(
-        domain,
-        "run",
-        "ros2:/cam/image",
-        "--ros2-every-frame",
-        "--fps",
-        "10",
-        "--ros2-wait",
-        "3",
-        "--quiet",
-        "--record",
-        str(tmp_path / "s.mcap"),
-    )
-    play = ("--reliable", "--stamps", "source", "--window", "2", "--fps", "0", "--max-frames", "15", "--compressed")
-    assert _finish(_play(domain, *play))[0] == 0
+    run = _run_topic(domain, "--ros2-wait", "3", "--record", str(tmp_path / "s.mcap"))
+    assert _finish(_play_paced(domain, 15, "--compressed"))[0] == 0
     code, out, err = _finish(run)
     assert code == 0, err[-2000:]
     assert "ros2:/cam/image (sensor_msgs/msg/CompressedImage" in out and "15 frames at 10 fps" in out
@@ -288,26 +269,9 @@ def test_the_target_is_switched_live_from_the_select_topics_and_a_replay_makes_t
     # saw them; they have moved on since); once frame 71 is, a click on gt person 13 in the image of frame 70
     selections = ("41=box:oops", "41=box:573,235,31,98@40", "71=click:605,260@70")
     listener = _listen(domain, tmp_path / "wire.jsonl", *selections)
-    run = _carpe(
-        domain,
-        "run",
-        "ros2:/cam/image",
-        "--ros2-every-frame",
-        "--fps",
-        "10",
-        "--target",
-        PETS_TARGET,
-        "--max-frames",
-        str(frames),
-        "--quiet",
-        "--decisions",
-        str(tmp_path / "d.jsonl"),
-        "--record",
-        str(tmp_path / "s.mcap"),
-    )
-    player = _play(
-        domain, "--reliable", "--stamps", "source", "--window", "2", "--fps", "0", "--max-frames", str(frames)
-    )
+    outputs = ["--decisions", str(tmp_path / "d.jsonl"), "--record", str(tmp_path / "s.mcap")]
+    run = _run_topic(domain, "--target", PETS_TARGET, "--max-frames", str(frames), *outputs)
+    player = _play_paced(domain, frames)
     code, out, err = _finish(run)
     assert code == 0, err[-3000:]
     _finish(player)
@@ -332,9 +296,8 @@ def test_the_target_is_switched_live_from_the_select_topics_and_a_replay_makes_t
 def test_ctrl_c_while_the_camera_is_silent_ends_the_run_at_once_with_every_output_closed(tmp_path):
     domain = next(_domains)
     outputs = ["--record", str(tmp_path / "s.mcap"), "--decisions", str(tmp_path / "d.jsonl")]
-    run = _carpe(domain, "run", "ros2:/cam/image", "--ros2-every-frame", "--fps", "10", "--ros2-wait", "0", *outputs)
-    play = ("--reliable", "--stamps", "source", "--window", "2", "--fps", "0", "--max-frames", "12")
-    assert _finish(_play(domain, *play))[0] == 0  # every frame decided: carpe now waits for one that never comes
+    run = _run_topic(domain, "--ros2-wait", "0", *outputs)
+    assert _finish(_play_paced(domain, 12))[0] == 0  # every frame decided: carpe now waits for one that never comes
     stopped = time.monotonic()
     run.send_signal(signal.SIGINT)
     code, out, err = _finish(run, timeout=30)
