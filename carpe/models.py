@@ -1,7 +1,7 @@
 """Model store: a registry of the pretrained files carpe uses, resolved by name and checked by sha256.
 
 Resolution order for a file name:
-  1. the folder named by the CARPE_MODELS environment variable,
+  1. the folder named by the CARPE_MODELS environment variable (one that is not a folder is an error),
   2. the cache folder (CARPE_CACHE, default ~/.cache/carpe/models), where `carpe models pull` stores,
   3. a `shared/models` folder beside the project checkout or the working directory, when present,
   4. a download from the registry URL (only by `carpe models pull` or `resolve(download=True)`).
@@ -197,11 +197,26 @@ def preferring(folder: str | Path) -> Iterator[None]:
         _PREFERRED.remove(Path(folder))
 
 
+def named_models_dir() -> Path | None:
+    """The folder CARPE_MODELS names (None when unset). One that is not a folder is an error: searching on past it
+    would resolve the models from another folder than the one asked for, in silence."""
+    value = os.environ.get("CARPE_MODELS")
+    if not value:
+        return None
+    folder = Path(value)
+    if not folder.is_dir():
+        raise ModelError(
+            f"CARPE_MODELS={value}: not a folder; point it at the folder that holds the model files, or unset it"
+        )
+    return folder
+
+
 def search_dirs() -> list[Path]:
     """Folders searched for model files, in order (see module docstring)."""
     dirs: list[Path] = list(_PREFERRED)
-    if os.environ.get("CARPE_MODELS"):
-        dirs.append(Path(os.environ["CARPE_MODELS"]))
+    named = named_models_dir()
+    if named is not None:
+        dirs.append(named)
     dirs.append(cache_dir())
     project_root = Path(__file__).resolve().parent.parent
     for base in (project_root, Path.cwd()):

@@ -8,6 +8,7 @@ from pathlib import Path
 import pytest
 
 from carpe.config import (
+    AT_LEAST_ONE,
     PAPER_REID,
     SETTING_STAGES,
     ConfigError,
@@ -85,13 +86,13 @@ def undeclared_stages(config: type) -> list[str]:
 
 
 def test_every_setting_declares_the_stage_it_changes():
-    """The replay planner starts at the stage a setting declares (`setting(default, stage)`): a new setting must say
-    which stage it changes, a new faces.* one whether faces are found again or only re-matched."""
-    assert undeclared_stages(PipelineConfig) == [], "declare each with carpe.config.setting(default, stage)"
+    """The replay planner starts at the stage a setting declares (`setting(default, stage, domain)`): a new setting
+    must say which stage it changes, a new faces.* one whether faces are found again or only re-matched."""
+    assert undeclared_stages(PipelineConfig) == [], "declare each with carpe.config.setting(default, stage, domain)"
 
     @dataclasses.dataclass(frozen=True)
     class Section:
-        declared: int = setting(1, "tracker")
+        declared: int = setting(1, "tracker", AT_LEAST_ONE)
         plain: int = 2  # no stage: the check names it
 
     @dataclasses.dataclass(frozen=True)
@@ -101,7 +102,7 @@ def test_every_setting_declares_the_stage_it_changes():
     assert undeclared_stages(Config) == ["section.plain"]
     assert stage_of_setting("faces.tolerance") == "face-matching" and stage_of_setting("record.compression") == "none"
     with pytest.raises(ValueError, match="expected one of"):
-        setting(1, "decisions")
+        setting(1, "decisions", AT_LEAST_ONE)
     with pytest.raises(ConfigError, match="unknown key 'nope'"):
         stage_of_setting("reid.nope")
 

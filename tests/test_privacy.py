@@ -130,7 +130,7 @@ def test_blur_region_changes_only_its_region() -> None:
 def test_blur_faces_is_validated() -> None:
     assert RecordConfig().blur_faces == "none"  # today's recordings, unchanged
     assert load_config(overrides=["record.blur_faces=bystanders"]).record.blur_faces == "bystanders"
-    with pytest.raises(ConfigError, match=r"record.blur_faces: expected one of \['none', 'bystanders', 'all'\]"):
+    with pytest.raises(ConfigError, match="record.blur_faces must be one of none, bystanders, all"):
         RecordConfig(blur_faces="faces")
     assert face_blur(RecordConfig()) is None
 

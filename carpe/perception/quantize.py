@@ -17,11 +17,14 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import io
+import logging
 import os
+import re
 import sys
 import tempfile
 import warnings
 from collections.abc import Iterable, Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -180,18 +183,44 @@ def quantize_static_model(
         work = Path(folder)
         (work / "float.onnx").write_bytes(float_onnx)
         quant_pre_process(str(work / "float.onnx"), str(work / "prepared.onnx"))
-        quantize_static(
-            str(work / "prepared.onnx"),
-            str(work / "int8.onnx"),
-            Batches(),
-            quant_format=QuantFormat.QDQ,
-            per_channel=True,
-            activation_type=QuantType.QUInt8,
-            weight_type=QuantType.QInt8,
-            reduce_range=how.reduce_range,
-            nodes_to_exclude=keep_float(work / "prepared.onnx") if keep_float is not None else [],
-        )
+        with _quiet_norm_scale_axis():
+            quantize_static(
+                str(work / "prepared.onnx"),
+                str(work / "int8.onnx"),
+                Batches(),
+                quant_format=QuantFormat.QDQ,
+                per_channel=True,
+                activation_type=QuantType.QUInt8,
+                weight_type=QuantType.QInt8,
+                reduce_range=how.reduce_range,
+                nodes_to_exclude=keep_float(work / "prepared.onnx") if keep_float is not None else [],
+            )
         return (work / "int8.onnx").read_bytes()
+
+
+# onnxruntime's QDQ quantizer asks for a normalization's scale per channel along axis 1, the channel axis of its
+# N x C input. The scale of a BatchNormalization is 1-D (OSNet's fc.1, the BatchNorm1d after the last Linear: one
+# value per feature), so it has no axis 1: onnxruntime logs "Axis 1 is out-of-range for weight '...fc.1.weight'
+# with rank 1" on the root logger and quantizes that scale per tensor. Harmless: every int8 model of every recipe
+# was quantized so, the start-up check measures it (checked_agreement), and asking for axis 0 instead would change
+# the int8 bytes that recorded sessions name.
+NORM_SCALE_AXIS = re.compile(r"Axis 1 is out-of-range for weight '[^']*' with rank 1$")
+
+
+class _NormScaleAxisFilter(logging.Filter):
+    def filter(self, record: logging.LogRecord) -> bool:
+        return NORM_SCALE_AXIS.match(record.getMessage()) is None
+
+
+@contextmanager
+def _quiet_norm_scale_axis() -> Iterator[None]:
+    """The root logger without that one message (every other message as before), for the duration of a call."""
+    root, quiet = logging.getLogger(), _NormScaleAxisFilter()
+    root.addFilter(quiet)
+    try:
+        yield
+    finally:
+        root.removeFilter(quiet)
 
 
 @dataclass(frozen=True, eq=False)

@@ -26,7 +26,7 @@ import numpy as np
 
 from carpe.boxes import box_iou
 from carpe.config import ReidConfig
-from carpe.errors import InputError, UsageError
+from carpe.errors import InputError
 from carpe.reid import head as learned
 from carpe.reid import maths
 from carpe.reid.head import EMPTY_HEAD, HeadState
@@ -269,23 +269,7 @@ class CarpeId:
     """Algorithm 1 as `step(state, ids, boxes, vectors, faces) -> (state, outcome)`."""
 
     def __init__(self, config: ReidConfig) -> None:
-        if config.distance_scale not in ("std", "variance"):
-            raise UsageError(f"reid.distance_scale must be 'std' or 'variance', got {config.distance_scale!r}")
-        if config.threshold_scale not in ("std", "variance"):
-            raise UsageError(f"reid.threshold_scale must be 'std' or 'variance', got {config.threshold_scale!r}")
-        if config.target_distance not in ("own", "paper"):
-            raise UsageError(f"reid.target_distance must be 'own' or 'paper', got {config.target_distance!r}")
-        if config.sigma_floor <= 0:
-            raise UsageError("reid.sigma_floor must be > 0 (eq. 1 divides by sigma)")
-        if config.head_short < 1 or config.head_long < 0 or config.head_min_samples < 1:
-            raise UsageError("reid.head_short and reid.head_min_samples must be >= 1, reid.head_long >= 0")
-        if config.head_alpha <= 0:
-            raise UsageError("reid.head_alpha must be > 0 (the ridge system is singular without it)")
-        if config.head_drop_frames < 0 or config.sure_confirm_frames < 1:
-            raise UsageError("reid.head_drop_frames must be >= 0 (0 = off), reid.sure_confirm_frames >= 1")
-        if config.embed_others_every < 0:
-            raise UsageError("reid.embed_others_every must be >= 0 (0 = every track every frame)")
-        self.config = config
+        self.config = config  # its values were checked against their domains when it was built (carpe.config)
 
     # -- public API ---------------------------------------------------------------------------------
 
