@@ -354,7 +354,7 @@ def ensure_session(clip: Clip, spec: str, perception: Sequence[str] = (), ids: t
         for setting in [RECORD_ALL, *perception]:
             command += ["--set", setting]
         done = subprocess.run(command, cwd=ROOT, capture_output=True, text=True)
-        if done.returncode == 0:
+        if done.returncode in (0, 3):  # 3: never picked; the stage outputs recorded do not depend on the pick
             break
         temporary.unlink(missing_ok=True)
         output = done.stdout + done.stderr

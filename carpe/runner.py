@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import dataclasses
 import itertools
+import math
 import signal
 import threading
 import time
@@ -11,14 +13,13 @@ from contextlib import ExitStack, contextmanager
 from dataclasses import dataclass, field
 from typing import Any
 
-from tqdm import tqdm
-
 from carpe.config import load_config
 from carpe.decisions_io import DecisionsWriter
 from carpe.pipeline import FrameResult, Pipeline
+from carpe.progress import progress as progress_bar
 from carpe.sources import Source, SourceInfo, open_source
 from carpe.swap import describe_swaps
-from carpe.targets import TargetError, parse_target
+from carpe.targets import TargetError, TargetSpec, parse_target
 
 
 @dataclass
@@ -68,10 +69,70 @@ class RunSummary:
             lines.append(f"  adaptation: {describe_swaps(self.swaps)}")
         if self.recording is not None:
             lines.append(f"  {self.recording.describe()}")
-        if self.unpicked:
-            since = "since the last switch" if self.switches else "in any frame"
-            lines.append(f"  WARNING: the target was never picked, so no frame {since} has one: {self.unpicked}")
         return "\n".join(lines)
+
+    def warning(self) -> str:
+        """The line that says the run has no target to trust (for stderr), or "" when it has one."""
+        if self.unpicked:
+            since = " since the last switch" if self.switches else ""
+            return f"WARNING: the target was never picked, so no frame{since} has one: {self.unpicked}"
+        if self.frames == 0 and not self.interrupted:
+            return "WARNING: no frame was processed"
+        return ""
+
+    @property
+    def nothing_to_trust(self) -> bool:
+        """The run ended, but without a result: the target was never picked, or no frame was done (exit 3)."""
+        return bool(self.unpicked) or self.frames == 0
+
+    def to_json_dict(self) -> dict[str, Any]:
+        """What describe() says, as plain JSON values (`carpe run --json`)."""
+        by_source = {s: sum(1 for d in self.decisions if d["source"] == s) for s in ("mot", "face", "reid", "none")}
+        reports = _reports(self.recording)
+        return _finite(
+            {
+                "source": self.source,
+                "frames": self.frames,
+                "fps": self.fps,
+                "target_frames": sum(1 for d in self.decisions if d["target_id"] is not None),
+                "target_by_source": by_source,
+                "events": {k: v for k, v in sorted(self.events.items()) if k},
+                "latency_ms": dict(self.latency_ms),
+                "wall_s": self.wall_s,
+                "tracks_per_frame": self.tracks_per_frame,
+                "interrupted": self.interrupted,
+                "stopped_by": self.stopped_by or None,
+                "ended": self.ended or None,
+                "unpicked": self.unpicked or None,
+                "switches": [{"frame": f, "target": t, "origin": o} for f, t, o in self.switches],
+                "swaps": [{"frame": f, "weights_sha256": sha} for f, sha in self.swaps],
+                "recording": next((r for r in reports if "paths" in r), None),
+                "outputs": reports,
+            }
+        )
+
+
+def _reports(report: Any) -> list[dict[str, Any]]:
+    """The recorders' closing reports (a tee's parts one by one) as JSON objects: their fields and their line."""
+    if report is None:
+        return []
+    if hasattr(report, "reports"):  # recorder.tee.TeeReport
+        return [item for part in report.reports for item in _reports(part)]
+    fields = dataclasses.asdict(report) if dataclasses.is_dataclass(report) else {}
+    return [{"kind": type(report).__name__, **fields, "describe": report.describe()}]
+
+
+def _finite(value: Any) -> Any:
+    """`value` with paths as strings and NaN / infinities as None: JSON has neither."""
+    if isinstance(value, dict):
+        return {str(k): _finite(v) for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return [_finite(v) for v in value]
+    if isinstance(value, float) and not math.isfinite(value):
+        return None
+    if isinstance(value, int | float | str | bool) or value is None:
+        return value
+    return str(value)
 
 
 class _Terminated(KeyboardInterrupt):
@@ -130,6 +191,19 @@ def _signals_stop_the_run():
 RecorderFactory = Callable[[Pipeline, SourceInfo, Any], Any]
 
 
+def _check_pick_frame(target: TargetSpec, max_frames: int | None, num_frames: int | None) -> None:
+    """A pick by a place names a frame the run reaches (frames count from 0), or is refused before any work."""
+    if not target.placed:
+        return
+    if num_frames and target.frame >= num_frames:
+        raise TargetError(f"--target {target}: frame {target.frame} is past the source's last frame ({num_frames - 1})")
+    if max_frames is not None and target.frame >= max_frames:
+        raise TargetError(
+            f"--target {target}: frame {target.frame} is past --max-frames {max_frames} (the run's last frame is "
+            f"{max_frames - 1}; frames count from 0)"
+        )
+
+
 def run_pipeline(
     source_spec: str | Source,
     target_text: str = "auto",
@@ -159,12 +233,14 @@ def run_pipeline(
     Ctrl-C never waits on a camera that sends nothing."""
     config = load_config(config_path, overrides or [])
     target = parse_target(target_text)
+    _check_pick_frame(target, max_frames, None)
+    if target.kind == "face" or config.faces.enabled:
+        from carpe.perception.faces import check_gallery
+
+        check_gallery(config.faces.gallery, target.name)  # before the models load
     source = open_source(source_spec, fps) if isinstance(source_spec, str) else source_spec
     info = source.info
-    if target.kind == "box" and info.num_frames and target.frame >= info.num_frames:
-        raise TargetError(
-            f"--target {target}: frame {target.frame} is past the source's last frame ({info.num_frames - 1})"
-        )
+    _check_pick_frame(target, max_frames, info.num_frames)
     pipeline = Pipeline(config, target, frame_rate=info.fps, with_baseline=with_baseline or bool(baseline_path))
     summary = RunSummary(source=info.description, fps=info.fps, baseline=[] if pipeline.baseline else None)
     total = info.num_frames if max_frames is None else min(max_frames, info.num_frames or max_frames)
@@ -180,7 +256,7 @@ def run_pipeline(
             video_out = stack.enter_context(AnnotatedVideoWriter(video_path, info.fps, info.width, info.height))
         adapter = stack.enter_context(adapter_factory(pipeline)) if adapter_factory else None
         switches = stack.enter_context(switches_factory(pipeline)) if switches_factory else None
-        bar = stack.enter_context(tqdm(total=total, unit="frame", disable=not progress, desc="carpe run"))
+        bar = stack.enter_context(progress_bar(total=total, desc="carpe run", unit="frame", enabled=progress))
         frames = source if max_frames is None else itertools.islice(source, max_frames)
         started = time.perf_counter()  # throughput report only
         detected = pipeline.frames_with_detections(frames, stop_input=getattr(source, "stop", None))

@@ -1,13 +1,15 @@
 """Frame sources: video file, MOT-style image sequence (img1/ + seqinfo.ini), camera index, and the kinds that
 other layers register (a ROS 2 bag, a LeRobot dataset) under the `carpe.sources` entry-point group.
 
-Time stamps come from the source: frame index / fps (the container's or seqinfo's frame rate), never
-from the wall clock, so that a run is a function of its input.
+Time stamps come from the source: frame index / fps, never from the wall clock, so that a run is a function of its
+input. The fps is the one given (`carpe run --fps`), which overrides what the source declares (a container's rate,
+seqinfo.ini's frameRate, a camera's nominal rate), else the declared one; every kind here honours it the same way.
 """
 
 from __future__ import annotations
 
 import configparser
+import math
 from collections.abc import Callable, Iterator, Mapping
 from dataclasses import dataclass
 from importlib.metadata import entry_points
@@ -51,9 +53,9 @@ class VideoSource:
         container_fps = capture.get(cv2.CAP_PROP_FPS)
         count = int(capture.get(cv2.CAP_PROP_FRAME_COUNT))
         capture.release()
-        self.fps = float(fps or (container_fps if container_fps and container_fps > 0 else 0))
+        self.fps = float(fps if fps is not None else (container_fps if container_fps and container_fps > 0 else 0))
         if self.fps <= 0:
-            raise SourceError(f"video {self.path} declares no frame rate; pass one explicitly")
+            raise SourceError(f"video {self.path} declares no frame rate; pass one with --fps")
         self.info = SourceInfo(f"video:{self.path.name}", self.fps, first.shape[1], first.shape[0], count or None)
 
     def __iter__(self) -> Iterator[Frame]:
@@ -65,7 +67,7 @@ class VideoSource:
 class ImageSequenceSource:
     """A MOTChallenge sequence folder: seqinfo.ini and an image folder (imDir, default img1/)."""
 
-    def __init__(self, folder: str | Path) -> None:
+    def __init__(self, folder: str | Path, fps: float | None = None) -> None:
         self.folder = Path(folder)
         ini = self.folder / "seqinfo.ini"
         parser = configparser.ConfigParser()
@@ -81,8 +83,10 @@ class ImageSequenceSource:
         self.images = sorted(image_dir.glob(f"*{extension}"))
         if not self.images:
             raise SourceError(f"{image_dir}: no {extension} images")
-        if self.fps <= 0:
-            raise SourceError(f"{ini}: frameRate must be > 0")
+        if fps is not None:
+            self.fps = fps
+        elif self.fps <= 0:
+            raise SourceError(f"{ini}: frameRate must be > 0 (or pass one with --fps)")
         first = _read_image(self.images[0])
         self.info = SourceInfo(f"images:{self.folder.name}", self.fps, first.shape[1], first.shape[0], len(self.images))
 
@@ -106,7 +110,7 @@ class CameraSource:
         capture.release()
         if not ok:
             raise SourceError(f"camera {index} gives no frames")
-        self.fps = float(fps or (nominal if nominal and nominal > 0 else 30.0))
+        self.fps = float(fps if fps is not None else (nominal if nominal and nominal > 0 else 30.0))
         self.info = SourceInfo(f"camera:{index}", self.fps, first.shape[1], first.shape[0], None)
 
     def __iter__(self) -> Iterator[Frame]:
@@ -172,6 +176,7 @@ def open_source(spec: str, fps: float | None = None, **options: Any) -> Any:
     """A source from a command-line spec: a registered kind that claims it (a ROS 2 bag, a LeRobot dataset),
     else a camera index (`0`), a sequence folder, or a video file. `options` (None = not given) go to the kind
     that opens the spec; one it does not take is refused, naming the kinds that do."""
+    check_fps(fps)
     given = {name: value for name, value in options.items() if value is not None}
     kinds = registered_kinds()
     kind = next((kind for kind in kinds if kind.claims(spec)), None)
@@ -182,10 +187,16 @@ def open_source(spec: str, fps: float | None = None, **options: Any) -> Any:
         return CameraSource(int(spec), fps)
     path = Path(spec)
     if path.is_dir():
-        return ImageSequenceSource(path)
+        return ImageSequenceSource(path, fps)
     if not path.exists():
         raise SourceError(f"source not found: {spec}")
     return VideoSource(path, fps)
+
+
+def check_fps(fps: float | None) -> None:
+    """A frame rate given for a source is a finite number > 0 (None: the source's own)."""
+    if fps is not None and not (math.isfinite(fps) and fps > 0):
+        raise UsageError(f"--fps {fps:g}: expected a finite number of frames a second > 0")
 
 
 def _check_options(given: Mapping[str, Any], kind: SourceKind | None, kinds: list[SourceKind]) -> None:

@@ -1,11 +1,14 @@
 """How a user says whom to follow, and how that becomes a MOT ID.
 
-`--target 7`                 follow MOT ID 7 (as the paper's user picks from the database)
+Frames count from 0, as in the decisions file (MOT's gt.txt counts from 1: its frame 1 is frame 0 here).
+
+`--target 7`                 follow MOT ID 7 (as the paper's user picks from the database, `carpe targets`)
 `--target auto`              the largest person in the first frame that has people
 `--target face:NAME`         whoever shows NAME's enrolled face (eqs. 5-8 of Kuroiwa et al.)
-`--target box:X,Y,W,H@F`     the person on this box at frame F, followed by their track until they stand
-                             clear of others (for evaluation against ground truth: a person picked at
-                             first appearance); never whoever comes to the box's place later
+`--target box:X,Y,W,H@F`     the person on this box at frame F (left, top, width, height: MOT's convention), followed
+                             by their track until they stand clear of others (for evaluation against ground truth: a
+                             person picked at first appearance); never whoever comes to the box's place later
+`--target xyxy:X1,Y1,X2,Y2@F` the same pick given by its corners (the one other box convention, only spelled out)
 `--target point:X,Y@F`       the person under this image point at frame F (a click on the image): of the
                              tracks whose box holds it, the one whose feet are lowest in the image, who
                              stands in front of the others
@@ -54,11 +57,19 @@ class TargetSpec:
         if self.kind == "box":
             assert self.box is not None
             x1, y1, x2, y2 = self.box
-            return f"box:{x1:g},{y1:g},{x2 - x1:g},{y2 - y1:g}@{self.frame}"
+            return box_spec(x1, y1, x2 - x1, y2 - y1, self.frame)
         if self.kind == "point":
             assert self.box is not None
             return f"point:{self.box[0]:g},{self.box[1]:g}@{self.frame}"
         return "auto"
+
+
+TARGET_FORMS = "an ID, auto, face:NAME, box:X,Y,W,H@FRAME, xyxy:X1,Y1,X2,Y2@FRAME or point:X,Y@FRAME"
+
+
+def box_spec(x: float, y: float, width: float, height: float, frame: int) -> str:
+    """The --target spec of a pick on a box (x, y, w, h) at `frame`, as `carpe targets` prints it."""
+    return f"box:{x:g},{y:g},{width:g},{height:g}@{frame}"
 
 
 def parse_target(text: str) -> TargetSpec:
@@ -72,28 +83,39 @@ def parse_target(text: str) -> TargetSpec:
         if not name:
             raise TargetError("--target face:NAME needs a name")
         return TargetSpec("face", name=name)
-    if text.startswith("box:"):
-        body = text[len("box:") :]
-        box_part, _, frame_part = body.partition("@")
-        try:
-            x, y, w, h = (float(v) for v in box_part.split(","))
-            frame = int(frame_part) if frame_part else 0
-        except ValueError:
-            raise TargetError(f"--target {text!r}: expected box:X,Y,W,H@FRAME with numbers") from None
-        if w <= 0 or h <= 0 or frame < 0:
-            raise TargetError(f"--target {text!r}: width and height must be > 0 and FRAME >= 0")
+    kind, _, body = text.partition(":")
+    if kind == "box":
+        x, y, w, h, frame = _numbers_at_frame(text, body, 4, "box:X,Y,W,H@FRAME")
+        if w <= 0 or h <= 0:
+            raise TargetError(f"--target {text!r}: width and height must be > 0 (box: is X,Y,W,H)")
         return TargetSpec("box", box=(x, y, x + w, y + h), frame=frame)
-    if text.startswith("point:"):
-        point_part, _, frame_part = text[len("point:") :].partition("@")
-        try:
-            x, y = (float(v) for v in point_part.split(","))
-            frame = int(frame_part) if frame_part else 0
-        except ValueError:
-            raise TargetError(f"--target {text!r}: expected point:X,Y@FRAME with numbers") from None
-        if not (np.isfinite(x) and np.isfinite(y)) or frame < 0:
-            raise TargetError(f"--target {text!r}: X and Y must be finite and FRAME >= 0")
+    if kind == "xyxy":
+        x1, y1, x2, y2, frame = _numbers_at_frame(text, body, 4, "xyxy:X1,Y1,X2,Y2@FRAME")
+        if x2 <= x1 or y2 <= y1:
+            raise TargetError(f"--target {text!r}: need X2 > X1 and Y2 > Y1 (xyxy: is two corners)")
+        return TargetSpec("box", box=(x1, y1, x2, y2), frame=frame)
+    if kind == "point":
+        x, y, frame = _numbers_at_frame(text, body, 2, "point:X,Y@FRAME")
         return TargetSpec("point", box=(x, y, x, y), frame=frame)
-    raise TargetError(f"--target {text!r}: expected an ID, auto, face:NAME, box:X,Y,W,H@FRAME or point:X,Y@FRAME")
+    raise TargetError(f"--target {text!r}: expected {TARGET_FORMS}")
+
+
+def _numbers_at_frame(text: str, body: str, count: int, form: str) -> tuple:
+    """`count` finite numbers and a frame >= 0 (default 0) from `N,N,...@FRAME`; the error names the form."""
+    numbers_part, _, frame_part = body.partition("@")
+    values = numbers_part.split(",")
+    if len(values) != count:
+        raise TargetError(f"--target {text!r}: expected {form}: {count} numbers, got {len(values)}")
+    try:
+        numbers = [float(v) for v in values]
+        frame = int(frame_part) if frame_part.strip() else 0
+    except ValueError:
+        raise TargetError(f"--target {text!r}: expected {form} with numbers and an integer FRAME") from None
+    if not all(np.isfinite(numbers)):
+        raise TargetError(f"--target {text!r}: the numbers must be finite")
+    if frame < 0:
+        raise TargetError(f"--target {text!r}: FRAME must be >= 0 (frames count from 0)")
+    return (*numbers, frame)
 
 
 @dataclass(frozen=True)

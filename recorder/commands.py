@@ -11,7 +11,7 @@ from typing import Any
 
 import click
 
-from carpe.cli import Extension, Plugin, RunParts, one_line_errors
+from carpe.cli import OVERWRITE_HELP, Extension, FiniteFloat, Plugin, RunParts, check_outputs, one_line_errors
 from carpe.errors import UsageError
 
 
@@ -31,13 +31,15 @@ def info(session, as_json):
 @click.command()
 @click.argument("broken", type=click.Path(dir_okay=False))
 @click.argument("fixed", type=click.Path(dir_okay=False))
-@click.option("--quiet", is_flag=True, help="No progress bar.")
+@click.option("--overwrite", is_flag=True, help=OVERWRITE_HELP)
+@click.option("--quiet", is_flag=True, help="No progress.")
 @one_line_errors
-def recover(broken, fixed, quiet):
+def recover(broken, fixed, overwrite, quiet):
     """Rebuild a valid, indexed FIXED session from a BROKEN one (killed recorder, full disk): every complete chunk."""
     from recorder.recover import recover as rebuild
 
-    report = rebuild(broken, fixed, progress=not quiet)
+    check_outputs({"FIXED": fixed}, overwrite, {"BROKEN": broken})
+    report = rebuild(broken, fixed, progress=not quiet, overwrite=overwrite)
     click.echo(report.describe())
 
 
@@ -48,23 +50,30 @@ def export() -> None:
 
 @export.command("ros2")
 @click.argument("session", type=click.Path(dir_okay=False))
-@click.option("--out", "out_path", type=click.Path(dir_okay=False), required=True, help="ROS 2 bag (.mcap) to write.")
+@click.option("--out", "out_path", metavar="FILE", required=True, help="ROS 2 bag (.mcap) to write.")
+@click.option("--overwrite", is_flag=True, help=OVERWRITE_HELP)
 @click.option("--image-topic", default="/camera/image_raw/compressed", show_default=True)
-@click.option("--quiet", is_flag=True, help="No progress bar.")
+@click.option("--quiet", is_flag=True, help="No progress.")
 @one_line_errors
-def export_ros2(session, out_path, image_topic, quiet):
+def export_ros2(session, out_path, overwrite, image_topic, quiet):
     """SESSION's images (sensor_msgs), annotations (foxglove_msgs) and decisions (std_msgs/String JSON) as a
     ROS 2 bag, for `ros2 bag play`."""
     from recorder.ros2_export import export_session
 
-    counts = export_session(session, out_path, image_topic=image_topic, progress=not quiet)
+    check_outputs({"--out": out_path}, overwrite, {"SESSION": session})
+    counts = export_session(session, out_path, image_topic=image_topic, progress=not quiet, overwrite=overwrite)
     click.echo(f"wrote {out_path}: " + ", ".join(f"{topic} {n}" for topic, n in counts.items()))
 
 
 @export.command("lerobot")
 @click.argument("session", type=click.Path(dir_okay=False))
 @click.option(
-    "--out", "out_dir", type=click.Path(file_okay=False), required=True, help="Dataset folder to write (new)."
+    "--out",
+    "out_dir",
+    metavar="FOLDER",
+    required=True,
+    help="Dataset folder to write: a new or an empty one (a folder that holds anything is never replaced, so this "
+    "export has no --overwrite).",
 )
 @click.option("--repo-id", default=None, help="The dataset's repo id (default: carpe/<SESSION file stem>).")
 # The choices are recorder.lerobot's CAMERA_FEATURES and recorder.lerobot_video's EXPORT_CODECS (not imported here:
@@ -84,14 +93,15 @@ def export_ros2(session, out_path, image_topic, quiet):
     show_default=True,
     help="The video's encoder (lerobot's default is libsvtav1, AV1).",
 )
-@click.option("--quiet", is_flag=True, help="No progress bar.")
+@click.option("--quiet", is_flag=True, help="No progress.")
 @one_line_errors
 def export_lerobot(session, out_dir, repo_id, camera_feature, vcodec, quiet):
     """SESSION as a LeRobot dataset (one episode): the camera frames as a video feature (default) or an image
     feature, with the target's box, presence, id, distance, lambda_d and decision source per frame. `carpe run OUT`
     reads it back."""
-    from recorder.lerobot import export_session
+    from recorder.lerobot import check_dataset_folder, export_session
 
+    check_dataset_folder(out_dir)
     result = export_session(
         session, out_dir, repo_id=repo_id, progress=not quiet, camera_feature=camera_feature, vcodec=vcodec
     )
@@ -109,9 +119,9 @@ _RUN_OPTIONS = (
     click.Option(
         ["--record", "record_path"],
         type=click.Path(dir_okay=False),
-        help="Record the session to this MCAP file (options: the [record] config section, see `carpe config`).",
+        help="Record the session to this MCAP file (options: the [record] config section, see `carpe config`); an "
+        "existing file needs --overwrite.",
     ),
-    click.Option(["--overwrite"], is_flag=True, help="With --record: replace an existing file."),
     click.Option(
         ["--attach-models"], is_flag=True, help="With --record: attach the weights files used to the session."
     ),
@@ -124,7 +134,7 @@ _RUN_OPTIONS = (
     ),
     click.Option(
         ["--live-image-hz"],
-        type=click.FloatRange(min=0),
+        type=FiniteFloat(0, inclusive=True),
         default=None,
         help="With --live: images (with their annotations) a second at most, 0: every frame (default 10; the "
         "decisions go out every frame).",
@@ -134,7 +144,10 @@ _RUN_OPTIONS = (
         ["--camera-key"], default=None, help="For a LeRobot dataset SOURCE: the image feature (default: its only one)."
     ),
     click.Option(
-        ["--episode"], type=int, default=None, help="For a LeRobot dataset SOURCE: the episode (default: its only one)."
+        ["--episode"],
+        type=click.IntRange(min=0),
+        default=None,
+        help="For a LeRobot dataset SOURCE: the episode (default: its only one).",
     ),
 )
 
@@ -151,6 +164,9 @@ def _apply_run_options(values: Mapping[str, Any], parts: RunParts) -> RunParts:
         face_blurs = one_face_blur()  # record.blur_faces: the recording and the live stream share each frame's search
     if values["record_path"]:
         from recorder.writer import recorder_factory
+
+        # one rule with run's own outputs (--overwrite is run's), before the models load
+        check_outputs({**values["outputs"], "--record": values["record_path"]}, values["overwrite"], values["inputs"])
 
         factory = recorder_factory(
             Path(values["record_path"]),

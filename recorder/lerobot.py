@@ -33,10 +33,11 @@ from typing import Any
 
 import cv2
 import numpy as np
-from tqdm import tqdm
 
 from carpe import __version__
-from carpe.files import OutputExistsError, atomic_output
+from carpe.errors import OutputError
+from carpe.files import OutputExistsError, atomic_output, check_output
+from carpe.progress import progress as progress_bar
 from carpe.sources import SourceError, SourceInfo
 from carpe.types import DECISION_SOURCES, Frame
 from recorder import codec
@@ -123,13 +124,18 @@ def carpe_info(session: Session, session_path: Path, image_topic: str) -> dict[s
     }
 
 
-def _check_out(out: Path) -> None:
+def check_dataset_folder(out: str | Path) -> None:
+    """Before any work: the dataset folder `out` is new or empty (a folder that holds anything is never replaced), in
+    a folder that exists and is writable (carpe.files.check_output's rule for folders)."""
+    out = Path(out)
     if out.is_symlink() or (out.exists() and not out.is_dir()):
-        raise ExportError(f"{out} exists and is not a folder: choose another name (export never overwrites)")
+        raise ExportError(f"--out {out}: exists and is not a folder: choose another name (export never overwrites)")
     if out.is_dir() and any(out.iterdir()):
-        raise ExportError(f"{out} exists and is not empty: remove it or choose another name (export never overwrites)")
-    if not out.parent.is_dir():
-        raise ExportError(f"cannot write {out}: folder {out.parent} does not exist")
+        raise ExportError(f"--out {out}: exists and is not empty: choose another name (export never overwrites)")
+    try:
+        check_output(out, "--out", overwrite=False, folder=True)
+    except OutputError as error:
+        raise ExportError(str(error)) from None
 
 
 def export_session(
@@ -162,7 +168,7 @@ def export_session(
         session = Session(session_path)
     except SessionError as error:
         raise ExportError(str(error)) from None
-    _check_out(out)
+    check_dataset_folder(out)
     image_topic = session.image_topic()
     if image_topic is None:
         raise ExportError(
@@ -211,7 +217,7 @@ def _write_dataset(
     writer: EpisodeWriter | None = None
     frames = skipped = 0
     try:
-        bar = tqdm(total=total, unit="frame", desc=f"exporting {session_path.name}", disable=not progress)
+        bar = progress_bar(total=total, desc=f"exporting {session_path.name}", unit="frame", enabled=progress)
         with bar:
             for _, _, bundle in session.frames([image_topic, TOPIC_DECISION]):
                 if image_topic not in bundle or TOPIC_DECISION not in bundle:

@@ -51,7 +51,7 @@ from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from io import BytesIO
 from pathlib import Path
-from typing import BinaryIO
+from typing import Any, BinaryIO
 
 import lz4.frame
 import numpy as np
@@ -78,10 +78,10 @@ from mcap.records import (
     SummaryOffset,
 )
 from mcap.writer import CompressionType, Writer
-from tqdm import tqdm
 
-from carpe.errors import InputError
-from carpe.files import OutputExistsError, atomic_output
+from carpe.errors import InputError, OutputError
+from carpe.files import OutputExistsError, atomic_output, check_output
+from carpe.progress import progress as progress_bar
 from recorder.format import PER_FRAME_TOPICS, TOPIC_DECISION, TOPIC_DROPPED, TOPIC_RAW_IMAGE
 from recorder.mcap_file import DAMAGED_CHUNK_ERRORS, MAGIC
 
@@ -183,16 +183,22 @@ def _frames_text(ranges: tuple[FrameRange, ...]) -> str:
     return ", ".join(parts)
 
 
-def recover(broken: str | Path, fixed: str | Path, *, progress: bool = False) -> RecoveryReport:
+def recover(
+    broken: str | Path, fixed: str | Path, *, progress: bool = False, overwrite: bool = False
+) -> RecoveryReport:
     """Write to `fixed` a valid, fully indexed MCAP file holding everything intact in `broken`.
 
-    `fixed` must not exist; it appears only once recovery has succeeded (written beside it, then renamed).
-    Raises RecoverError if `broken` is not an MCAP file or `fixed` cannot be written.
+    `fixed` must not exist unless `overwrite`; it appears (or is replaced) only once recovery has succeeded
+    (written beside it, then renamed). Raises RecoverError if `broken` is not an MCAP file or `fixed` cannot be
+    written.
     """
     broken, fixed = Path(broken), Path(fixed)
     if fixed.resolve() == broken.resolve():
         raise RecoverError(f"cannot recover {broken} onto itself: choose another output file")
-    _refuse_existing(fixed)
+    try:
+        check_output(fixed, "FIXED", overwrite)
+    except OutputError as error:
+        raise RecoverError(str(error)) from None
     try:
         source = broken.open("rb")
     except OSError as error:
@@ -206,22 +212,9 @@ def recover(broken: str | Path, fixed: str | Path, *, progress: bool = False) ->
             summary = None
         compression, chunk_size = _survey(source, size, summary)
         source.seek(len(MAGIC))
-        bar = tqdm(
-            desc=f"recovering {broken.name}",
-            total=size,
-            initial=len(MAGIC),
-            unit="B",
-            unit_scale=True,
-            unit_divisor=1024,
-            disable=not progress,
-        )
+        bar = progress_bar(total=size, desc=f"recovering {broken.name}", unit="B", enabled=progress, initial=len(MAGIC))
         with bar:
-            return _rewrite(_Reading(source, size, bar, summary), fixed, compression, chunk_size)
-
-
-def _refuse_existing(fixed: Path) -> None:
-    if fixed.exists():
-        raise RecoverError(f"{fixed} exists: recover never overwrites a file, choose another output name")
+            return _rewrite(_Reading(source, size, bar, summary), fixed, compression, chunk_size, overwrite)
 
 
 def _check_magic(head: bytes, path: Path) -> None:
@@ -481,7 +474,7 @@ class _Reading:
 
     source: BinaryIO
     size: int
-    bar: tqdm
+    bar: Any  # carpe.progress.progress
     summary: _Summary | None = None
     good_end: int = len(MAGIC)
     chunks: int = 0
@@ -731,16 +724,20 @@ def _recorded_last_frame(recording: dict[str, str]) -> int | None:
     return last if 0 <= last < 1 << 32 else None
 
 
-def _rewrite(reading: _Reading, fixed: Path, compression: CompressionType, chunk_size: int) -> RecoveryReport:
+def _rewrite(
+    reading: _Reading, fixed: Path, compression: CompressionType, chunk_size: int, overwrite: bool
+) -> RecoveryReport:
     """Copy what `reading` yields into a temporary file beside `fixed`, renamed to `fixed` once complete."""
     try:
-        with atomic_output(fixed, overwrite=False) as temporary, open(temporary, "wb") as output:
+        with atomic_output(fixed, overwrite=overwrite) as temporary, open(temporary, "wb") as output:
             copier = _Copier(Writer(output, chunk_size=chunk_size, compression=compression))
             for record in reading.records():
                 copier.add(record)
             copier.finish()
     except OutputExistsError:  # recovery can take minutes: something may have appeared there since
-        raise RecoverError(f"{fixed} exists: recover never overwrites a file, choose another output name") from None
+        raise RecoverError(
+            f"FIXED {fixed}: exists (created during the recovery; pass --overwrite to replace it)"
+        ) from None
     except OSError as error:
         raise RecoverError(f"cannot write {fixed}: {error.strerror or error}") from error
     damaged = bool(reading.skipped) or reading.good_end < reading.size

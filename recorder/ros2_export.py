@@ -27,12 +27,12 @@ from mcap.reader import McapReader, make_reader
 from mcap.stream_reader import CRCValidationError
 from mcap_ros2._vendor.rosidl_adapter.parser import InvalidSpecification
 from mcap_ros2.writer import Writer
-from tqdm import tqdm
 from zstandard import ZstdError  # a dependency of mcap, which decompresses zstd chunks with it
 
 from carpe.decisions_io import encode_record
-from carpe.errors import UsageError
-from carpe.files import atomic_output
+from carpe.errors import OutputError, UsageError
+from carpe.files import atomic_output, check_output
+from carpe.progress import progress as progress_bar
 from recorder import codec
 from recorder.format import SCHEMA_VERSION, TOPIC_ANNOTATIONS, TOPIC_DECISION, TOPIC_IMAGE, TOPIC_RAW_IMAGE
 from recorder.mcap_file import file_problem
@@ -364,6 +364,7 @@ def export_session(
     *,
     image_topic: str = EXPORT_IMAGE_TOPIC,
     progress: bool = False,
+    overwrite: bool = False,
 ) -> dict[str, int]:
     """Write a carpe session as a new ROS 2 MCAP bag that `ros2 bag play` and Foxglove read; returns counts per topic.
 
@@ -374,18 +375,16 @@ def export_session(
     - /carpe/decision: std_msgs/String holding the frame's decisions-file JSON record.
 
     log_time and publish_time are the session message's log time. The counts always name the image topic (0 for a
-    session recorded without images), /camera/annotations and /carpe/decision. An existing `out` is refused; the bag
-    is written beside it under a hidden temporary name and renamed when complete, so a failure leaves nothing behind.
+    session recorded without images), /camera/annotations and /carpe/decision. An existing `out` is refused unless
+    `overwrite` (never the session itself); the bag is written beside it under a hidden temporary name and renamed
+    when complete, so a failure leaves nothing behind (and an overwritten bag whole).
     Raises ExportError (a ValueError) for a missing, non-MCAP, truncated or non-carpe session and an existing `out`.
     """
     session, out = Path(session), Path(out)
     problem = file_problem(session)
     if problem is not None:
         raise ExportError(problem)
-    if out.exists() or out.is_symlink():
-        raise ExportError(f"{out} exists: remove it or choose another name (export never overwrites)")
-    if not out.parent.is_dir():
-        raise ExportError(f"cannot write {out}: folder {out.parent} does not exist")
+    _check_out(session, out, overwrite)
     plan = _plan(image_topic)
     with open(session, "rb") as stream:
         reader = make_reader(stream, validate_crcs=True)  # a damaged chunk is an error, not a bad frame
@@ -401,15 +400,11 @@ def export_session(
         counts = {export.topic: 0 for export in plan.values() if export.ros_type in IMAGE_TYPES} or {image_topic: 0}
         counts.update({EXPORT_ANNOTATIONS_TOPIC: 0, EXPORT_DECISION_TOPIC: 0})
         try:
-            with atomic_output(out, overwrite=False) as partial, _open_new(partial, out) as output:
+            with atomic_output(out, overwrite=overwrite) as partial, _open_new(partial, out) as output:
                 writer = Writer(output)
                 schemas = {topic: writer.register_msgdef(e.ros_type, e.msgdef) for topic, e in plan.items()}
-                bar = tqdm(
-                    total=sum(present[t] for t in plan),
-                    unit="msg",
-                    desc=f"exporting {session.name}",
-                    disable=not progress,
-                )
+                total = sum(present[t] for t in plan)
+                bar = progress_bar(total=total, desc=f"exporting {session.name}", unit="msg", enabled=progress)
                 with bar:
                     for channel, record, message in _session_messages(session, reader, plan):
                         export = plan[channel.topic]
@@ -425,8 +420,22 @@ def export_session(
                         bar.update()
                 writer.finish()
         except FileExistsError:  # from atomic_output: a file appeared at `out` during the export
-            raise ExportError(f"{out} exists (created during the export); not overwritten") from None
+            raise ExportError(
+                f"--out {out}: exists (created during the export; pass --overwrite to replace it)"
+            ) from None
     return counts
+
+
+def _check_out(session: Path, out: Path, overwrite: bool) -> None:
+    """Before any work: `out` can be written (carpe.files.check_output's rule), and is not the session itself."""
+    try:
+        check_output(out, "--out", overwrite)
+    except OutputError as error:
+        raise ExportError(str(error)) from None
+    if out.is_symlink() and not overwrite:
+        raise ExportError(f"--out {out}: exists (pass --overwrite to replace it)")
+    if out.exists() and out.resolve() == session.resolve():
+        raise ExportError(f"--out {out}: is the session being exported: choose another name")
 
 
 def _open_new(partial: Path, out: Path) -> BinaryIO:

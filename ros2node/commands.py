@@ -9,7 +9,7 @@ from typing import Any
 
 import click
 
-from carpe.cli import Extension, Plugin, RunParts, one_line_errors
+from carpe.cli import MAX_FRAMES, Extension, FiniteFloat, Plugin, RunParts, one_line_errors
 from carpe.errors import UsageError
 from ros2node.link import Ros2Link
 
@@ -40,7 +40,7 @@ _RUN_OPTIONS = (
     ),
     click.Option(
         ["--ros2-wait"],
-        type=click.FloatRange(min=0),
+        type=FiniteFloat(0, inclusive=True),
         default=None,
         metavar="SECONDS",
         help="For a ros2: SOURCE: how long to wait for a publisher, and for the next frame before the run ends "
@@ -90,7 +90,7 @@ def ros2() -> None:
 @click.option("--topic", default="/camera/image_raw", show_default=True, help="The ROS 2 image topic to publish.")
 @click.option(
     "--fps",
-    type=click.FloatRange(min=0),
+    type=FiniteFloat(0, inclusive=True),
     default=None,
     help="Frames a second (default the source's; 0: as fast as they go).",
 )
@@ -112,7 +112,7 @@ def ros2() -> None:
     help="Hold back until carpe has decided all but WINDOW-1 of the frames sent (reads NS/tracks); 0: never wait.",
 )
 @click.option("--ns", "namespace", default="/carpe", show_default=True, help="carpe's namespace, for --window.")
-@click.option("--max-frames", type=click.IntRange(min=1), default=None, help="Stop after this many frames.")
+@click.option("--max-frames", type=MAX_FRAMES, default=None, help="Stop after this many frames.")
 @click.option(
     "--preload",
     is_flag=True,
@@ -140,7 +140,9 @@ def ros2_play(source, topic, fps, reliable, compressed, stamps, frame_id, window
 
 
 @ros2.command("topics")
-@click.option("--seconds", type=click.FloatRange(min=0), default=2.0, show_default=True, help="How long to listen.")
+@click.option(
+    "--seconds", type=FiniteFloat(0, inclusive=True), default=2.0, show_default=True, help="How long to listen."
+)
 @one_line_errors
 def ros2_topics(seconds):
     """The topics published on ROS_DOMAIN_ID, with their types (from DDS discovery)."""

@@ -100,6 +100,6 @@ def test_black_frames_give_no_target_not_a_crash(tmp_path):
     writer.release()
     decisions = tmp_path / "d.jsonl"
     result = CliRunner().invoke(main, ["run", str(path), "--quiet", "--decisions", str(decisions)])
-    assert result.exit_code == 0, result.output
+    assert result.exit_code == 3, result.output  # nobody to follow: no result to trust, but every output written
     lines = decisions.read_text().splitlines()
     assert len(lines) == 5 and all('"source":"none"' in line for line in lines)

@@ -247,8 +247,13 @@ def test_enrolment_errors_name_the_file(config: FaceConfig, tmp_path: Path) -> N
     with pytest.raises(FaceError, match="no images"):
         recognizer.enroll("nobody", [])
     assert len(recognizer.gallery) == 0  # nothing half-enrolled
-    # several faces: the largest is enrolled
-    vectors = recognizer.enroll("largest", [FACES / "two_people.jpg"])
+    # several faces: refused (a bystander could be enrolled), unless forced; then the largest is enrolled
+    with pytest.raises(FaceError, match="two_people.jpg shows 2 faces, not one"):
+        recognizer.enroll("largest", [FACES / "two_people.jpg"])
+    assert len(recognizer.gallery) == 0
+    notes: list[str] = []
+    vectors = recognizer.enroll("largest", [FACES / "two_people.jpg"], force=True, note=notes.append)
+    assert notes == [f"{FACES / 'two_people.jpg'}: 2 faces, the largest enrolled as 'largest' (--force)"]
     boxes, _ = recognizer.frontal_faces(read_image(FACES / "two_people.jpg"))
     largest = int(np.argmax((boxes[:, 2] - boxes[:, 0]) * (boxes[:, 3] - boxes[:, 1])))
     expected = recognizer.encoder.encode(read_image(FACES / "two_people.jpg"), boxes[largest : largest + 1])[0]

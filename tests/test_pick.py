@@ -54,7 +54,7 @@ def test_a_pick_on_the_last_frame_is_reported_as_never_picked():
     result = CliRunner().invoke(
         main, ["run", str(PETS_VIDEO), "--target", f"{PETS_BOX}@4", "--max-frames", "5", "--quiet"]
     )
-    assert result.exit_code == 0, result.output
+    assert result.exit_code == 3, result.output  # EXIT_NOTHING: the run ended with no target to trust
     assert "WARNING: the target was never picked" in result.output and "the source ended at frame 4" in result.output
     assert "target reported in 0 frames" in result.output
 

@@ -323,7 +323,7 @@ def test_existing_file_is_not_overwritten_and_bad_folder_is_a_clear_error(live, 
     with pytest.raises(RecorderError, match="does not exist"):
         SessionWriter(tmp_path / "missing" / "s.mcap", _info(RecordConfig()))
     result = CliRunner().invoke(main, ["run", str(PETS_VIDEO), "--record", str(path), "--max-frames", "2"])
-    assert result.exit_code == 1 and "exists: pass --overwrite" in result.output
+    assert result.exit_code == 1 and f"--record {path}: exists (pass --overwrite to replace it)" in result.output
     assert path.read_bytes() == b"field session"
 
 

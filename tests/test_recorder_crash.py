@@ -157,7 +157,7 @@ def test_an_unwritable_record_path_is_a_clear_error(tmp_path):
     if os.access(locked, os.W_OK):
         return  # running as root: permissions do not stop us
     result = CliRunner().invoke(main, ["run", str(PETS_VIDEO), "--record", str(locked / "s.mcap")])
-    assert result.exit_code == 1 and "cannot create" in result.output
+    assert result.exit_code == 1 and "is not writable" in result.output  # checked before the models load
 
 
 def _children(pid: int) -> list[int]:

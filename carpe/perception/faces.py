@@ -13,7 +13,7 @@ from __future__ import annotations
 import json
 import math
 import threading
-from collections.abc import Iterable, Sequence
+from collections.abc import Callable, Iterable, Sequence
 from pathlib import Path
 
 import cv2
@@ -22,7 +22,8 @@ import numpy as np
 
 from carpe import models
 from carpe.config import FaceConfig
-from carpe.errors import InputError
+from carpe.errors import InputError, UsageError
+from carpe.files import atomic_output
 from carpe.types import Faces, Frame
 
 FACE_VECTOR_DIM = 128
@@ -211,6 +212,10 @@ class FaceGallery:
     def vectors_of(self, name: str) -> np.ndarray:
         return self._people[name].copy()
 
+    def count(self, name: str) -> int:
+        """How many embeddings `name` has (one per enrolled image)."""
+        return len(self._people[name])
+
     def add(self, name: str, vectors: np.ndarray | Iterable[Sequence[float]]) -> None:
         """Append embeddings (N x 128, or one 128-vector) to `name`, creating it if new."""
         if not isinstance(name, str) or not name:
@@ -259,7 +264,9 @@ class FaceGallery:
         }
 
     def save(self, path: str | Path) -> None:
-        Path(path).write_text(json.dumps(self.to_json_dict(), indent=1) + "\n", encoding="utf-8")
+        """Write the gallery, replacing `path` only once the new one is complete (a failed save keeps the old)."""
+        with atomic_output(path, overwrite=True) as temporary:
+            temporary.write_text(json.dumps(self.to_json_dict(), indent=1) + "\n", encoding="utf-8")
 
     @classmethod
     def from_json_dict(cls, data: object, tolerance: float = 0.6, where: str = "gallery") -> FaceGallery:
@@ -293,6 +300,19 @@ class FaceGallery:
         except json.JSONDecodeError as error:
             raise GalleryError(f"face gallery file {path} is not valid JSON: {error}") from None
         return cls.from_json_dict(data, tolerance, where=f"face gallery file {path}")
+
+
+def check_gallery(gallery: str | Path | None, name: str | None) -> FaceGallery:
+    """The gallery a run with faces uses, loaded and checked before any model loads: it is given, it reads, and
+    `name` (a face:NAME target's, or None) is enrolled in it."""
+    if not gallery:
+        raise UsageError("face recognition needs a gallery: pass --gallery FILE (made by `carpe faces enroll`)")
+    book = FaceGallery.load(Path(gallery))
+    if name is not None and name not in book.names:
+        raise UsageError(
+            f"--target face:{name}: {name!r} is not enrolled in {gallery} (enrolled: {', '.join(book.names) or 'nobody'})"
+        )
+    return book
 
 
 def read_image(path: str | Path) -> np.ndarray:
@@ -339,26 +359,41 @@ class FaceRecognizer:
             names, distances = self.gallery.match(vectors, self.config.tolerance)
         return Faces(frame.index, boxes, scores, tuple(names), distances, vectors)
 
-    def enroll(self, name: str, image_paths: Iterable[str | Path]) -> list[np.ndarray]:
-        """Embed one face per image, add the embeddings to the gallery under `name` and return them.
+    def enroll(
+        self,
+        name: str,
+        image_paths: Iterable[str | Path],
+        force: bool = False,
+        note: Callable[[str], None] | None = None,
+    ) -> list[np.ndarray]:
+        """Embed the one face of each image, add the embeddings to the gallery under `name` and return them.
 
-        An image without a frontal face (see MAX_FACE_TURN) is an error naming the file. With several faces the largest box is
-        taken: enrolment portraits often show bystanders, and the enrolled person is the one in front.
+        An image without a frontal face (see MAX_FACE_TURN) is an error naming the file; so is one with several,
+        which could enrol a bystander under `name`, unless `force`: then the largest face is taken (the person in
+        front) and `note` is told so. Nothing is enrolled unless every image is usable.
         """
         paths = [Path(p) for p in image_paths]
         if not paths:
             raise FaceError(f"enroll({name!r}): no images given")
-        vectors: list[np.ndarray] = []
-        for path in paths:
-            image = read_image(path)
-            boxes, _ = self.frontal_faces(image)
-            if len(boxes) == 0:
-                raise FaceError(f"enroll({name!r}): no frontal face found in {path}")
-            areas = (boxes[:, 2] - boxes[:, 0]) * (boxes[:, 3] - boxes[:, 1])
-            largest = boxes[int(np.argmax(areas))]  # argmax takes the first (highest score) on equal areas
-            vectors.append(self.encoder.encode(image, largest[None])[0])
+        vectors = [self._portrait_vector(name, path, force, note) for path in paths]
         self.gallery.add(name, np.stack(vectors))
         return vectors
+
+    def _portrait_vector(self, name: str, path: Path, force: bool, note: Callable[[str], None] | None) -> np.ndarray:
+        image = read_image(path)
+        boxes, _ = self.frontal_faces(image)
+        if len(boxes) == 0:
+            raise FaceError(f"enroll({name!r}): no frontal face found in {path}")
+        if len(boxes) > 1 and not force:
+            raise FaceError(
+                f"enroll({name!r}): {path} shows {len(boxes)} faces, not one: crop it to {name}'s face, or pass "
+                "--force to take the largest"
+            )
+        areas = (boxes[:, 2] - boxes[:, 0]) * (boxes[:, 3] - boxes[:, 1])
+        largest = boxes[int(np.argmax(areas))]  # argmax takes the first (highest score) on equal areas
+        if len(boxes) > 1 and note is not None:
+            note(f"{path}: {len(boxes)} faces, the largest enrolled as {name!r} (--force)")
+        return self.encoder.encode(image, largest[None])[0]
 
 
 def face_distance(a: np.ndarray, b: np.ndarray) -> float:
