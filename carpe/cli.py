@@ -440,6 +440,7 @@ def models() -> None:
 
 @models.command("list")
 @click.option("--json", "as_json", is_flag=True, help="Print the models as one JSON object on stdout.")
+@one_line_errors
 def models_list(as_json):
     """Registered models and where each resolves (not yet verified)."""
     from carpe import models as store
@@ -463,6 +464,7 @@ def models_list(as_json):
 @models.command("verify")
 @click.argument("names", nargs=-1)
 @click.option("--json", "as_json", is_flag=True, help="Print the results as one JSON object on stdout.")
+@one_line_errors
 def models_verify(names, as_json):
     """Check the sha256 of every (or each named) model file; exit 1 if any is missing or corrupt."""
     from carpe import models as store
