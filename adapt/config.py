@@ -26,6 +26,10 @@ class AdaptError(InputError):
     """Training cannot start or go on as asked: bad config, no positives, an unreadable or foreign checkpoint."""
 
 
+# An existing checkpoint: the one overwrite rule's words, and how to go on training it instead.
+RESUME_HINT = "exists (pass --overwrite to replace it); --resume {out} goes on training it"
+
+
 def check_int(name: str, value: Any, low: int) -> None:
     if isinstance(value, bool) or not isinstance(value, int) or value < low:
         raise AdaptError(f"TrainConfig.{name} must be an integer >= {low}, got {value!r}")

@@ -23,6 +23,8 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import os
+import shutil
 import sys
 from collections import Counter
 from collections.abc import Iterable, Iterator
@@ -35,7 +37,7 @@ import numpy as np
 
 from carpe.boxes import box_iou
 from carpe.errors import UsageError
-from carpe.files import OutputExistsError, atomic_output
+from carpe.files import OutputExistsError, atomic_output, partial_name
 from carpe.models import sha256_of
 from carpe.perception.extractor import crop_box
 from carpe.targets import TargetError, parse_target
@@ -358,10 +360,10 @@ def harvest(
 
 
 def _crops(session: Session, harvester: FrameHarvester, image_topic: str, progress: bool) -> Iterator[Crop]:
-    from tqdm import tqdm
+    from carpe.progress import progress as progress_bar
 
     topics = [TOPIC_DECISION, TOPIC_TRACKS, image_topic]
-    with tqdm(total=session.count(TOPIC_DECISION), unit="frame", disable=not progress, desc="carpe harvest") as bar:
+    with progress_bar(session.count(TOPIC_DECISION), "carpe harvest", "frame", enabled=progress) as bar:
         for index, _, bundle in session.frames(topics):
             bar.update(1)
             if TOPIC_DECISION not in bundle or TOPIC_TRACKS not in bundle:
@@ -408,11 +410,25 @@ class HarvestSummary:
         return values
 
 
-def _check_out_dir(out_dir: Path) -> None:
-    if out_dir.exists() and (not out_dir.is_dir() or any(out_dir.iterdir())):
-        raise HarvestError(f"{out_dir} exists and is not an empty folder: choose another (a harvest never overwrites)")
-    if not out_dir.parent.is_dir():
-        raise HarvestError(f"cannot write {out_dir}: folder {out_dir.parent} does not exist")
+def is_harvest(folder: Path) -> bool:
+    """Whether `folder` holds a written harvest (what `overwrite` may replace: never any other folder)."""
+    return (folder / JSONL).is_file() and (folder / SUMMARY).is_file()
+
+
+def check_out_dir(out_dir: str | Path, overwrite: bool = False) -> None:
+    """Before any work: `out_dir` is free (missing or an empty folder), or with `overwrite` a harvest to replace;
+    its parent folder exists and is writable."""
+    out_dir = Path(out_dir)
+    taken = out_dir.exists() and (not out_dir.is_dir() or any(out_dir.iterdir()))
+    if taken and not overwrite:
+        raise HarvestError(f"--out {out_dir}: exists (pass --overwrite to replace it)")
+    if taken and not (out_dir.is_dir() and is_harvest(out_dir)):
+        raise HarvestError(f"--out {out_dir}: not a harvest, so --overwrite does not replace it: choose another")
+    parent = out_dir.parent
+    if not parent.is_dir():
+        raise HarvestError(f"--out {out_dir}: its folder {parent} does not exist")
+    if not os.access(parent, os.W_OK | os.X_OK):
+        raise HarvestError(f"--out {out_dir}: its folder {parent} is not writable")
 
 
 def _encode(crop: Crop, quality: int) -> bytes:
@@ -441,16 +457,39 @@ def _write_into(folder: Path, crops: Iterable[Crop], quality: int) -> Counter:
     return counts
 
 
-def write_harvest(crops: Iterable[Crop], out_dir: str | Path, config: HarvestConfig | None = None) -> HarvestSummary:
+def write_harvest(
+    crops: Iterable[Crop], out_dir: str | Path, config: HarvestConfig | None = None, overwrite: bool = False
+) -> HarvestSummary:
     """`out_dir/crops/<frame:06d>_<track>_<label>.jpg`, `out_dir/harvest.jsonl` (one record per crop, fixed key
     order) and `out_dir/summary.json`. Written into a temporary sibling folder, renamed into place at the end:
-    an existing non-empty `out_dir` is refused and a failed harvest leaves nothing that looks complete.
+    an existing non-empty `out_dir` is refused (with `overwrite`, a harvest is replaced once the new one is
+    whole; any other folder is refused still) and a failed harvest leaves nothing that looks complete.
     `config` (the harvest's) sets the JPEG quality and is recorded in the summary."""
     out_dir = Path(out_dir)
-    _check_out_dir(out_dir)
+    check_out_dir(out_dir, overwrite)
+    if out_dir.is_dir() and any(out_dir.iterdir()):  # a harvest (checked): the new one is written beside it
+        staged = partial_name(out_dir)
+        summary = _write_harvest_at(staged, out_dir, crops, config)
+        _replace_folder(out_dir, staged)
+        return summary
+    return _write_harvest_at(out_dir, out_dir, crops, config)
+
+
+def _replace_folder(out_dir: Path, staged: Path) -> None:
+    """`staged` (a whole harvest) takes the name of the harvest `out_dir`, whose files are then removed."""
+    old = partial_name(out_dir)
+    os.rename(out_dir, old)
+    os.rename(staged, out_dir)
+    shutil.rmtree(old, ignore_errors=True)
+
+
+def _write_harvest_at(
+    target: Path, out_dir: Path, crops: Iterable[Crop], config: HarvestConfig | None
+) -> HarvestSummary:
+    """The harvest written to `target` (atomically), its summary naming `out_dir`, the name it is for."""
     quality = (config or HarvestConfig()).jpeg_quality
     try:
-        with atomic_output(out_dir, overwrite=False) as temporary:
+        with atomic_output(target, overwrite=False) as temporary:
             temporary.mkdir()
             counts = _write_into(temporary, crops, quality)
             summary = HarvestSummary(
@@ -464,7 +503,7 @@ def write_harvest(crops: Iterable[Crop], out_dir: str | Path, config: HarvestCon
             text = json.dumps(summary.to_dict(config), indent=2, sort_keys=True) + "\n"
             (temporary / SUMMARY).write_text(text, encoding="utf-8")
     except OutputExistsError:  # it appeared while the session was read
-        _check_out_dir(out_dir)
+        check_out_dir(target)
         raise
     return summary
 
@@ -505,8 +544,13 @@ def read_harvest(out_dir: str | Path) -> list[Crop]:
 
 
 def harvest_session(
-    session: Session | str | Path, out_dir: str | Path, config: HarvestConfig = HarvestConfig(), progress: bool = False
+    session: Session | str | Path,
+    out_dir: str | Path,
+    config: HarvestConfig = HarvestConfig(),
+    progress: bool = False,
+    overwrite: bool = False,
 ) -> HarvestSummary:
-    """What `carpe harvest SESSION.mcap --out DIR` does: harvest and write (out_dir is checked before reading)."""
-    _check_out_dir(Path(out_dir))
-    return write_harvest(harvest(session, config, progress), out_dir, config)
+    """What `carpe harvest SESSION.mcap --out DIR` does: harvest and write (out_dir is checked before reading;
+    `overwrite` replaces an earlier harvest there)."""
+    check_out_dir(out_dir, overwrite)
+    return write_harvest(harvest(session, config, progress), out_dir, config, overwrite)

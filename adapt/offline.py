@@ -44,7 +44,7 @@ from adapt.checkpoint import (
     save_checkpoint,
     weights_sha256,
 )
-from adapt.config import AdaptError, TrainConfig, check_int
+from adapt.config import RESUME_HINT, AdaptError, TrainConfig, check_int
 from adapt.data import CropRef, PlannedBatch, loaded_batches, plan_batches, read_index
 from adapt.harvest import JSONL, HarvestError
 from adapt.memory import Batch, Memory, generator
@@ -71,15 +71,61 @@ class AdaptReport:
     weights_sha256: str
     lineage: dict[str, Any]
 
+    @property
+    def run_losses(self) -> tuple[float, ...]:
+        """The losses of this run's steps (a resumed run's earlier ones are in `losses` before them)."""
+        return self.losses[self.start_step :]
+
+    def loss_windows(self) -> tuple[tuple[int, int, float], tuple[int, int, float]] | None:
+        """(first step, last step, mean loss) of the first and of the last steps of this run, up to 5 each and
+        never overlapping (one step: that step twice); None when this run did no step."""
+        losses, start = self.run_losses, self.start_step
+        if not losses:
+            return None
+        size = max(1, min(5, len(losses) // 2))
+        first = (start, start + size - 1, float(np.mean(losses[:size])))
+        end = start + len(losses)
+        return first, (end - size, end - 1, float(np.mean(losses[-size:])))
+
     def describe(self) -> str:
-        median = 1000 * float(np.median(self.step_seconds)) if self.step_seconds else float("nan")
-        first, last = self.losses[: min(5, len(self.losses))], self.losses[-min(5, len(self.losses)) :]
+        median = f", median {1000 * float(np.median(self.step_seconds)):.0f} ms/step" if self.step_seconds else ""
+        sessions = sum(len(h["sessions"]) for h in self.lineage["harvests"])
         return (
-            f"adapted {ARCHITECTURE} for {self.steps} steps (this run from step {self.start_step}, median "
-            f"{median:.0f} ms/step) on {sum(len(h['sessions']) for h in self.lineage['harvests'])} session(s) -> "
-            f"{self.out}; loss {np.mean(first):.4f} (first 5) -> {np.mean(last):.4f} (last 5); "
-            f"weights {self.weights_sha256[:12]}"
+            f"adapted {ARCHITECTURE} for {self.steps} steps (this run from step {self.start_step}{median}) on "
+            f"{sessions} session(s) -> {self.out}; {self._loss_text()}; weights {self.weights_sha256[:12]}"
         )
+
+    def _loss_text(self) -> str:
+        windows = self.loss_windows()
+        if windows is None:
+            return "no step to do (the checkpoint is at its last step already)"
+
+        def steps(a: int, b: int) -> str:
+            return f"step {a}" if a == b else f"steps {a}-{b}"
+
+        (a, b, first), (c, d, last) = windows
+        if a == c:  # one step: nothing to compare it with
+            return f"loss {first:.4f} ({steps(a, b)})"
+        return f"loss {first:.4f} ({steps(a, b)}) -> {last:.4f} ({steps(c, d)})"
+
+    def to_dict(self) -> dict[str, Any]:
+        """The report as plain values (`carpe adapt --json`)."""
+        windows = self.loss_windows()
+        return {
+            "out": str(self.out),
+            "steps": self.steps,
+            "start_step": self.start_step,
+            "losses": list(self.losses),
+            "loss_first": None if windows is None else _window_dict(windows[0]),
+            "loss_last": None if windows is None else _window_dict(windows[1]),
+            "median_step_ms": 1000 * float(np.median(self.step_seconds)) if self.step_seconds else None,
+            "weights_sha256": self.weights_sha256,
+            "lineage": self.lineage,
+        }
+
+
+def _window_dict(window: tuple[int, int, float]) -> dict[str, Any]:
+    return dict(zip(("from_step", "to_step", "mean"), window, strict=True))
 
 
 def _read_harvests(harvest_dirs: Sequence[str | Path]) -> tuple[list[CropRef], list[dict[str, Any]]]:
@@ -87,6 +133,10 @@ def _read_harvests(harvest_dirs: Sequence[str | Path]) -> tuple[list[CropRef], l
     folder then record order, and each folder's lineage entry."""
     if not harvest_dirs:
         raise AdaptError("no harvest folder given")
+    folders = [Path(folder).resolve() for folder in harvest_dirs]
+    twice = sorted({str(folder) for folder in folders if folders.count(folder) > 1})
+    if twice:  # its crops would count twice, its sessions too
+        raise AdaptError(f"harvest {twice[0]} given twice")
     refs: list[CropRef] = []
     lineage = []
     for harvest_dir in map(Path, harvest_dirs):
@@ -150,6 +200,7 @@ def adapt_offline(
     *,
     weights: str | Path | None = None,
     checkpoint_every: int = 25,
+    overwrite: bool = False,
 ) -> AdaptReport:
     """Fine-tune on the crops of one or more harvest folders (`adapt.harvest.write_harvest`) and write the
     checkpoint `out` (every `checkpoint_every` steps and at the end, each time to a temporary file renamed
@@ -162,7 +213,7 @@ def adapt_offline(
     training; the weights are the same for any worker count.
     `resume`: a checkpoint of the same harvests, base weights and config (bar `steps` and `workers`) to go on
     from; the result equals an uninterrupted run. `out` must not exist unless `resume == out` (resuming in
-    place). Everything is checked before the first step (records, and that every crop file is there and
+    place) or `overwrite`. Everything is checked before the first step (records, and that every crop file is there and
     whole), and a refused run writes nothing; a crop file that is there but does not decode stops the run
     with an AdaptError naming it when a batch first draws it.
     """
@@ -171,8 +222,8 @@ def adapt_offline(
     if not isinstance(config, TrainConfig):
         raise AdaptError(f"config must be a TrainConfig, got {type(config).__name__}")
     in_place = resume is not None and Path(resume).resolve() == out.resolve()
-    if out.exists() and not in_place:
-        raise AdaptError(f"{out} exists: choose another name, or resume in place with resume={out}")
+    if out.exists() and not in_place and not overwrite:
+        raise AdaptError(f"--out {out}: {RESUME_HINT.format(out=out)}")
     if not out.parent.is_dir():
         raise AdaptError(f"cannot write {out}: folder {out.parent} does not exist")
     refs, harvests = _read_harvests(harvest_dirs)
@@ -221,14 +272,12 @@ def adapt_offline(
         }
         save_checkpoint(checkpoint, out)
 
-    from tqdm import tqdm
+    from carpe.progress import progress as progress_bar
 
     seconds: list[float] = []
     plans = plan_batches(memory, rng, range(start, config.steps), config.n_target, config.n_distractor)
     with contextlib.ExitStack() as stack:
-        bar = stack.enter_context(
-            tqdm(total=config.steps, initial=start, unit="step", disable=not progress, desc="carpe adapt")
-        )
+        bar = stack.enter_context(progress_bar(config.steps, "carpe adapt", "step", enabled=progress, initial=start))
         batches: Iterator[tuple[PlannedBatch, Batch]] = iter(())
         if start < config.steps:  # a finished run resumed: nothing to load, no worker to start
             batches = stack.enter_context(loaded_batches(refs, plans, config.workers, seed=config.seed))
@@ -245,7 +294,7 @@ def adapt_offline(
             seconds.append(time.perf_counter() - begin)
             losses.append(loss)
             bar.update(1)
-            bar.set_postfix(loss=f"{loss:.4f}")
+            bar.set_postfix_str(f"loss={loss:.4f}")
             if (plan.step + 1) % checkpoint_every == 0 and plan.step + 1 < config.steps:
                 save()
     save()

@@ -149,3 +149,25 @@ def diff_sessions(a: Session, b: Session) -> SessionDiff:
         events=tuple(events),
         config_changes=config_changes(a.config, b.config),
     )
+
+
+# What says that two sessions are of one recording (their `carpe.session` metadata): the source as named, the
+# image size and the source's frame count. A variant's replay copies all three from its input.
+def _recording_facts(session: Session) -> dict[str, str]:
+    info = session.session
+    width, height = info.get("width", ""), info.get("height", "")
+    return {
+        "source": str(info.get("source", "")),
+        "images": f"{width}x{height}" if width and height else "",
+        "frames": str(info.get("num_frames", "")),
+    }
+
+
+def recording_mismatch(a: Session, b: Session) -> str | None:
+    """How two sessions' sources differ (then their frames are not the same frames), or None. A value one side
+    does not know (a camera's frame count) is not compared."""
+    left, right = _recording_facts(a), _recording_facts(b)
+    differences = [
+        f"{key} {left[key]} vs {right[key]}" for key in left if left[key] and right[key] and left[key] != right[key]
+    ]
+    return ", ".join(differences) or None

@@ -166,10 +166,48 @@ class ReplaySummary:
     incomplete_frames: list[int] = field(default_factory=list)  # lacked a stage output (a recovered file's end)
     swaps: list[tuple[int, str]] = field(default_factory=list)  # weight swaps applied: (frame, weights sha256)
     other_cpu: str | None = None  # embeddings recomputed on a CPU whose kernels differ from the recording's (why)
+    unpicked: str = ""  # why the target was never picked (then no frame reports one): nothing to trust
 
     @property
     def verified(self) -> bool:
         return self.first_difference is None
+
+    def warning(self) -> str:
+        """The line that says the replay has no result to trust (for stderr), or "" when it has one."""
+        if self.frames == 0:
+            return "WARNING: no frame was replayed" + (
+                f" ({len(self.incomplete_frames)} frame(s) of the range lack a stage output)"
+                if self.incomplete_frames
+                else ""
+            )
+        if self.unpicked:
+            return f"WARNING: the target was never picked, so no frame has one: {self.unpicked}"
+        return ""
+
+    def to_dict(self, verify: bool = False) -> dict[str, Any]:
+        """The summary as plain values (`carpe replay --json`); with `verify`, the comparison's result."""
+        values: dict[str, Any] = {
+            "plan": self.plan.describe(),
+            "replayed_from": self.plan.from_stage,
+            "faces": self.plan.faces,
+            "changes": {key: [a, b] for key, (a, b) in self.plan.changes.items()},
+            "frames": self.frames,
+            "target_frames": sum(record["target_id"] is not None for record in self.decisions),
+            "events": {key: count for key, count in sorted(self.events.items()) if key},
+            "swaps": [{"frame": frame, "weights_sha256": sha} for frame, sha in self.swaps],
+            "incomplete_frames": list(self.incomplete_frames),
+            "unpicked": self.unpicked or None,
+            "other_cpu": self.other_cpu,
+            "out": None if self.out is None else str(self.out),
+        }
+        if verify:
+            values["verify"] = {
+                "verified": self.verified and self.frames > 0,
+                "frames": self.frames,
+                "differing_frames": self.differing_frames,
+                "first_difference": self.first_difference,
+            }
+        return values
 
 
 @dataclass(frozen=True)
@@ -363,18 +401,22 @@ class Replay:
         target (it is followed throughout)."""
         return {} if self.target_changed else self.session.switches()
 
-    def describe(self) -> str:
-        """The plan, with a range how it starts, and re-embedding on another CPU, that the embeddings may differ."""
+    def describe(self, with_warning: bool = True) -> str:
+        """The plan, with a range how it starts, and (`with_warning`) re-embedding on another CPU, that the
+        embeddings may differ (`cpu_warning`)."""
         text = self._describe_plan()
         if self.switches:
             text += f"; the {len(self.switches)} recorded target switch(es) made at their frames"
         elif self.target_changed and self.session.count(TOPIC_SWITCH):
             text += f"; the recording's {self.session.count(TOPIC_SWITCH)} target switch(es) not made (--target)"
-        if self.other_cpu is not None:
-            text += (
-                f"\n  embeddings are recomputed on another CPU and may differ from the recording's: {self.other_cpu}"
-            )
-        return text
+        warning = self.cpu_warning() if with_warning else ""
+        return text + (f"\n  {warning}" if warning else "")
+
+    def cpu_warning(self) -> str:
+        """That recomputed embeddings may differ from the recording's (another CPU), or ""."""
+        if self.other_cpu is None:
+            return ""
+        return f"embeddings are recomputed on another CPU and may differ from the recording's: {self.other_cpu}"
 
     def _describe_plan(self) -> str:
         text = self.plan.describe()
@@ -538,6 +580,7 @@ class Replay:
                 break
             last_seen = index
             reported = self.start is None or index >= self.start
+            reported_any = reported_any or reported  # a frame of the range is there, even one cut short
             if not required <= bundle.keys():
                 if incomplete is not None and reported:
                     incomplete.append(index)
@@ -561,7 +604,6 @@ class Replay:
             result = pipeline.process(frame, detections, tracks, embeddings, faces, swap=swap, switch=switch)
             if adapter is not None:
                 adapter.observe(result)
-            reported_any = reported_any or reported
             yield result, image_message, bundle[TOPIC_DECISION], reported
         if self.start is not None and not reported_any and exhausted:
             raise ReplayError(
@@ -634,16 +676,20 @@ class Replay:
         verify: bool = False,
         progress: bool = False,
         max_frames: int | None = None,
+        overwrite: bool = False,
     ) -> ReplaySummary:
-        """Replay every frame of the range (or its first `max_frames`); write the output session to `out` (renamed
-        into place at the end), compare with the recorded decisions when `verify`."""
-        from tqdm import tqdm
+        """Replay every frame of the range (or its first `max_frames`, >= 1); write the output session to `out`
+        (renamed into place at the end; an existing `out` is refused unless `overwrite`), compare with the recorded
+        decisions when `verify`. `summary.unpicked` says why, when the target was never picked."""
+        from carpe.progress import progress as progress_bar
 
+        if max_frames is not None and max_frames < 1:
+            raise ReplayError(f"--max-frames {max_frames}: replay at least one frame")
         summary = ReplaySummary(self.plan, other_cpu=self.other_cpu)
         try:
             with ExitStack() as stack:
                 pipeline = self.build_pipeline(stack)
-                writer = self._writer(Path(out), stack, pipeline) if out is not None else None
+                writer = self._writer(Path(out), stack, pipeline, overwrite) if out is not None else None
                 if writer is None and self.start is not None:
                     pipeline.baseline = None  # only an output shows it: a range without one need not rebuild it
                 total = self.session.count(TOPIC_DECISION)
@@ -652,7 +698,7 @@ class Replay:
                 total = max(0, total - (self.start or 0))
                 if max_frames is not None:
                     total = min(total, max_frames)
-                bar = stack.enter_context(tqdm(total=total, unit="frame", disable=not progress, desc="carpe replay"))
+                bar = stack.enter_context(progress_bar(total, "carpe replay", "frame", enabled=progress))
                 adapter = stack.enter_context(self.adapter_factory(pipeline)) if self.adapter_factory else None
                 if self._decision_only() and adapter is None:
                     # nothing but the re-identifier runs, whose BLAS calls are on one thread anyway (the head's
@@ -688,11 +734,12 @@ class Replay:
                         self._compare(summary, codec.decision_from_pb(decision_of(recorded)), result)
                     bar.update(1)
                 replayed.close()
+                summary.unpicked = _why_unpicked(pipeline, summary.decisions)
                 if writer is not None:
                     writer.close("end of session")
         except OutputExistsError:
             raise ReplayError(
-                f"{out} was created during the replay: not overwritten (a replay never overwrites)"
+                f"{out} appeared during the replay: not replaced (pass --overwrite to replace it)"
             ) from None
         if writer is not None:
             summary.out = Path(out)
@@ -739,7 +786,7 @@ class Replay:
     def lineage(self) -> dict[str, str]:
         from carpe import models
 
-        paths = getattr(self.session, "paths", (self.session.path,))  # a split session's every part
+        paths = self.input_paths()
         return {
             "input": self.session.path.name,
             "input_sha256": models.sha256_of(self.session.path),
@@ -770,17 +817,21 @@ class Replay:
             ),
         }
 
-    def _writer(self, out: Path, stack: ExitStack, pipeline: Pipeline) -> SessionWriter:
+    def input_paths(self) -> tuple[Path, ...]:
+        """The files this replay reads the session from (every part of a split session)."""
+        return tuple(getattr(self.session, "paths", (self.session.path,)))
+
+    def _writer(self, out: Path, stack: ExitStack, pipeline: Pipeline, overwrite: bool = False) -> SessionWriter:
         from recorder.writer import SessionInfo, SessionWriter
 
-        if out.exists():
-            raise ReplayError(f"{out} exists: choose another name (a replay never overwrites)")
-        if any(out.resolve() == path.resolve() for path in getattr(self.session, "paths", (self.session.path,))):
-            raise ReplayError("--out must not be the input session")
+        if any(out.resolve() == path.resolve() for path in self.input_paths()):
+            raise ReplayError(f"--out {out}: is the input session (a replay reads it while it writes)")
+        if out.exists() and not overwrite:
+            raise ReplayError(f"--out {out}: exists (pass --overwrite to replace it)")
         if not out.parent.is_dir():
-            raise ReplayError(f"cannot write {out}: folder {out.parent} does not exist")
+            raise ReplayError(f"--out {out}: its folder {out.parent} does not exist")
         info = self.session.session
-        temporary = stack.enter_context(atomic_output(out, overwrite=False))  # named `out` when the replay is done
+        temporary = stack.enter_context(atomic_output(out, overwrite=overwrite))  # named `out` when it is done
         session = SessionInfo(
             source=info["source"],
             fps=self.session.fps,
@@ -816,3 +867,19 @@ class Replay:
             stage_models = {self.recorded.detector.model, self.recorded.extractor.model}
             reused.update(name for name in self.session.models if name not in stage_models)  # the face models
         return {name: sha for name, sha in sorted(self.session.models.items()) if name in reused}
+
+
+def _why_unpicked(pipeline: Pipeline, decisions: list[dict]) -> str:
+    """Why the target was never picked in this replay ("" when it was): then no frame reports one."""
+    follower = pipeline.follower
+    if follower.selected or not decisions:
+        return ""
+    target, last = follower.target, decisions[-1]["frame"]
+    if target.kind == "box" and last <= target.frame:
+        why = (
+            f"--target {target}: the replay ended at frame {last}, before a track could match the box of frame "
+            f"{target.frame} (a new track is confirmed on its second frame)"
+        )
+    else:
+        why = follower.pick_failure or follower.resolver.unresolved()
+    return f"after a target switch: {why}" if follower.switched else why

@@ -25,8 +25,9 @@ import matplotlib.style
 from carpe.errors import UsageError
 from carpe.files import atomic_output
 from carpe.types import DECISION_SOURCES, Decision
+from recorder.session import Session
 from replay.engine import config_changes
-from replay.groundtruth import GroundTruth, load_ground_truth
+from replay.groundtruth import GroundTruth, load_ground_truth, mismatch
 
 # TABLE_ROWS and format_cell: the rows and cell format of `format_table`, so that the page and `carpe eval` agree
 from replay.metrics import TABLE_ROWS, format_cell
@@ -230,22 +231,31 @@ def write_report(
     gt_boxes: str | Path | None = None,
     vs: str | Path | None = None,
     progress: bool = False,
+    overwrite: bool = False,
+    force: bool = False,
 ) -> Path:
-    """Write the HTML report of `session` (beside `vs` when given) to `out`, replacing it; returns `out`."""
-    from tqdm import tqdm
+    """Write the HTML report of `session` (beside `vs` when given) to `out`; returns `out`. An existing `out` is
+    refused unless `overwrite`; a gt that is not of the sessions' video (replay.groundtruth.mismatch) or a `vs` of
+    another recording (replay.diff.recording_mismatch) unless `force`."""
+    from carpe.progress import progress as progress_bar
 
     out = Path(out)
     inputs = [Path(session)] + ([Path(vs)] if vs is not None else [])
     if any(out.resolve() == path.resolve() for path in inputs):
         raise UsageError(f"{out}: the report must not overwrite an input session")
+    if out.exists() and not overwrite:
+        raise UsageError(f"{out}: exists (pass --overwrite to replace it)")
     if not out.parent.is_dir():
         raise UsageError(f"cannot write {out}: folder {out.parent} does not exist")
-    with tqdm(total=2 + len(inputs) + 3, unit="step", desc="carpe report", disable=not progress) as bar:
-        truth = load_ground_truth(gt, target_ids, gt_boxes)
-        bar.update(1)
+    if vs is not None and not force:
+        _check_one_recording(Session(session), Session(vs))
+    truth = load_ground_truth(gt, target_ids, gt_boxes)
+    with progress_bar(1 + len(inputs) + 3, "carpe report", "step", enabled=progress) as bar:
         sessions = []
         for label, path in zip("AB", inputs, strict=False):
             sessions.append(read_session(path, label, truth))
+            if truth is not None and not force:
+                _check_belongs(sessions[-1], truth)
             bar.update(1)
         limits, columns = Limits.of(sessions), len(sessions)
         plots: dict[str, list[str]] = {}
@@ -257,7 +267,27 @@ def write_report(
             plots[SECTIONS[2]] = [plot_histograms(s, limits, columns, truth is not None) for s in sessions]
             bar.update(1)
         page = render_page(sessions, truth, plots)
-        with atomic_output(out, overwrite=True) as temporary:  # a reader never sees half a report
+        with atomic_output(out, overwrite=overwrite) as temporary:  # a reader never sees half a report
             temporary.write_text(page, encoding="utf-8", newline="\n")
         bar.update(1)
     return out
+
+
+def _check_one_recording(a: Session, b: Session) -> None:
+    """Side by side, frame by frame: only sessions of one recording (replay.diff.recording_mismatch)."""
+    from replay.diff import recording_mismatch
+
+    why = recording_mismatch(a, b)
+    if why:
+        raise UsageError(
+            f"{a.path.name} and {b.path.name} are not sessions of one recording: {why} (pass --force to compare them)"
+        )
+
+
+def _check_belongs(data: SessionData, truth: GroundTruth) -> None:
+    why = mismatch(truth, [decision.to_json_dict() for decision, _ in data.decisions], data.session.session)
+    if why:
+        raise UsageError(
+            f"{data.name} is not of the video the gt annotates ({truth.description}): {why} "
+            "(pass --force to report it anyway)"
+        )

@@ -332,9 +332,9 @@ def make_jobs(sessions: Sequence[str | Path], grid: Grid) -> list[Job]:
 
 
 def _bar(total: int, progress: bool):
-    from tqdm import tqdm
+    from carpe.progress import progress as progress_bar
 
-    return tqdm(total=total, unit="job", desc="carpe sweep", disable=not progress)
+    return progress_bar(total, "carpe sweep", "job", enabled=progress)
 
 
 def _run_in_process(jobs: list[Job], progress: bool) -> list[dict]:
@@ -629,10 +629,13 @@ def _csv_text(value: Any) -> str:
     return "" if value is None else repr(value) if isinstance(value, float) else str(value)
 
 
-def write_csv(rows: Sequence[dict], path: str | Path) -> Path:
-    """The rows in job order, columns in COLUMNS order; written to a temporary name, then renamed."""
+def write_csv(rows: Sequence[dict], path: str | Path, overwrite: bool = False) -> Path:
+    """The rows in job order, columns in COLUMNS order; written to a temporary name, then renamed (over an existing
+    file only when `overwrite`)."""
     path = Path(path)
-    with atomic_output(path, overwrite=True) as temporary:  # a reader never sees half a table
+    if path.exists() and not overwrite:
+        raise SweepError(f"{path}: exists (pass --overwrite to replace it)")
+    with atomic_output(path, overwrite=overwrite) as temporary:  # a reader never sees half a table
         with temporary.open("w", newline="", encoding="utf-8") as handle:
             writer = csv.writer(handle)
             writer.writerow([name for name, _ in COLUMNS])

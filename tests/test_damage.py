@@ -81,7 +81,8 @@ def per_frame_messages(path: Path) -> set[tuple[str, int]]:
 
 
 def assert_no_traceback(result, what: str) -> None:
-    assert result.exit_code in (0, 1), f"{what}: exit {result.exit_code}\n{result.output}"
+    # 3: it ran, but no frame could be replayed (the damage took them all)
+    assert result.exit_code in (0, 1, 3), f"{what}: exit {result.exit_code}\n{result.output}"
     assert result.exception is None or isinstance(result.exception, SystemExit), f"{what}: {result.exception!r}"
     assert "Traceback" not in result.output and BUG_LINE not in result.output, f"{what}:\n{result.output}"
     if result.exit_code == 1:

@@ -145,7 +145,7 @@ def test_a_non_empty_out_dir_is_refused_and_left_alone(crops, tmp_path):
     out = tmp_path / "out"
     out.mkdir()
     (out / "keep.txt").write_text("mine")
-    with pytest.raises(HarvestError, match="not an empty folder"):
+    with pytest.raises(HarvestError, match="exists"):
         write_harvest(crops, out)
     assert [p.name for p in out.iterdir()] == ["keep.txt"] and (out / "keep.txt").read_text() == "mine"
     assert sorted(p.name for p in tmp_path.iterdir()) == ["out"]  # no temporary folder left

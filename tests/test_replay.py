@@ -13,7 +13,7 @@ from click.testing import CliRunner
 
 from carpe import models
 from carpe.cli import main
-from carpe.config import ConfigError, PipelineConfig, apply_overrides
+from carpe.config import ConfigError, Flag, OneOf, PipelineConfig, Text, apply_overrides, domain_of_setting
 from recorder.session import Session
 from replay.diff import diff_sessions
 from replay.engine import STAGES, Replay, ReplayError, make_plan, stage_of
@@ -33,7 +33,7 @@ def _plan(*overrides: str, from_stage: str | None = None):
     [
         ((), "decision", "recorded"),
         (("reid.threshold_k=2.5",), "decision", "recorded"),
-        (("camera.fx=700",), "decision", "recorded"),
+        (("camera.fx=700", "camera.fy=700"), "decision", "recorded"),
         (("record.compression=lz4", "detector.prefetch=false"), "decision", "recorded"),  # change no output
         (("extractor.model=osnet_x0_25_msmt17_onnx",), "extractor", "recorded"),
         (("tracker.match_iou=0.7", "reid.threshold_k=3"), "tracker", "recorded"),
@@ -48,16 +48,27 @@ def test_the_earliest_changed_stage_is_where_a_replay_starts(overrides, stage, f
     assert set(plan.changes) == {o.split("=")[0] for o in overrides}
 
 
+def _another_value(key: str, value):
+    """A value of `key` other than `value` and inside its domain (carpe.config)."""
+    domain = domain_of_setting(key)
+    if isinstance(domain, Flag):
+        return not value
+    if isinstance(domain, OneOf):
+        return next(choice for choice in domain.choices if choice != value)
+    if isinstance(domain, Text):
+        return value + "1"
+    return next(v for v in (value + type(value)(1), value / 2, value - 1) if v != value and domain.contains(v))
+
+
 def test_a_change_of_one_setting_starts_where_the_setting_declares():
     """Every setting, changed alone: the plan follows its declared stage (carpe.config.setting), faces.* included."""
-    base = PipelineConfig()
-    valid = {"compression": "lz4", "image_format": "raw", "backpressure": "drop", "blur_faces": "all"}  # record.*
+    base = apply_overrides(PipelineConfig(), ["camera.fy=700"])  # so that camera.fx may change alone (fx > 0 needs fy)
     for section in dataclasses.fields(base):
         values = getattr(base, section.name)
         for item in dataclasses.fields(values):
-            value = getattr(values, item.name)
-            other = not value if isinstance(value, bool) else valid.get(item.name, value + type(value)(1))
-            plan = make_plan(base, apply_overrides(base, [f"{section.name}.{item.name}={other}"]))
+            key = f"{section.name}.{item.name}"
+            other = _another_value(key, getattr(values, item.name))
+            plan = make_plan(base, apply_overrides(base, [f"{key}={other}"]))
             declared = item.metadata["stage"]
             assert list(plan.changes) == [f"{section.name}.{item.name}"]
             assert plan.from_stage == (declared if declared in STAGES else "decision"), item.name
@@ -233,7 +244,7 @@ def test_cli_replay_verify_diff_and_eval(pets_session, tmp_path):
     changed = runner.invoke(main, ["replay", str(pets_session), "--set", "reid.threshold_k=3", "--out", str(variant)])
     assert changed.exit_code == 0 and "reid.threshold_k: 2.0 -> 3.0" in changed.output
     differs = runner.invoke(main, ["replay", str(pets_session), "--set", "reid.threshold_k=3", "--verify", "--quiet"])
-    assert differs.exit_code == 1 and "verify: DIFFERS" in differs.output and "recorded:" in differs.output
+    assert differs.exit_code == 4 and "verify: DIFFERS" in differs.output and "recorded:" in differs.output
 
     result = diff_sessions(Session(pets_session), Session(variant))
     assert result.frames == 200 and result.config_changes == {"reid.threshold_k": (2.0, 3.0)}

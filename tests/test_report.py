@@ -116,9 +116,12 @@ def test_vs_report_compares_both_sessions(pets_session, variant, vs_report):
 def test_same_inputs_give_the_same_bytes(pets_session, variant, vs_report, tmp_path):
     again = write_report(pets_session, tmp_path / "again.html", gt=PETS_GT, target_ids=PETS_IDS, vs=variant)
     assert again.read_bytes() == vs_report.read_bytes()
-    # an existing report is replaced (reports are derived data)
+    # an existing report is refused, and replaced with overwrite (the one rule of every output)
     again.write_text("old", encoding="utf-8")
-    write_report(pets_session, again, gt=PETS_GT, target_ids=PETS_IDS, vs=variant)
+    with pytest.raises(ValueError, match="exists"):
+        write_report(pets_session, again, gt=PETS_GT, target_ids=PETS_IDS, vs=variant)
+    assert again.read_text(encoding="utf-8") == "old"
+    write_report(pets_session, again, gt=PETS_GT, target_ids=PETS_IDS, vs=variant, overwrite=True)
     assert again.read_bytes() == vs_report.read_bytes()
 
 

@@ -200,7 +200,7 @@ def test_corrupted_and_foreign_checkpoints_are_refused_and_left_alone(run20, har
 def test_an_existing_out_is_refused_untouched(harvest_dir, tmp_path):
     out = tmp_path / "taken.pt"
     out.write_bytes(b"someone else's file")
-    with pytest.raises(AdaptError, match="taken.pt exists"):
+    with pytest.raises(AdaptError, match="taken.pt: exists"):
         adapt_offline([harvest_dir], out, TrainConfig(steps=1), progress=False)
     assert out.read_bytes() == b"someone else's file" and sorted(p.name for p in tmp_path.iterdir()) == ["taken.pt"]
 
