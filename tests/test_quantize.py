@@ -154,3 +154,23 @@ def test_the_start_up_check_refuses_a_damaged_int8_model_and_says_why(int8, tmp_
     monkeypatch.setattr(quantize, "agreement", lambda *a, **k: pytest.fail("measured again"))
     with pytest.raises(quantize.Int8Degraded):
         QuantizedReidExtractor(ExtractorConfig())
+
+
+def test_quantizing_hides_only_onnxruntimes_axis_warning_on_a_norm_scale(caplog) -> None:
+    """An adapted checkpoint's quantization logged `WARNING:root:Axis 1 is out-of-range for weight
+    'inner.fc.1.weight'` (the 1-D BatchNorm1d scale, quantized per tensor: harmless); that line alone is hidden while
+    onnxruntime quantizes, every other message passes."""
+    import logging
+
+    from carpe.perception import quantize
+
+    with caplog.at_level(logging.WARNING), quantize._quiet_norm_scale_axis():
+        logging.warning("Axis 1 is out-of-range for weight 'inner.fc.1.weight' with rank 1")
+        logging.warning("Axis 1 is out-of-range for weight 'conv.weight' with rank 4")  # not a norm scale: kept
+        logging.warning("something else")
+    logging.warning("Axis 1 is out-of-range for weight 'inner.fc.1.weight' with rank 1")  # outside the call: kept
+    assert [r.getMessage() for r in caplog.records] == [
+        "Axis 1 is out-of-range for weight 'conv.weight' with rank 4",
+        "something else",
+        "Axis 1 is out-of-range for weight 'inner.fc.1.weight' with rank 1",
+    ]
