@@ -143,3 +143,28 @@ def harvest_dir(pets_session, tmp_path_factory) -> Path:
     summary = harvest_session(pets_session, out)
     assert summary.positives >= 8 and summary.distractors >= 8, summary.describe()
     return out
+
+
+def copy_session(session: Path, path: Path, drop) -> Path:
+    """A copy of a recorded session without the messages for which `drop(topic, log_time)` is true (what a recorder
+    that never wrote them, or a recovered file that lost them, would hold), with the same metadata."""
+    from mcap.reader import make_reader
+    from mcap.writer import Writer
+
+    with open(session, "rb") as source, open(path, "wb") as target:
+        reader, writer = make_reader(source), Writer(target)
+        writer.start("carpe", "test")
+        for record in reader.iter_metadata():
+            writer.add_metadata(record.name, dict(record.metadata))
+        channels: dict[int, int] = {}
+        for schema, channel, message in reader.iter_messages(log_time_order=False):
+            if drop(channel.topic, message.log_time):
+                continue
+            if channel.id not in channels:
+                schema_id = writer.register_schema(schema.name, schema.encoding, schema.data)
+                channels[channel.id] = writer.register_channel(channel.topic, channel.message_encoding, schema_id)
+            writer.add_message(
+                channels[channel.id], message.log_time, message.data, message.publish_time, message.sequence
+            )
+        writer.finish()
+    return path

@@ -18,7 +18,7 @@ from recorder.session import Session
 from replay.diff import diff_sessions
 from replay.engine import STAGES, Replay, ReplayError, make_plan, stage_of
 from replay.testing import assert_reproduces, assert_variant
-from tests.conftest import PETS_GT, PETS_TARGET, PETS_VIDEO, needs_pets, record_session
+from tests.conftest import PETS_GT, PETS_TARGET, PETS_VIDEO, copy_session, needs_pets, record_session
 
 pytestmark = needs_pets
 
@@ -296,26 +296,7 @@ def test_sessions_of_other_pipelines_stay_comparable(pets_session, tmp_path):
 
 def test_a_session_without_a_stage_it_must_read_is_refused(pets_session, tmp_path):
     """A session lacking the embeddings (written here without them) cannot replay a threshold change."""
-    from mcap.reader import make_reader
-    from mcap.writer import Writer
-
-    path = tmp_path / "no_embeddings.mcap"
-    with open(pets_session, "rb") as source, open(path, "wb") as target:
-        reader, writer = make_reader(source), Writer(target)
-        writer.start("carpe", "test")
-        for record in reader.iter_metadata():
-            writer.add_metadata(record.name, dict(record.metadata))
-        channels = {}
-        for schema, channel, message in reader.iter_messages():
-            if channel.topic == "/carpe/embeddings":
-                continue
-            if channel.id not in channels:
-                schema_id = writer.register_schema(schema.name, schema.encoding, schema.data)
-                channels[channel.id] = writer.register_channel(channel.topic, channel.message_encoding, schema_id)
-            writer.add_message(
-                channels[channel.id], message.log_time, message.data, message.publish_time, message.sequence
-            )
-        writer.finish()
+    path = copy_session(pets_session, tmp_path / "no_embeddings.mcap", lambda topic, _: topic == "/carpe/embeddings")
     with pytest.raises(ReplayError, match="has no /carpe/embeddings: it cannot be replayed from embeddings"):
         Replay(path, ["reid.threshold_k=2.5"])
     assert Replay(path, ["reid.threshold_k=2.5"], from_stage="extractor").plan.from_stage == "extractor"

@@ -13,9 +13,7 @@ import sys
 from pathlib import Path
 
 import pytest
-from conftest import PETS_GT, PETS_VIDEO, TUD_GT, needs_pets, needs_tud
-from mcap.reader import make_reader
-from mcap.writer import Writer
+from conftest import PETS_GT, PETS_VIDEO, TUD_GT, copy_session, needs_pets, needs_tud
 
 from carpe.decisions_io import DecisionsWriter
 from recorder.session import Session
@@ -53,23 +51,7 @@ def decisions_file(session: Path, path: Path) -> Path:
 def without_last_embeddings(session: Path, path: Path) -> Path:
     """A copy of `session` whose last frame lacks its embeddings (as a recovered file's last frame can)."""
     last = max(stamp for _, stamp, _ in Session(session).messages(["/carpe/embeddings"]))
-    with open(session, "rb") as source, open(path, "wb") as target:
-        reader, writer = make_reader(source), Writer(target)
-        writer.start("carpe", "test")
-        for record in reader.iter_metadata():
-            writer.add_metadata(record.name, dict(record.metadata))
-        channels: dict[int, int] = {}
-        for schema, channel, message in reader.iter_messages(log_time_order=False):
-            if channel.topic == "/carpe/embeddings" and message.log_time == last:
-                continue
-            if channel.id not in channels:
-                schema_id = writer.register_schema(schema.name, schema.encoding, schema.data)
-                channels[channel.id] = writer.register_channel(channel.topic, channel.message_encoding, schema_id)
-            writer.add_message(
-                channels[channel.id], message.log_time, message.data, message.publish_time, message.sequence
-            )
-        writer.finish()
-    return path
+    return copy_session(session, path, lambda topic, stamp: topic == "/carpe/embeddings" and stamp == last)
 
 
 def test_every_output_is_refused_when_it_exists_unless_overwrite(pets_session, harvest_dir, tmp_path):
