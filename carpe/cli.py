@@ -279,7 +279,14 @@ def run(
         raise UsageError(f"--video {video_path}: name it {', '.join(VIDEO_EXTENSIONS)}")
     if gallery and not Path(gallery).is_file():
         raise UsageError(f"--gallery {gallery}: no such file (make one with `carpe faces enroll`)")
-    values = {"source": source, "target_text": target_text, "fps": fps, "overwrite": overwrite, **extension_values}
+    values = {
+        "source": source,
+        "target_text": target_text,
+        "fps": fps,
+        "overwrite": overwrite,
+        "as_json": as_json,
+        **extension_values,
+    }
     values.update(outputs=outputs, inputs=inputs)  # for an extension's own outputs (--record)
     parts = extended("run", values, RunParts())
     summary = run_pipeline(

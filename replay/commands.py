@@ -435,7 +435,7 @@ def _apply_run_options(values: Mapping[str, Any], parts: RunParts) -> RunParts:
         results = {"CARPE-ID": evaluate(summary.decisions, gt.boxes, summary.fps, summary.frames, others=gt.others)}
         if summary.baseline is not None:
             results["MOT only"] = evaluate(summary.baseline, gt.boxes, summary.fps, summary.frames, others=gt.others)
-        click.echo(format_table(results))
+        click.echo(format_table(results), err=bool(values.get("as_json")))  # with --json, stdout is the JSON alone
 
     return dataclasses.replace(parts, with_baseline=True, after=(*parts.after, score))
 

@@ -20,7 +20,7 @@ import pytest
 from carpe import models
 from carpe.decisions_io import read_decisions
 from carpe.targets import parse_target
-from tests.conftest import FACES, PETS_VIDEO, needs_faces, needs_pets
+from tests.conftest import FACES, PETS_GT, PETS_VIDEO, needs_faces, needs_pets
 
 ROOT = Path(__file__).resolve().parents[1]
 EXISTS = "exists (pass --overwrite to replace it)"
@@ -290,6 +290,12 @@ def test_run_json_is_one_object_with_the_summary(json_run):
     assert summary["frames"] == 5 and summary["interrupted"] is False and summary["switches"] == []
     assert summary["target_by_source"]["mot"] == 5 and "total" in summary["latency_ms"]
     assert summary["recording"]["frames"] == 5
+
+
+def test_run_json_with_gt_keeps_stdout_one_object():
+    done = carpe("run", PETS_VIDEO, "--max-frames", 3, "--quiet", "--json", "--gt", PETS_GT, "--target-ids", "1,19")
+    assert done.returncode == 0, done.stderr
+    assert json.loads(done.stdout)["frames"] == 3 and "visible frames correct %" in done.stderr  # the scores: stderr
 
 
 def test_models_list_and_verify_speak_json():
