@@ -50,11 +50,12 @@ class Publication:
         return f"{self.topic} ({self.type_name})"
 
 
-def publications(participant: Any) -> list[Publication]:
-    """Every writer discovery has announced so far (other than the builtin ones), sorted, once each."""
+def publications(participant: Any, reader: Any = None) -> list[Publication]:
+    """Every writer discovery has announced so far (other than the builtin ones), sorted, once each. `reader`: a
+    BuiltinDataReader of DCPSPublication made once by a caller that asks again and again (else one is made here)."""
     from cyclonedds.builtin import BuiltinDataReader, BuiltinTopicDcpsPublication
 
-    reader = BuiltinDataReader(participant, BuiltinTopicDcpsPublication)
+    reader = reader if reader is not None else BuiltinDataReader(participant, BuiltinTopicDcpsPublication)
     seen = set()
     for sample in reader.read(N=4096):
         topic = getattr(sample, "topic_name", None)
@@ -133,9 +134,12 @@ class Ros2CameraSource:
 
     def _discover_type(self) -> type:
         """The message class of the topic's publisher, waiting up to wait_s for one to be discovered."""
+        from cyclonedds.builtin import BuiltinDataReader, BuiltinTopicDcpsPublication
+
+        discovery = BuiltinDataReader(self.participant, BuiltinTopicDcpsPublication)  # one reader, polled
         deadline = None if self.wait_s == 0 else time.monotonic() + self.wait_s
         while True:
-            found = publications(self.participant)
+            found = publications(self.participant, discovery)
             on_topic = sorted({p.type_name for p in found if p.topic == self.topic})
             images = [name for name in on_topic if name in IMAGE_CLASSES]
             if images:
