@@ -41,7 +41,8 @@ from adapt.trainer import crops_tensor
 from carpe.boxes import box_iou
 from carpe.errors import InputError
 from carpe.perception.extractor import crop_box
-from recorder.session import Session, decode_image
+from recorder.session import Session
+from recorder.video import ImageReader
 from replay.groundtruth import load_mot_gt
 
 # PETS09 S2L1 gt ids that are one person (tests/data README: judged by eye and by two re-ID models, not
@@ -184,14 +185,15 @@ def gt_person_crops(
     session = session if isinstance(session, Session) else Session(session)
     topic = session.image_topic()
     if topic is None:
-        raise InputError(f"{session.path} has no images: record with record.image_format=jpeg or raw")
+        raise InputError(f"{session.path} has no images: record with record.image_format=h264, jpeg or raw")
     boxes = {name: load_mot_gt(gt_path, list(ids)) for name, ids in people.items()}
     wanted = {
         f for name in boxes for f in boxes[name] if f % spacing == 0 and (frames is None or f in frames)
     }  # membership only
     width, height = int(session.session["width"]), int(session.session["height"])
     out: dict[str, list[np.ndarray]] = {name: [] for name in people}
-    for index, _, bundle in session.frames([topic]):
+    images = ImageReader(session, topic)  # only the wanted frames decode (video: from their keyframe)
+    for index, stamp, bundle in session.frames([topic]):
         if index not in wanted or topic not in bundle:
             continue
         here = [(name, np.array(boxes[name][index], dtype=np.float64)) for name in people if index in boxes[name]]
@@ -205,7 +207,9 @@ def gt_person_crops(
             others = np.array([b for r, (_, b) in enumerate(here) if r != row]).reshape(-1, 4)
             if len(others) and float(box_iou(box, others).max()) > max_overlap:
                 continue
-            image = decode_image(bundle[topic]) if image is None else image
+            image = images.image(index, stamp, bundle[topic]) if image is None else image
+            if image is None:
+                break  # video after lost data: this frame has no pixels
             out[name].append(image[y1:y2, x1:x2].copy())
     return out
 

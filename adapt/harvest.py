@@ -44,7 +44,8 @@ from carpe.targets import TargetError, parse_target
 from carpe.types import Candidate, Decision, Tracks
 from recorder import codec
 from recorder.format import TOPIC_DECISION, TOPIC_TRACKS
-from recorder.session import Session, decode_image
+from recorder.session import Session
+from recorder.video import ImageReader
 
 LABELS = ("target", "distractor")
 NEGATIVE_MODES = ("visible", "blacklisted")
@@ -244,7 +245,7 @@ def _image_topic(session: Session) -> str:
     if topic is None:
         raise HarvestError(
             f"{session.path} has no images (recorded with record.image_format=none?): crops need the frames; "
-            "record with record.image_format=jpeg (the default) or raw"
+            "record with record.image_format=h264 (the default), jpeg or raw"
         )
     return topic
 
@@ -363,18 +364,20 @@ def _crops(session: Session, harvester: FrameHarvester, image_topic: str, progre
     from carpe.progress import progress as progress_bar
 
     topics = [TOPIC_DECISION, TOPIC_TRACKS, image_topic]
+    images = ImageReader(session, image_topic)  # only the frames with crops decode (video: from their keyframe)
     with progress_bar(session.count(TOPIC_DECISION), "carpe harvest", "frame", enabled=progress) as bar:
-        for index, _, bundle in session.frames(topics):
+        for index, stamp, bundle in session.frames(topics):
             bar.update(1)
             if TOPIC_DECISION not in bundle or TOPIC_TRACKS not in bundle:
                 continue  # a frame cut short (a recovered file's last chunk): no decision to trust
             decision, event = codec.decision_from_pb(bundle[TOPIC_DECISION])
             tracks = codec.tracks_from_pb(bundle[TOPIC_TRACKS])
 
-            def image_of(bundle=bundle, index=index) -> np.ndarray:
-                if image_topic not in bundle:
-                    raise HarvestError(f"{session.path}: frame {index} is trusted but has no image")
-                return decode_image(bundle[image_topic])
+            def image_of(bundle=bundle, index=index, stamp=stamp) -> np.ndarray:
+                image = images.image(index, stamp, bundle[image_topic]) if image_topic in bundle else None
+                if image is None:
+                    raise HarvestError(f"{session.path}: frame {index} is trusted but has no image that decodes")
+                return image
 
             yield from harvester.frame_crops(decision, event, tracks, image_of)
 

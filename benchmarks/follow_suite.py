@@ -104,6 +104,7 @@ VARIANTS: dict[str, list[str]] = {
     "without blacklist_gate": ["reid.blacklist_gate=0"],
     "without blacklist_min_cos": ["reid.blacklist_min_cos=-1"],
     "without clear_winner_gate": ["reid.clear_winner_gate=0"],
+    "without compact embeddings (float32 vectors)": ["reid.compact_embeddings=false"],
 }
 DEFAULT_ROW = "default"
 

@@ -15,7 +15,7 @@ SESSION defaults to out/follow/pets09-s2l1.mcap (benchmarks/follow_suite.py reco
   3. LeRobotDataset(repo_id, root=DIR) with its default video backend (torchcodec): the frames of --check-frames
      rows spread over the episode, compared with carpe's source's frames of the same rows (PyAV), pixel for pixel.
   4. carpe's source (`carpe run DIR` reads through it) decodes every frame: count, stamps (the session's), speed,
-     and how far this process's RSS rises while it does; and how close the frames are to the recorded JPEGs (PSNR).
+     and how far this process's RSS rises while it does; and how close the frames are to the recorded images (PSNR).
 PASS/FAIL lines for: dataset no larger than the session, export peak RSS under 1 GB, LeRobotDataset frames equal to
 carpe's, every frame decoded with the session's stamps. MB and GB are 10^6 and 10^9 bytes. Exit status 1 on a FAIL.
 """
@@ -106,7 +106,8 @@ def main() -> int:
     if not args.session.is_file():
         print(f"{args.session} not found: record it with benchmarks/follow_suite.py or `carpe run VIDEO --record`")
         return 2
-    from recorder.session import Session, decode_image
+    from recorder.session import Session
+    from recorder.video import ImageReader
 
     session = Session(args.session)
     image_topic = session.image_topic()
@@ -171,20 +172,22 @@ def main() -> int:
             failures,
         )
 
-        # 4. every frame through carpe's source, against the session's stamps and recorded JPEGs
+        # 4. every frame through carpe's source, against the session's stamps and recorded images
         recorded = session.frames([image_topic])
+        images = ImageReader(session, image_topic)  # every frame in order: video decodes sequentially
         before, peak, count, stamps_equal, psnr = rss_bytes(), 0, 0, True, []
         started = time.perf_counter()
-        for frame, (_, stamp, bundle) in zip(LeRobotSource(out), recorded, strict=False):
+        for frame, (index, stamp, bundle) in zip(LeRobotSource(out), recorded, strict=False):
             stamps_equal &= frame.stamp_ns == stamp
+            image = images.image(index, stamp, bundle[image_topic])
             if count % 10 == 0:
-                psnr.append(cv2.PSNR(decode_image(bundle[image_topic]), frame.image))
+                psnr.append(cv2.PSNR(image, frame.image))
                 peak = max(peak, rss_bytes())
             count += 1
         decode_s = time.perf_counter() - started
         print(
             f"source   carpe's LeRobotSource (PyAV): {count} frames in {decode_s:.1f} s ({count / decode_s:.0f} "
-            f"frames/s, PSNR against the recorded JPEG, every 10th frame: min {min(psnr):.1f} dB, mean "
+            f"frames/s, PSNR against the recorded images, every 10th frame: min {min(psnr):.1f} dB, mean "
             f"{np.mean(psnr):.1f} dB); this process's RSS rose by {(peak - before) / 1e6:.0f} MB while decoding"
         )
         verdict(

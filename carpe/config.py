@@ -370,6 +370,11 @@ class ReidConfig(_Checked):
     # rate); whenever the target is missing or re-identification is under way, every track is. 0 = every track
     # every frame (the paper). Sessions record which tracks were embedded.
     embed_others_every: int = setting(5, "decision", COUNT)
+    # Each embedding rounded to int8 codes times a power of two before anything decides on it
+    # (carpe/perception/compact.py): what a recording stores exactly, in a quarter of float32's bytes. Rounding is
+    # idempotent, so a replay of a session recorded without it rounds the recorded vectors and decides as a live
+    # run with it (a decision-stage setting).
+    compact_embeddings: bool = setting(True, "decision", FLAG)
 
     CONSTRAINTS = (
         Constraint(
@@ -394,6 +399,7 @@ PAPER_REID = {
     "blacklist_gate": 0.0,
     "drop_forgets_blacklist": False,
     "head": False,
+    "compact_embeddings": False,  # the extractor's float vectors, as the paper uses them
 }
 
 
@@ -448,9 +454,15 @@ class RecordConfig(_Checked):
     compression: str = setting("zstd", "none", OneOf("zstd", "lz4", "none"))  # "zstd", "lz4" or "none", per chunk
     # bytes of messages per chunk; a killed recorder loses at most one chunk
     chunk_size: int = setting(1 << 20, "none", AT_LEAST_ONE)
-    # "jpeg" (foxglove.CompressedImage), "raw" (foxglove.RawImage) or "none"
-    image_format: str = setting("jpeg", "none", OneOf("jpeg", "raw", "none"))
+    # "h264" (foxglove.CompressedVideo, recorder/video.py), "jpeg" (foxglove.CompressedImage), "raw"
+    # (foxglove.RawImage) or "none"
+    image_format: str = setting("h264", "none", OneOf("h264", "jpeg", "raw", "none"))
     jpeg_quality: int = setting(90, "none", Integer(1, 100))
+    # h264: a keyframe at every frame index that is a multiple of this (a seek, a range or a lost chunk decodes from
+    # the one before: 2 s at 10 fps); snapshot_every being a multiple of it puts the periodic snapshots on keyframes
+    keyframe_every: int = setting(20, "none", Integer(1, 1000))
+    # h264: libx264's constant rate factor (lower: larger and closer to the camera; 28 fits an hour of PETS in 0.3 GB)
+    video_crf: int = setting(28, "none", Integer(0, 51))
     # frames waiting for the writer thread before back-pressure applies
     queue_frames: int = setting(64, "none", AT_LEAST_ONE)
     # "block": the frame loop waits for the writer (nothing lost); "drop": the frame is not recorded,
@@ -465,6 +477,9 @@ class RecordConfig(_Checked):
     # "none", "bystanders" (every face but the target's; every face while the target is not known) or "all".
     # "none" by default: a recording is the camera's pixels, which replays from frames verify against (README, "Privacy").
     blur_faces: str = setting("none", "none", OneOf("none", "bystanders", "all"))
+    # The recorder embeds, on its own thread, the tracks the decisions did not need (reid.embed_others_every), so
+    # that any reid.* variant replays from the decision stage, exactly (recorder/completion.py; int8 extractor only).
+    embed_every_track: bool = setting(True, "none", FLAG)
 
 
 @dataclass(frozen=True)
@@ -614,8 +629,10 @@ LATER_ADDITIONS: dict[str, dict[str, Any]] = {
         "hold_doubted": False,
         "head_agree_accept": True,
         "compare_everyone": False,
+        "compact_embeddings": False,
     },
     "extractor": {"int8_recipe": "v3"},
+    "record": {"embed_every_track": False},
 }
 
 

@@ -21,6 +21,7 @@ from carpe import geometry
 from carpe.config import PipelineConfig
 from carpe.errors import InputError, UsageError
 from carpe.fusion import face_evidence
+from carpe.reid import compact
 from carpe.reid.carpe_id import NO_FACES, CarpeId, FaceEvidence, ReidOutcome, ReidState
 from carpe.swap import WeightSwap
 from carpe.targets import TargetError, TargetResolver, TargetSpec, TargetSwitch
@@ -312,7 +313,9 @@ class Pipeline:
             faces = Faces.empty(frame.index)
         t3 = clock()
         if embeddings is None:
-            embeddings = self.extractor.extract(frame, tracks.only(self.needs(tracks, frame.index, evidence)))
+            embeddings = self.compacted(
+                self.extractor.extract(frame, tracks.only(self.needs(tracks, frame.index, evidence)))
+            )
         t4 = clock()
         decision, event = self.follower.step(frame, tracks, embeddings, evidence)
         baseline = None
@@ -342,6 +345,13 @@ class Pipeline:
             swap=swap,
             switch=switch,
         )
+
+    def compacted(self, embeddings: Embeddings) -> Embeddings:
+        """The embeddings as the decision reads them (reid.compact_embeddings: rounded, carpe.reid.compact), so
+        that a recording stores exactly what was decided from."""
+        if not self.config.reid.compact_embeddings or len(embeddings) == 0:
+            return embeddings
+        return replace(embeddings, vectors=compact.round_rows(embeddings.vectors))
 
     def needs(self, tracks: Tracks, frame_index: int, faces: FaceEvidence) -> np.ndarray:
         """The tracks to embed this frame (a bool mask): what the follower and the baseline need."""

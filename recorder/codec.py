@@ -10,6 +10,7 @@ from __future__ import annotations
 import numpy as np
 
 from carpe.errors import InputError
+from carpe.reid import compact
 from carpe.reid.carpe_id import STATE_FIELD_KINDS, ReidState
 from carpe.reid.head import EMPTY_HEAD, HeadState, as_rows
 from carpe.swap import Recalibration, WeightSwap
@@ -59,20 +60,44 @@ def tracks_from_pb(msg: pb.Tracks) -> Tracks:
     return Tracks(int(msg.frame), np.asarray(msg.ids, np.int64), _boxes(msg.boxes), np.asarray(msg.scores, np.float32))
 
 
+def compact_to_pb(rows: np.ndarray) -> pb.CompactRows | None:
+    """Rows the compact form holds bit for bit (carpe.reid.compact), as codes; None for any other rows."""
+    found = compact.exact_codes(rows)
+    if found is None:
+        return None
+    codes, exponents = found
+    return pb.CompactRows(codes=codes.tobytes(), exponents=exponents.astype(np.int8).tobytes())
+
+
+def compact_from_pb(msg: pb.CompactRows, dim: int) -> np.ndarray:
+    exponents = np.frombuffer(msg.exponents, np.int8)
+    codes = np.frombuffer(msg.codes, np.int8).reshape(len(exponents), dim)
+    return compact.decode(codes, exponents)
+
+
 def embeddings_to_pb(embeddings: Embeddings, stamp_ns: int) -> pb.Embeddings:
-    return pb.Embeddings(
+    msg = pb.Embeddings(
         frame=embeddings.frame_index,
         stamp_ns=stamp_ns,
         ids=embeddings.ids.tolist(),
         dim=embeddings.dim,
-        vectors=embeddings.vectors.astype(_F32, copy=False).tobytes(),
         weights_sha256=embeddings.weights_hash,
     )
+    rows = compact_to_pb(embeddings.vectors)
+    if rows is not None:
+        msg.compact.CopyFrom(rows)
+    else:
+        msg.vectors = embeddings.vectors.astype(_F32, copy=False).tobytes()
+    return msg
 
 
 def embeddings_from_pb(msg: pb.Embeddings) -> Embeddings:
     ids = np.asarray(msg.ids, np.int64)
-    return Embeddings(int(msg.frame), ids, _vectors(msg.vectors, len(ids), msg.dim), msg.weights_sha256)
+    if msg.HasField("compact"):
+        vectors = compact_from_pb(msg.compact, msg.dim)
+    else:
+        vectors = _vectors(msg.vectors, len(ids), msg.dim)
+    return Embeddings(int(msg.frame), ids, vectors, msg.weights_sha256)
 
 
 def faces_to_pb(faces: Faces, stamp_ns: int) -> pb.Faces:
@@ -203,7 +228,7 @@ def state_to_pb(state: ReidState, selected: bool, frame: int, stamp_ns: int, rea
             setattr(msg, name, _f64_bytes(value))
         elif kind == "blacklist":  # one entry per ID, with its look (the "looks" field)
             msg.blacklist.extend(
-                pb.BlacklistEntry(track_id=track_id, tenure=tenure, look=_f64_bytes(look))
+                _blacklist_entry(track_id, tenure, look)
                 for (track_id, tenure), look in zip(state.blacklist, state.blacklist_looks, strict=True)
             )
         elif kind == "head":
@@ -226,7 +251,7 @@ def state_from_pb(msg: pb.ReidState) -> tuple[ReidState, bool]:
         elif kind == "blacklist":
             values[name] = tuple((entry.track_id, entry.tenure) for entry in msg.blacklist)
         elif kind == "looks":
-            values[name] = tuple(_f64_array(entry.look) for entry in msg.blacklist)
+            values[name] = tuple(_look(entry) for entry in msg.blacklist)
         elif kind == "head":
             values[name] = _head_from_pb(msg.head) if msg.HasField("head") else EMPTY_HEAD
         else:
@@ -234,23 +259,48 @@ def state_from_pb(msg: pb.ReidState) -> tuple[ReidState, bool]:
     return ReidState(**values), msg.selected
 
 
+def _blacklist_entry(track_id: int, tenure: int, look: np.ndarray) -> pb.BlacklistEntry:
+    packed = compact_to_pb(np.asarray(look)[None, :]) if look is not None and len(look) else None
+    if packed is not None:  # a compact look (reid.compact_embeddings): its codes, exactly
+        return pb.BlacklistEntry(track_id=track_id, tenure=tenure, look_compact=packed)
+    return pb.BlacklistEntry(track_id=track_id, tenure=tenure, look=_f64_bytes(look))
+
+
+def _look(entry: pb.BlacklistEntry) -> np.ndarray:
+    if entry.HasField("look_compact"):
+        dim = len(entry.look_compact.codes)
+        look = compact_from_pb(entry.look_compact, dim)[0].astype(np.float64)
+        look.setflags(write=False)
+        return look
+    return _f64_array(entry.look)
+
+
 def _head_to_pb(head: HeadState) -> pb.LearnedHead:
     memories = head.memories()
     dim = max((rows.shape[1] for rows in memories.values() if len(rows)), default=0)
-    return pb.LearnedHead(
+    msg = pb.LearnedHead(
         dim=dim,
-        **{name: np.asarray(rows, _F32).tobytes() for name, rows in memories.items()},
         **{name: getattr(head, name) for name in HeadState.COUNTERS},
         weights=_f64_bytes(head.weights),
     )
+    for name, rows in memories.items():  # compact rows (reid.compact_embeddings) as codes: a quarter of the bytes
+        packed = compact_to_pb(rows) if len(rows) else None
+        if packed is not None:
+            getattr(msg, f"{name}_compact").CopyFrom(packed)
+        else:
+            setattr(msg, name, np.asarray(rows, _F32).tobytes())
+    return msg
 
 
 def _head_from_pb(msg: pb.LearnedHead) -> HeadState:
-    def rows(data: bytes) -> np.ndarray:
+    def rows(name: str) -> np.ndarray:
+        if msg.HasField(f"{name}_compact"):
+            return as_rows(compact_from_pb(getattr(msg, f"{name}_compact"), msg.dim))
+        data = getattr(msg, name)
         return as_rows(_vectors(data, len(data) // (4 * msg.dim), msg.dim) if data else np.zeros((0, 0), _F32))
 
     return HeadState(
-        **{name: rows(getattr(msg, name)) for name in HeadState.MEMORIES},
+        **{name: rows(name) for name in HeadState.MEMORIES},
         **{name: getattr(msg, name) for name in HeadState.COUNTERS},
         weights=_f64_array(msg.weights),
     )

@@ -19,6 +19,7 @@ SCHEMA_PACKAGE = "carpe.v1"
 # One topic per stage output; Foxglove's standard schemas for what a person looks at.
 TOPIC_IMAGE = "/camera/image/compressed"
 TOPIC_RAW_IMAGE = "/camera/image"
+TOPIC_VIDEO = "/camera/image/h264"  # foxglove.CompressedVideo (record.image_format = "h264", the default)
 TOPIC_ANNOTATIONS = "/camera/annotations"
 TOPIC_DETECTIONS = "/carpe/detections"
 TOPIC_TRACKS = "/carpe/tracks"
@@ -31,8 +32,10 @@ TOPIC_POSE = "/carpe/target_pose"
 TOPIC_DROPPED = "/carpe/dropped_frames"
 TOPIC_SWAP = "/carpe/adapt/swap"
 TOPIC_SWITCH = "/carpe/target_switch"
-# Written for every recorded frame (with the default JPEG images).
-PER_FRAME_TOPICS = (TOPIC_IMAGE, TOPIC_ANNOTATIONS, TOPIC_DETECTIONS, TOPIC_TRACKS, TOPIC_EMBEDDINGS, TOPIC_DECISION)
+# Every camera channel, in the order a reader looks for them.
+IMAGE_TOPICS = (TOPIC_VIDEO, TOPIC_IMAGE, TOPIC_RAW_IMAGE)
+# Written for every recorded frame (with the default H.264 images).
+PER_FRAME_TOPICS = (TOPIC_VIDEO, TOPIC_ANNOTATIONS, TOPIC_DETECTIONS, TOPIC_TRACKS, TOPIC_EMBEDDINGS, TOPIC_DECISION)
 
 
 def part_path(path: Path, part: int, splitting: bool) -> Path:

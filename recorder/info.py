@@ -2,10 +2,9 @@
 
 from __future__ import annotations
 
-from collections import Counter
-
 from carpe.config import PipelineConfig
-from recorder.format import TOPIC_DROPPED, TOPIC_SWAP
+from recorder.format import TOPIC_DROPPED, TOPIC_IMAGE, TOPIC_RAW_IMAGE, TOPIC_SWAP, TOPIC_VIDEO
+from recorder.index import SessionIndex
 from recorder.session import Session
 
 
@@ -19,12 +18,18 @@ def _non_default(values: dict, defaults: dict, prefix: str = "") -> dict[str, ob
     return changed
 
 
+def _index_from_decisions(session: Session) -> SessionIndex:
+    """The counts of a session without the writer's index (recovered, split, or from an earlier carpe)."""
+    index = SessionIndex()
+    for decision, event in session.decisions():
+        index.add_decision(decision.frame, decision.target_id is not None, decision.source, event)
+    return index
+
+
 def session_info(session: Session) -> dict:
     """Everything `carpe info` shows, as plain data."""
-    decisions = session.decisions()
-    sources = Counter(decision.source for decision, _ in decisions)
-    events = Counter(event for _, event in decisions if event)
-    with_target = sum(1 for decision, _ in decisions if decision.target_id is not None)
+    index = session.index or _index_from_decisions(session)  # the writer's counts: an hour is not read
+    sources, events, with_target = index.sources, index.events, index.with_target
     fps = session.fps
     stats = session.statistics
     config = session.config
@@ -41,9 +46,9 @@ def session_info(session: Session) -> dict:
         "started_at": session.session.get("started_at"),
         "ended": session.recording.get("ended", "unknown (no closing record: a recovered file)"),
         "duration_s": (stats.message_end_time - stats.message_start_time) / 1e9 if stats.message_count else 0.0,
-        "first_frame": decisions[0][0].frame if decisions else None,
-        "last_frame": decisions[-1][0].frame if decisions else None,
-        "frames": len(decisions),  # every recorded frame has a decision
+        "first_frame": index.first_frame,
+        "last_frame": index.last_frame,
+        "frames": index.frames,  # every recorded frame has a decision
         "dropped_frames": session.count(TOPIC_DROPPED),
         # faces blurred in the images by the recorder (record.blur_faces); None: it blurred none (or a replay copied them)
         "faces_blurred": int(session.recording["faces_blurred"]) if "faces_blurred" in session.recording else None,
@@ -55,6 +60,7 @@ def session_info(session: Session) -> dict:
             "reidentifications": events.get("reid", 0),
             "events": dict(sorted(events.items())),
         },
+        "images": _images(session, config),
         "channels": [
             {"topic": c.topic, "schema": c.schema, "encoding": c.encoding, "messages": c.messages}
             for c in session.channels
@@ -75,6 +81,37 @@ def session_info(session: Session) -> dict:
     }
 
 
+_IMAGE_FORMATS = {TOPIC_VIDEO: "h264", TOPIC_IMAGE: "jpeg", TOPIC_RAW_IMAGE: "raw"}
+
+
+def _images(session: Session, config: PipelineConfig) -> dict:
+    """The camera channel: its topic and format, and how it was encoded (from the recorded config: reading the
+    channel itself would read most of the file)."""
+    topic = session.image_topic()
+    if topic is None:
+        return {"topic": None, "format": "none"}
+    images = {"topic": topic, "format": _IMAGE_FORMATS[topic], "messages": session.count(topic)}
+    if topic == TOPIC_VIDEO:
+        images.update(keyframe_every=config.record.keyframe_every, crf=config.record.video_crf)
+    elif topic == TOPIC_IMAGE:
+        images.update(quality=config.record.jpeg_quality)
+    return images
+
+
+def _describe_images(images: dict) -> str:
+    if images["topic"] is None:
+        return "none (record.image_format = none)"
+    text = f"{images['format']} on {images['topic']}, {images['messages']} frames"
+    if images["format"] == "h264":
+        return (
+            text
+            + f" (foxglove.CompressedVideo, a keyframe every {images['keyframe_every']} frames, crf {images['crf']})"
+        )
+    if images["format"] == "jpeg":
+        return text + f" (foxglove.CompressedImage, quality {images['quality']})"
+    return text + " (foxglove.RawImage, bgr8)"
+
+
 def format_info(info: dict) -> str:
     target = info["target"]
     lines = [
@@ -91,6 +128,7 @@ def format_info(info: dict) -> str:
         + ", ".join(f"{k} {v}" for k, v in target["by_source"].items())
         + f"; {target['reidentifications']} re-identifications",
         "  events      " + (", ".join(f"{k} {v}" for k, v in target["events"].items()) or "none"),
+        f"  images      {_describe_images(info['images'])}",
     ]
     if info["swaps"]:
         lines.append(

@@ -45,7 +45,8 @@ from recorder.format import TOPIC_DECISION
 from recorder.lerobot_video import DEFAULT_EXPORT_CODEC, EXPORT_CODECS, EpisodeVideo, check_encoder, decode_frames_at
 from recorder.lerobot_writer import EpisodeWriter
 from recorder.ros2_export import ExportError
-from recorder.session import Session, SessionError, decode_image
+from recorder.session import Session, SessionError
+from recorder.video import ImageReader
 
 CAMERA_KEY = "observation.images.camera"
 BOX_KEY = "carpe.target.box"  # float32 x1 y1 x2 y2, pixels; NaN when there is no target
@@ -219,11 +220,16 @@ def _write_dataset(
     try:
         bar = progress_bar(total=total, desc=f"exporting {session_path.name}", unit="frame", enabled=progress)
         with bar:
-            for _, _, bundle in session.frames([image_topic, TOPIC_DECISION]):
+            images = ImageReader(session, image_topic)
+            for index, stamp, bundle in session.frames([image_topic, TOPIC_DECISION]):
                 if image_topic not in bundle or TOPIC_DECISION not in bundle:
                     skipped += 1
                     continue
-                rgb = cv2.cvtColor(decode_image(bundle[image_topic]), cv2.COLOR_BGR2RGB)
+                image = images.image(index, stamp, bundle[image_topic])
+                if image is None:  # video after lost data (a recovered file), until the next keyframe
+                    skipped += 1
+                    continue
+                rgb = cv2.cvtColor(image, cv2.COLOR_BGR2RGB)
                 if writer is None:
                     writer = EpisodeWriter(
                         partial,

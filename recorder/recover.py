@@ -82,7 +82,7 @@ from mcap.writer import CompressionType, Writer
 from carpe.errors import InputError, OutputError
 from carpe.files import OutputExistsError, atomic_output, check_output
 from carpe.progress import progress as progress_bar
-from recorder.format import PER_FRAME_TOPICS, TOPIC_DECISION, TOPIC_DROPPED, TOPIC_RAW_IMAGE
+from recorder.format import IMAGE_TOPICS, PER_FRAME_TOPICS, TOPIC_DECISION, TOPIC_DROPPED, TOPIC_VIDEO
 from recorder.mcap_file import DAMAGED_CHUNK_ERRORS, MAGIC
 
 DEFAULT_CHUNK_SIZE = 1024 * 1024
@@ -100,8 +100,8 @@ _DATA_END_RECORD = _PREFIX.size + 4
 _SCAN_OPCODES = np.array([Opcode.CHUNK, Opcode.ATTACHMENT, Opcode.METADATA], np.uint8)
 _SCAN_WINDOW = 1 << 20
 _MAX_CHUNK_SIZE = 1 << 32  # a chunk header claiming more (a damaged size field) is not decompressed
-# Every recorded frame writes one message on each of these that the file has (the image on one of the two).
-_FRAME_TOPICS = (*PER_FRAME_TOPICS, TOPIC_RAW_IMAGE)
+# Every recorded frame writes one message on each of these that the file has (the image on one of IMAGE_TOPICS).
+_FRAME_TOPICS = tuple(dict.fromkeys((*PER_FRAME_TOPICS, *IMAGE_TOPICS)))
 _NOUNS = {"metadata": "metadata record", "unreadable": "unreadable bytes"}
 
 
@@ -133,6 +133,8 @@ class RecoveryReport:
     # "unreadable" for bytes that are not a record), in file order.
     skipped: tuple[tuple[int, int, str], ...] = ()
     frames_lost: tuple[FrameRange, ...] = ()  # in a carpe session: frames missing a per-frame message
+    # kept, but their video does not decode: the frames after lost ones, up to the next keyframe (recorder/video.py)
+    frames_undecodable: tuple[FrameRange, ...] = ()
 
     @property
     def bytes_skipped(self) -> int:
@@ -145,13 +147,18 @@ class RecoveryReport:
         )
         if self.messages_skipped:
             text += f" ({_count(self.messages_skipped, 'message')} left out: their channel was lost)"
-        skipped = _skipped_text(self.skipped)
+        skipped = skipped_text(self.skipped)
         if self.frames_lost:
-            text += f"; lost frames {_frames_text(self.frames_lost)}"
+            text += f"; lost frames {frames_text(self.frames_lost)}"
             if skipped:
                 text += f" in {skipped}"
         elif skipped:
             text += f"; skipped {skipped} ({_size(self.bytes_skipped)})"
+        if self.frames_undecodable:
+            text += (
+                f"; video frames {frames_text(self.frames_undecodable)} kept but undecodable (they follow lost "
+                "frames; the video decodes again from the next keyframe)"
+            )
         lost = self.bytes_total - self.bytes_read
         if lost:
             return f"{text}; the last {_size(lost)} ({self.damage}) could not be used"
@@ -162,7 +169,7 @@ class RecoveryReport:
         return f"{text}; nothing was lost, the missing summary has been rebuilt"
 
 
-def _skipped_text(skipped: tuple[tuple[int, int, str], ...]) -> str:
+def skipped_text(skipped: tuple[tuple[int, int, str], ...]) -> str:
     kinds = Counter(kind for _, _, kind in skipped if kind != "unreadable")
     parts = [_count(number, f"damaged {_NOUNS.get(kind, kind)}") for kind, number in kinds.items()]
     unreadable = sum(end - start for start, end, kind in skipped if kind == "unreadable")
@@ -171,7 +178,7 @@ def _skipped_text(skipped: tuple[tuple[int, int, str], ...]) -> str:
     return " and ".join(parts) if len(parts) <= 2 else ", ".join(parts[:-1]) + f" and {parts[-1]}"
 
 
-def _frames_text(ranges: tuple[FrameRange, ...]) -> str:
+def frames_text(ranges: tuple[FrameRange, ...]) -> str:
     parts = []
     for first, last in ranges:
         if last is None:
@@ -215,6 +222,21 @@ def recover(
         bar = progress_bar(total=size, desc=f"recovering {broken.name}", unit="B", enabled=progress, initial=len(MAGIC))
         with bar:
             return _rewrite(_Reading(source, size, bar, summary), fixed, compression, chunk_size, overwrite)
+
+
+def data_section(
+    source: BinaryIO, size: int, on_record: Callable[[int, int, McapRecord], None] | None = None
+) -> _Reading:
+    """`recover`'s walk through `source` (an MCAP file of `size` bytes, past its magic), for a reader that indexes
+    what survives itself: iterate its `records()`; `on_record` learns where each intact record lies, and once
+    they are read `skipped`, `damage` and `good_end` say what was lost."""
+    try:
+        summary = _read_summary(source, size)
+    except OSError:
+        summary = None
+    source.seek(len(MAGIC))
+    bar = progress_bar(total=size, enabled=False, initial=len(MAGIC))
+    return _Reading(source, size, bar, summary, on_record=on_record)
 
 
 def _check_magic(head: bytes, path: Path) -> None:
@@ -482,6 +504,9 @@ class _Reading:
     complete: bool = False
     damage: str = ""
     skipped: list[tuple[int, int, str]] = field(default_factory=list)
+    # called with (start, end, record) for each intact record of the file, before what it holds is yielded:
+    # where the records lie, for a reader that indexes them itself (recorder.summary_check)
+    on_record: Callable[[int, int, McapRecord], None] | None = None
 
     def records(self) -> Iterator[McapRecord]:
         """Header first (if it survived), then the intact summary's schemas and channels (if any), then
@@ -516,6 +541,8 @@ class _Reading:
                 self.bar.update(resume - position)
                 position = resume
                 continue
+            if self.on_record is not None and record is not None:
+                self.on_record(position, end, record)
             if not isinstance(record, Header):
                 yield from self._flush(early)
             yield from kept
@@ -633,6 +660,8 @@ class _Copier:
     attachments: int = 0
     frames: dict[str, set[int]] = field(default_factory=dict)  # per-frame topic -> the frame numbers kept
     session_metadata: dict[str, dict[str, str]] = field(default_factory=dict)  # carpe.session, carpe.recording
+    video_last: int | None = None  # the last video frame kept that decodes (None: none yet, or the chain broke)
+    undecodable: list[int] = field(default_factory=list)  # video frames kept whose references were lost
 
     def add(self, record: McapRecord) -> None:
         if isinstance(record, Header):
@@ -677,42 +706,66 @@ class _Copier:
         self.by_topic[topic] += 1
         if topic in _FRAME_TOPICS or topic == TOPIC_DROPPED:
             self.frames.setdefault(topic, set()).add(message.sequence)
+        if topic == TOPIC_VIDEO:
+            self._follow_video(message)
+
+    def _follow_video(self, message: Message) -> None:
+        """Whether the kept video frame decodes: a keyframe, or the frame after the last one that does (the link
+        each carpe video message carries; the serialised message holds its H.264 bytes as they are)."""
+        from recorder.video import video_link
+
+        link = video_link(message.data)
+        if link is None:
+            return  # not carpe's video: nothing says what it depends on
+        keyframe, previous = link
+        if keyframe == message.sequence or (self.video_last is not None and previous == self.video_last):
+            self.video_last = message.sequence
+        else:
+            self.video_last = None
+            self.undecodable.append(message.sequence)
 
     def finish(self) -> None:
         self._start()  # even the header was lost: an empty file with the writer's own header
         self.writer.finish()
 
     def lost_frames(self, damaged: bool) -> tuple[FrameRange, ...]:
-        """The frames of a carpe session that lack a message of a per-frame topic, as ranges.
+        return frames_lost(set(self.topics.values()), self.frames, self.session_metadata, damaged)
 
-        Frames are numbered from 0 in the first part of a recording (its carpe.session metadata says part 0);
-        the last frame is the closing carpe.recording's count, when it survived, else the last one kept, with
-        an open range after it when the file ends in damage (`damaged`)."""
-        known = set(self.topics.values())
-        if TOPIC_DECISION not in known:
-            return ()  # not a carpe session: no frames to speak of
-        topics = [topic for topic in _FRAME_TOPICS if topic in known]
-        dropped = self.frames.get(TOPIC_DROPPED, set())
-        seen = set().union(*(self.frames.get(topic, set()) for topic in topics)) | dropped
-        first = 0 if self.session_metadata.get("carpe.session", {}).get("part") == "0" else min(seen, default=0)
-        last = _recorded_last_frame(self.session_metadata.get("carpe.recording", {}))
-        open_end = last is None and damaged
-        if last is None:
-            last = max(seen, default=first - 1)
-        complete = set.intersection(*(self.frames.get(topic, set()) for topic in topics)) | dropped
-        lost = [frame for frame in range(first, last + 1) if frame not in complete]
-        ranges: list[list[int | None]] = []
-        for frame in lost:
-            if ranges and ranges[-1][1] == frame - 1:
-                ranges[-1][1] = frame
-            else:
-                ranges.append([frame, frame])
-        if open_end:
-            if ranges and ranges[-1][1] == last:
-                ranges[-1][1] = None
-            else:
-                ranges.append([last + 1, None])
-        return tuple((int(a), b) for a, b in ranges)  # type: ignore[arg-type]
+
+def frames_lost(
+    known: set[str], frames: dict[str, set[int]], session_metadata: dict[str, dict[str, str]], damaged: bool
+) -> tuple[FrameRange, ...]:
+    """The frames of a carpe session that lack a message of a per-frame topic, as ranges.
+
+    `known`: the topics of the channels kept; `frames`: per-frame topic (and the dropped-frame topic) -> the frame
+    numbers kept; `session_metadata`: its carpe.session and carpe.recording records, those that survived.
+    Frames are numbered from 0 in the first part of a recording (its carpe.session metadata says part 0);
+    the last frame is the closing carpe.recording's count, when it survived, else the last one kept, with
+    an open range after it when the file ends in damage (`damaged`)."""
+    if TOPIC_DECISION not in known:
+        return ()  # not a carpe session: no frames to speak of
+    topics = [topic for topic in _FRAME_TOPICS if topic in known]
+    dropped = frames.get(TOPIC_DROPPED, set())
+    seen = set().union(*(frames.get(topic, set()) for topic in topics)) | dropped
+    first = 0 if session_metadata.get("carpe.session", {}).get("part") == "0" else min(seen, default=0)
+    last = _recorded_last_frame(session_metadata.get("carpe.recording", {}))
+    open_end = last is None and damaged
+    if last is None:
+        last = max(seen, default=first - 1)
+    complete = set.intersection(*(frames.get(topic, set()) for topic in topics)) | dropped
+    lost = [frame for frame in range(first, last + 1) if frame not in complete]
+    ranges: list[list[int | None]] = []
+    for frame in lost:
+        if ranges and ranges[-1][1] == frame - 1:
+            ranges[-1][1] = frame
+        else:
+            ranges.append([frame, frame])
+    if open_end:
+        if ranges and ranges[-1][1] == last:
+            ranges[-1][1] = None
+        else:
+            ranges.append([last + 1, None])
+    return tuple((int(a), b) for a, b in ranges)  # type: ignore[arg-type]
 
 
 def _recorded_last_frame(recording: dict[str, str]) -> int | None:
@@ -757,7 +810,19 @@ def _rewrite(
         damage=reading.damage,
         skipped=tuple(reading.skipped),
         frames_lost=copier.lost_frames(damaged),
+        frames_undecodable=_ranges(copier.undecodable),
     )
+
+
+def _ranges(frames: list[int]) -> tuple[FrameRange, ...]:
+    """Sorted frame numbers as (first, last) runs."""
+    runs: list[list[int]] = []
+    for frame in sorted(frames):
+        if runs and runs[-1][1] == frame - 1:
+            runs[-1][1] = frame
+        else:
+            runs.append([frame, frame])
+    return tuple((a, b) for a, b in runs)
 
 
 def _count(number: int, noun: str) -> str:

@@ -18,7 +18,9 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, BinaryIO
 
+import cv2
 from foxglove_schemas_protobuf.CompressedImage_pb2 import CompressedImage
+from foxglove_schemas_protobuf.CompressedVideo_pb2 import CompressedVideo
 from foxglove_schemas_protobuf.ImageAnnotations_pb2 import ImageAnnotations
 from foxglove_schemas_protobuf.RawImage_pb2 import RawImage
 from google.protobuf.message import DecodeError
@@ -34,7 +36,14 @@ from carpe.errors import OutputError, UsageError
 from carpe.files import atomic_output, check_output
 from carpe.progress import progress as progress_bar
 from recorder import codec
-from recorder.format import SCHEMA_VERSION, TOPIC_ANNOTATIONS, TOPIC_DECISION, TOPIC_IMAGE, TOPIC_RAW_IMAGE
+from recorder.format import (
+    SCHEMA_VERSION,
+    TOPIC_ANNOTATIONS,
+    TOPIC_DECISION,
+    TOPIC_IMAGE,
+    TOPIC_RAW_IMAGE,
+    TOPIC_VIDEO,
+)
 from recorder.mcap_file import file_problem
 from recorder.ros2 import COMPRESSED_IMAGE_TYPE, IMAGE_TYPE, IMAGE_TYPES
 from recorder.schemas import carpe_v1_pb2
@@ -197,7 +206,7 @@ def _time(stamp: Any) -> dict[str, int]:
     return {"sec": int(stamp.seconds), "nanosec": int(stamp.nanos)}
 
 
-def _image_header(image: CompressedImage | RawImage) -> dict[str, Any]:
+def _image_header(image: CompressedImage | CompressedVideo | RawImage) -> dict[str, Any]:
     return {"stamp": _time(image.timestamp), "frame_id": image.frame_id}
 
 
@@ -211,6 +220,30 @@ def _color(color: Any) -> dict[str, float]:
 
 def _compressed_image_message(image: CompressedImage) -> dict[str, Any]:
     return {"header": _image_header(image), "format": image.format, "data": image.data}
+
+
+# sensor_msgs has no video message that `ros2 bag play` users can view: the video's frames go out as JPEG at the
+# recorder's default quality
+VIDEO_JPEG_QUALITY = 90
+
+
+def _video_frames(width: int, height: int) -> Callable[[CompressedVideo, int], dict[str, Any] | None]:
+    """foxglove.CompressedVideo messages, in order, -> sensor_msgs/CompressedImage (each frame decoded and JPEG
+    encoded); None for a frame that does not decode (its references were lost: a recovered file)."""
+    from recorder.video import VideoDecoder  # PyAV: only an export of video loads it
+
+    decoder = VideoDecoder(width, height)
+
+    def convert(video: CompressedVideo, frame: int) -> dict[str, Any] | None:
+        image = decoder.decode(frame, video.data)
+        if image is None:
+            return None
+        ok, data = cv2.imencode(".jpg", image, [cv2.IMWRITE_JPEG_QUALITY, VIDEO_JPEG_QUALITY])
+        if not ok:
+            raise ExportError(f"frame {frame}: JPEG encoding failed")
+        return {"header": _image_header(video), "format": "jpeg", "data": data.tobytes()}
+
+    return convert
 
 
 def _raw_image_message(image: RawImage) -> dict[str, Any]:
@@ -279,12 +312,25 @@ class _Export:
     topic: str
     ros_type: str
     msgdef: str
-    convert: Callable[[Any], dict[str, Any]]
+    convert: Callable[[Any], dict[str, Any]] | None
+    # instead of `convert`, for a stream whose messages depend on the ones before (video): (message, frame index) ->
+    # ROS message, or None to leave the frame out
+    convert_frame: Callable[[Any, int], dict[str, Any] | None] | None = None
 
 
-def _plan(image_topic: str) -> dict[str, _Export]:
+def _plan(image_topic: str, size: tuple[int, int] = (0, 0)) -> dict[str, _Export]:
+    """`size`: the session's width and height (a video frame is cropped to it)."""
     raw_topic = image_topic.removesuffix("/compressed")
     return {
+        TOPIC_VIDEO: _Export(
+            "foxglove.CompressedVideo",
+            CompressedVideo,
+            image_topic,
+            COMPRESSED_IMAGE_TYPE,
+            COMPRESSED_IMAGE_MSGDEF,
+            None,
+            _video_frames(*size) if size[0] else None,
+        ),
         TOPIC_IMAGE: _Export(
             "foxglove.CompressedImage",
             CompressedImage,
@@ -369,6 +415,8 @@ def export_session(
     """Write a carpe session as a new ROS 2 MCAP bag that `ros2 bag play` and Foxglove read; returns counts per topic.
 
     - images: foxglove.CompressedImage -> sensor_msgs/CompressedImage on `image_topic` (the same JPEG bytes),
+      foxglove.CompressedVideo (H.264) -> sensor_msgs/CompressedImage on `image_topic` (each frame decoded, then
+      JPEG at VIDEO_JPEG_QUALITY; a frame that does not decode, after lost data, is left out),
       foxglove.RawImage -> sensor_msgs/Image on `image_topic` less "/compressed" (the same pixel bytes);
       header.stamp and frame_id are the image's;
     - /camera/annotations: foxglove_msgs/ImageAnnotations, field for field;
@@ -390,6 +438,9 @@ def export_session(
         reader = make_reader(stream, validate_crcs=True)  # a damaged chunk is an error, not a bad frame
         with _session_errors(session):
             present = _session_topics(session, reader, plan)
+        if TOPIC_VIDEO in present:  # the video's decoder needs the frame size
+            info = next((dict(m.metadata) for m in reader.iter_metadata() if m.name == "carpe.session"), {})
+            plan = _plan(image_topic, (int(info.get("width", 0)), int(info.get("height", 0))))
         plan = {topic: export for topic, export in plan.items() if topic in present}
         topics = [export.topic for export in plan.values()]
         if not image_topic.startswith("/") or len(set(topics)) != len(topics):
@@ -408,16 +459,23 @@ def export_session(
                 with bar:
                     for channel, record, message in _session_messages(session, reader, plan):
                         export = plan[channel.topic]
+                        if export.convert_frame is not None:
+                            converted = export.convert_frame(message, record.sequence)
+                        else:
+                            assert export.convert is not None
+                            converted = export.convert(message)
+                        bar.update()
+                        if converted is None:
+                            continue
                         writer.write_message(
                             export.topic,
                             schemas[channel.topic],
-                            export.convert(message),
+                            converted,
                             log_time=record.log_time,
                             publish_time=record.log_time,
                             sequence=record.sequence,
                         )
                         counts[export.topic] += 1
-                        bar.update()
                 writer.finish()
         except FileExistsError:  # from atomic_output: a file appeared at `out` during the export
             raise ExportError(

@@ -10,6 +10,7 @@ from __future__ import annotations
 import importlib
 import json
 import struct
+import sys
 import zlib
 from collections.abc import Iterable, Iterator
 from dataclasses import dataclass
@@ -19,8 +20,9 @@ import lz4.frame
 import numpy as np
 import zstandard
 from mcap.reader import make_reader
-from mcap.records import Attachment
+from mcap.records import Attachment, ChunkIndex, Header
 from mcap.stream_reader import StreamReader
+from mcap.summary import Summary
 
 from carpe.config import PipelineConfig, recorded_config_from_dict
 from carpe.cpu import CpuFeatures
@@ -30,22 +32,47 @@ from carpe.targets import TargetError, TargetSwitch
 from carpe.types import Decision
 from recorder import codec
 from recorder.format import (
+    IMAGE_TOPICS,
     SCHEMA_PACKAGE,
     SCHEMA_VERSION,
     TOPIC_DECISION,
-    TOPIC_IMAGE,
-    TOPIC_RAW_IMAGE,
     TOPIC_SWAP,
     TOPIC_SWITCH,
     cpu_from_record,
     part_path,
 )
+from recorder.index import INDEX_RECORD, SessionIndex
 from recorder.mcap_file import DAMAGED_FILE_ERRORS, damaged_file, file_problem
 from recorder.schemas import carpe_v1_pb2
+from recorder.summary_check import summary_from_data, summary_problem
 
 
 class SessionError(InputError):
     """The file is not a session this version of carpe can read."""
+
+
+class DamagedChunk(SessionError):
+    """A chunk that is not intact: a reader skips it (its messages are lost) and says so."""
+
+
+def _warn(text: str) -> None:
+    """One line on stderr: stdout holds the results (a --json reader parses it whole)."""
+    print(text, file=sys.stderr)
+
+
+def _read_indexed(stream) -> tuple[Summary | None, Header, dict[str, dict[str, str]]]:
+    """The summary, header and metadata of a file whose summary passed `summary_problem`, by mcap's reader."""
+    stream.seek(0)
+    reader = make_reader(stream)
+    summary = reader.get_summary()
+    header = reader.get_header()
+    metadata = {record.name: dict(record.metadata) for record in reader.iter_metadata()}
+    return summary, header, metadata
+
+
+def _error_text(error: Exception) -> str:
+    detail = str(error).strip().splitlines()[0] if str(error).strip() else ""
+    return f"{type(error).__name__}: {detail}" if detail else type(error).__name__
 
 
 @dataclass(frozen=True)
@@ -88,21 +115,34 @@ class Session:
         problem = file_problem(self.path)
         if problem is not None:
             raise SessionError(problem)
+        # True: the summary was damaged, and what it says was read from the data section instead
+        self.rebuilt = False
+        self._chunks_skipped: set[int] = set()  # damaged chunks found while reading: each is warned about once
         try:
             with open(self.path, "rb") as stream:
-                reader = make_reader(stream)
-                summary = reader.get_summary()
-                self.header = reader.get_header()
-                self.metadata = {record.name: dict(record.metadata) for record in reader.iter_metadata()}
-                # from the summary's index: opening a session does not read attached weights
-                indexes = summary.attachment_indexes if summary is not None else []
-                ordered = sorted(indexes, key=lambda a: a.offset)
-                self.attachments = tuple(AttachmentInfo(a.name, a.media_type, a.data_size) for a in ordered)
-                self._attachment_offsets = {a.name: a.offset for a in ordered}
+                damage = summary_problem(stream)
+                if damage is None:
+                    try:
+                        summary, self.header, self.metadata = _read_indexed(stream)
+                    except (*DAMAGED_FILE_ERRORS, ValueError) as error:
+                        damage = _error_text(error)
+                if damage is not None:
+                    section = summary_from_data(stream)
+                    summary, self.header, self.metadata = section.summary, section.header, section.metadata
+                    self.rebuilt = True
+                    lost = f": {section.lost}" if section.lost else ""
+                    _warn(
+                        f"warning: {self.path}: its summary is damaged ({damage}); read from its data section{lost} "
+                        f"(`carpe recover {self.path} FIXED.mcap` rewrites it)",
+                    )
         except (*DAMAGED_FILE_ERRORS, ValueError, OSError) as error:
             raise SessionError(damaged_file(self.path, error)) from None
         if summary is None or summary.statistics is None:
             raise SessionError(f"{self.path} has no summary section; `carpe recover` rebuilds one")
+        # from the summary's index: opening a session does not read attached weights
+        ordered = sorted(summary.attachment_indexes, key=lambda a: a.offset)
+        self.attachments = tuple(AttachmentInfo(a.name, a.media_type, a.data_size) for a in ordered)
+        self._attachment_offsets = {a.name: a.offset for a in ordered}
         self.statistics = summary.statistics
         self._channels = tuple(summary.channels.values())
         self._schema_names = {c.id: summary.schemas[c.schema_id].name for c in self._channels}
@@ -158,6 +198,35 @@ class Session:
     def fps(self) -> float:
         return float(self.session["fps"])
 
+    @property
+    def index(self) -> SessionIndex | None:
+        """The writer's counts and snapshot list (`recorder.index`), or None: then read the messages instead."""
+        return SessionIndex.from_metadata(self.metadata.get(INDEX_RECORD))
+
+    def message_at(self, topic: str, log_time: int, sequence: int):
+        """The decoded message of `topic` logged at `log_time` with sequence number `sequence` (a frame index), read
+        from the chunks whose time range holds it and only those: a range replay's snapshot of an hour-long session
+        without reading the hour. None when no such message is found."""
+        channels = {c.id for c in self._channels if c.topic == topic}
+        for chunk in self._chunk_indexes:
+            if not chunk.message_start_time <= log_time <= chunk.message_end_time:
+                continue
+            offsets = chunk.message_index_offsets
+            if offsets and not channels & set(offsets):  # the chunk index says which channels it holds
+                continue
+            for _topic, found_sequence, found_time, message in self.raw_messages(
+                [topic], since_ns=log_time, chunks=[chunk]
+            ):
+                if found_sequence == sequence and found_time == log_time:
+                    return message
+        return None
+
+    @property
+    def embeds_every_track(self) -> bool:
+        """Whether every track of every frame has its recorded embedding (`record.embed_every_track`, or a run that
+        embedded everybody): then a decision-stage replay of any reid variant is exact."""
+        return self.session.get("embedded") == "every track" or self.config.reid.embed_others_every == 0
+
     def count(self, topic: str) -> int:
         return sum(c.messages for c in self.channels if c.topic == topic)
 
@@ -166,6 +235,13 @@ class Session:
     def messages(self, topics: Iterable[str] | None = None) -> Iterator[tuple[str, int, object]]:
         """(topic, log time, decoded protobuf message) in log-time order."""
         wanted = None if topics is None else list(topics)
+        if self.rebuilt:  # mcap's reader would follow the damaged summary: the chunks found in the data section
+            everything = {c.topic for c in self._channels} if wanted is None else wanted
+            found = [(time, topic, message) for topic, _, time, message in self.raw_messages(everything)]
+            found.sort(key=lambda item: item[0])  # stable: file order among equal times, as mcap's reader
+            for time, topic, message in found:
+                yield topic, time, message
+            return
         classes: dict[int, type] = {}
         with open(self.path, "rb") as stream:
             reader = make_reader(stream)
@@ -179,7 +255,11 @@ class Session:
                 raise SessionError(damaged_file(self.path, error)) from None
 
     def raw_messages(
-        self, topics: Iterable[str], since_ns: int | None = None, undecoded: Iterable[str] = ()
+        self,
+        topics: Iterable[str],
+        since_ns: int | None = None,
+        undecoded: Iterable[str] = (),
+        chunks: list | None = None,
     ) -> Iterator[tuple[str, int, int, object]]:
         """(topic, sequence = frame index, log time, decoded message) in file order: the order the recorder
         wrote them, frame by frame. Chunks are read by the summary's index, checked against their CRC, and
@@ -201,16 +281,34 @@ class Session:
         }
         with open(self.path, "rb") as stream:
             try:
-                for chunk in self._chunk_indexes:
+                for chunk in self._chunk_indexes if chunks is None else chunks:
                     if since_ns is not None and chunk.message_end_time < since_ns:
                         continue
                     stream.seek(chunk.chunk_start_offset)
-                    records = _chunk_records(stream.read(chunk.chunk_length), self.path)
+                    try:
+                        records = _chunk_records(stream.read(chunk.chunk_length), self.path)
+                    except (DamagedChunk, *DAMAGED_FILE_ERRORS) as error:
+                        self._skip_chunk(chunk, error)  # its messages are lost, not the session
+                        continue
                     for channel_id, sequence, log_time, data in _chunk_messages(records, wanted):
                         topic, decode = wanted[channel_id]
                         yield topic, sequence, log_time, data if decode is None else decode(data)
             except DAMAGED_FILE_ERRORS as error:  # raised here, in this generator: not the caller's errors
                 raise SessionError(damaged_file(self.path, error)) from None
+
+    def _skip_chunk(self, chunk: ChunkIndex, error: Exception) -> None:
+        number = self._chunk_indexes.index(chunk)
+        why = str(error) if isinstance(error, DamagedChunk) else f"it does not decompress: {type(error).__name__}"
+        end = chunk.chunk_start_offset + chunk.chunk_length
+        if chunk.chunk_start_offset in self._chunks_skipped:
+            return
+        self._chunks_skipped.add(chunk.chunk_start_offset)
+        _warn(
+            f"warning: {self.path}: chunk {number + 1} of {len(self._chunk_indexes)} (bytes "
+            f"{chunk.chunk_start_offset}-{end}, log times {chunk.message_start_time / 1e9:.3f}-"
+            f"{chunk.message_end_time / 1e9:.3f} s) is damaged ({why}): its messages are skipped "
+            f"(`carpe recover {self.path} FIXED.mcap` rewrites the file without it)",
+        )
 
     def _unchunked_messages(self, topics: set[str], raw: set[str]) -> Iterator[tuple[str, int, int, object]]:
         with open(self.path, "rb") as stream:
@@ -227,8 +325,9 @@ class Session:
                 raise SessionError(damaged_file(self.path, error)) from None
 
     def image_topic(self) -> str | None:
-        """The topic the session's images are on (JPEG or raw), or None when it was recorded without them."""
-        for topic in (TOPIC_IMAGE, TOPIC_RAW_IMAGE):
+        """The topic the session's images are on (H.264 video, JPEG or raw), or None when it was recorded without them.
+        Read them with `recorder.video.ImageReader`: video frames depend on the frames before them."""
+        for topic in IMAGE_TOPICS:
             if self.count(topic):
                 return topic
         return None
@@ -326,6 +425,10 @@ class SplitSession(Session):
     names them) read as one: counts summed, messages and frames part after part (the writer splits between
     frames, so no frame spans two parts), weight swaps and attachments of every part. `path` is part 0's,
     `paths` every part's; `metadata` is part 0's, with the last part's `carpe.recording` (how it ended)."""
+
+    @property
+    def index(self) -> None:  # each part has its own: read the messages, part after part
+        return None
 
     def __init__(self, parts: list[Session]) -> None:  # no Session.__init__: each part was opened and checked
         self.parts = tuple(parts)
@@ -456,13 +559,9 @@ _OPCODE_CHUNK, _OPCODE_MESSAGE = 0x06, 0x05
 
 
 def _chunk_records(record: bytes, path: Path) -> memoryview:
-    """The decompressed, CRC-checked records of one chunk record."""
-    opcode, _ = _RECORD.unpack_from(record, 0)
-    if opcode != _OPCODE_CHUNK:
-        raise SessionError(
-            f"{path}: the summary points at a record that is not a chunk (a damaged file: `carpe recover` "
-            "keeps the rest)"
-        )
+    """The decompressed, CRC-checked records of one chunk record (DamagedChunk: it is not intact)."""
+    if len(record) < _RECORD.size or _RECORD.unpack_from(record, 0)[0] != _OPCODE_CHUNK:
+        raise DamagedChunk("the summary points at a record that is not a chunk")
     _, _, size, crc = _CHUNK_HEAD.unpack_from(record, 9)
     (name_length,) = struct.unpack_from("<I", record, 37)
     compression = bytes(record[41 : 41 + name_length]).decode()
@@ -475,7 +574,7 @@ def _chunk_records(record: bytes, path: Path) -> memoryview:
     elif compression:
         raise SessionError(f"{path}: unsupported chunk compression {compression!r}")
     if len(data) != size or (crc and zlib.crc32(data) != crc):
-        raise SessionError(f"{path}: a chunk fails its CRC check (a damaged file: `carpe recover` keeps the rest)")
+        raise DamagedChunk("it fails its CRC check")
     return memoryview(data)
 
 
@@ -492,7 +591,8 @@ def _chunk_messages(records: memoryview, wanted: dict) -> Iterator[tuple[int, in
 
 
 def decode_image(message) -> np.ndarray:
-    """A recorded foxglove.CompressedImage (JPEG) or RawImage (bgr8) as a BGR uint8 image."""
+    """A recorded foxglove.CompressedImage (JPEG) or RawImage (bgr8) as a BGR uint8 image (a video frame needs the
+    frames before it: `recorder.video.ImageReader` reads every format)."""
     if hasattr(message, "format"):  # foxglove.CompressedImage
         import cv2  # here: a replay from the recorded embeddings decodes no image and needs no OpenCV
 

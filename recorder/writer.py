@@ -26,6 +26,8 @@ from pathlib import Path
 from typing import TYPE_CHECKING
 
 from foxglove_schemas_protobuf.CompressedImage_pb2 import CompressedImage
+from foxglove_schemas_protobuf.CompressedVideo_pb2 import CompressedVideo
+from foxglove_schemas_protobuf.RawImage_pb2 import RawImage
 from mcap.well_known import MessageEncoding
 from mcap.writer import CompressionType, IndexType
 from mcap.writer import Writer as McapWriter
@@ -41,6 +43,7 @@ from carpe.sources import SourceInfo
 from carpe.swap import WeightSwap
 from carpe.types import Frame
 from recorder import codec, foxglove
+from recorder.completion import EVERY_TRACK, TrackCompletion, completes
 from recorder.format import (
     PROFILE,
     SCHEMA_PACKAGE,
@@ -59,16 +62,22 @@ from recorder.format import (
     TOPIC_SWAP,
     TOPIC_SWITCH,
     TOPIC_TRACKS,
+    TOPIC_VIDEO,
     cpu_record,
     part_path,
 )
+from recorder.index import INDEX_RECORD, SessionIndex
 from recorder.schemas import carpe_v1_pb2 as pb
 
 if TYPE_CHECKING:  # built only when record.blur_faces asks for it: recorder.privacy loads YuNet (OpenCV, dlib)
     from recorder.privacy import FaceBlur
+    from recorder.video import VideoEncoder
 
 # Re-identifier events after which the state is snapshotted (besides every record.snapshot_every frames).
 SNAPSHOT_EVENTS = frozenset({"init", "reid", "face-switch", "drop"})
+
+# where a replay's copied image message goes, by its type
+_IMAGE_TOPIC_OF = {CompressedVideo: TOPIC_VIDEO, CompressedImage: TOPIC_IMAGE, RawImage: TOPIC_RAW_IMAGE}
 
 _COMPRESSION = {"zstd": CompressionType.ZSTD, "lz4": CompressionType.LZ4, "none": CompressionType.NONE}
 
@@ -93,6 +102,8 @@ class SessionInfo:
     attach_models: bool = False
     model_hashes: dict[str, str] = field(default_factory=dict)  # models whose outputs were reused (replays)
     lineage: dict[str, str] | None = None  # a replay's input session, variant and start stage
+    # which tracks' embeddings the session holds: recorder.completion.EVERY_TRACK or NEEDED
+    embedded: str = "needed"
 
     @staticmethod
     def of(source: SourceInfo, target: str, config: PipelineConfig, models: dict[str, Path], **extra) -> SessionInfo:
@@ -123,6 +134,7 @@ class SessionInfo:
             "part": str(part),
             # Wall-clock time, as data only: no decision reads it (replays are functions of the file).
             "started_at": started_at,
+            "embedded": self.embedded,
             "python": platform.python_version(),
             "platform": platform.platform(),
         }
@@ -245,6 +257,7 @@ class SessionWriter:
         self._last_swap: WeightSwap | None = None
         self._swap_attachments: set[str] = set()
         self._last_result: FrameResult | None = None  # for the closing state snapshot
+        self._video: VideoEncoder | None = None  # record.image_format = "h264", built on the first frame
         if not self.path.parent.is_dir():
             raise RecorderError(f"cannot record to {self.path}: folder {self.path.parent} does not exist")
         self._open_part()
@@ -265,6 +278,7 @@ class SessionWriter:
         self._mcap.start(profile=PROFILE, library=f"carpe {__version__}")
         self._channels = {}
         self._part_start_ns = None
+        self._index = SessionIndex()  # this part's counts and snapshots (carpe.index, written at its close)
         if self._metadata_cache is None:
             self._metadata_cache = self.info.metadata(0, self.started_at)
         for name, values in self._metadata_cache.items():
@@ -300,6 +314,7 @@ class SessionWriter:
         if self.summary.faces_blurred is not None:
             recording.update(blur_faces=self.config.blur_faces, faces_blurred=str(self.summary.faces_blurred))
         self._mcap.add_metadata("carpe.recording", recording)
+        self._mcap.add_metadata(INDEX_RECORD, self._index.to_metadata())
         self._mcap.finish()
         self.summary.bytes += self._file.tell()
         self._file.close()
@@ -332,7 +347,12 @@ class SessionWriter:
     def _write_state(self, result: FrameResult, reason: str) -> None:
         frame = result.frame
         message = codec.state_to_pb(result.state, result.selected, frame.index, frame.stamp_ns, reason)
-        self.write_message(TOPIC_STATE, message, frame.stamp_ns, frame.index)
+        self.write_state(message, frame.stamp_ns)
+
+    def write_state(self, message: pb.ReidState, stamp_ns: int) -> None:
+        """A state snapshot (a replay's output writes its range's "resume" one itself), listed in the index."""
+        self.write_message(TOPIC_STATE, message, stamp_ns, int(message.frame))
+        self._index.add_snapshot(int(message.frame), stamp_ns, message.reason)
 
     def write_swap(self, swap: WeightSwap, stamp_ns: int) -> None:
         """A weight swap: its weights as an attachment (once per file part) and the swap message."""
@@ -361,7 +381,7 @@ class SessionWriter:
 
     def write_frame(self, result: FrameResult, image=None) -> None:
         """Every message of one frame, all at the frame's source time stamp. `image`: a recorded
-        foxglove image message to write as it is (a replay's), instead of encoding `result.frame`."""
+        foxglove image or video message to write as it is (a replay's), instead of encoding `result.frame`."""
         frame = result.frame
         stamp, index = frame.stamp_ns, frame.index
         for back, skipped_stamp in enumerate(frame.skipped):
@@ -371,9 +391,15 @@ class SessionWriter:
         if first_of_part:
             self._part_start_ns = stamp
         if image is not None:
-            self.write_message(
-                TOPIC_IMAGE if isinstance(image, CompressedImage) else TOPIC_RAW_IMAGE, image, stamp, index
-            )
+            self.write_message(_IMAGE_TOPIC_OF[type(image)], image, stamp, index)
+        elif self.config.image_format == "h264":
+            if self._video is None:
+                from recorder.video import video_encoder  # PyAV: loaded only by a writer that encodes video
+
+                self._video = video_encoder(self.config, self.info.fps)
+            # a part starts with a keyframe: each file decodes on its own
+            message = self._video.encode(self._shown_frame(result), keyframe=first_of_part)
+            self.write_message(TOPIC_VIDEO, message, stamp, index)
         elif self.config.image_format == "jpeg":
             shown = self._shown_frame(result)
             self.write_message(TOPIC_IMAGE, foxglove.compressed_image(shown, self.config.jpeg_quality), stamp, index)
@@ -393,6 +419,8 @@ class SessionWriter:
         if faces is not None:
             self.write_message(TOPIC_FACES, codec.faces_to_pb(faces, stamp), stamp, index)
         self.write_message(TOPIC_DECISION, codec.decision_to_pb(result.decision, result.event), stamp, index)
+        decision = result.decision
+        self._index.add_decision(index, decision.target_id is not None, decision.source, result.event)
         if result.baseline is not None:
             self.write_message(TOPIC_BASELINE, codec.decision_to_pb(result.baseline, ""), stamp, index)
         if result.decision.pose is not None:
@@ -462,10 +490,17 @@ class Recorder:
     """
 
     def __init__(
-        self, path: str | Path, info: SessionInfo, overwrite: bool = False, face_blur: FaceBlur | None = None
+        self,
+        path: str | Path,
+        info: SessionInfo,
+        overwrite: bool = False,
+        face_blur: FaceBlur | None = None,
+        completion: TrackCompletion | None = None,
     ) -> None:
         """`face_blur`: the `record.blur_faces` blur, when one is shared (with a live view of the run); else it is
-        built here, so that a missing model fails before the first frame. Its detector is named in the metadata."""
+        built here, so that a missing model fails before the first frame. Its detector is named in the metadata.
+        `completion`: embeds, on the writer thread, the tracks a frame's decisions did not need."""
+        self.completion = completion
         self.config = info.config.record
         if face_blur is None and self.config.blur_faces != "none":
             from recorder.privacy import face_blur as build_face_blur
@@ -509,6 +544,8 @@ class Recorder:
             try:
                 for index, stamp, cause in dropped:
                     self.writer.write_dropped(index, stamp, cause)
+                if self.completion is not None:
+                    result = self.completion.complete(result)
                 self.writer.write_frame(result)
             except BaseException as error:  # reported to the frame loop by record() / close()
                 self._error = error
@@ -584,6 +621,9 @@ def recorder_factory(
             attach_models=attach_models,
         )
         blur = face_blurs(config.record) if face_blurs is not None else None
-        return Recorder(path, session, overwrite=overwrite, face_blur=blur)
+        completion = TrackCompletion(pipeline) if completes(config) else None
+        if completion is not None or config.reid.embed_others_every == 0:
+            session = dataclasses.replace(session, embedded=EVERY_TRACK)
+        return Recorder(path, session, overwrite=overwrite, face_blur=blur, completion=completion)
 
     return build

@@ -192,6 +192,12 @@ def _echo_verify(summary) -> None:
             if summary.other_cpu
             else ""
         )
+        + (
+            f" (expected: the embeddings were recomputed from the recorded {summary.lossy_frames} frames, which are "
+            "lossy and cannot reproduce the embeddings of the camera's pixels exactly; a decision-stage replay is exact)"
+            if summary.lossy_frames
+            else ""
+        )
     )
     click.echo(f"  recorded: {json.dumps(first['recorded'])}")
     click.echo(f"  replayed: {json.dumps(first['replayed'])}")

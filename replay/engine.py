@@ -67,10 +67,12 @@ from recorder.format import (
     TOPIC_SWAP,
     TOPIC_SWITCH,
     TOPIC_TRACKS,
+    TOPIC_VIDEO,
 )
-from recorder.session import Session, decode_image, message_class, open_session
+from recorder.session import Session, message_class, open_session
 
-if TYPE_CHECKING:  # imported where an output session is written: a replay without one needs no encoder (OpenCV)
+if TYPE_CHECKING:  # imported where used: a replay from the embeddings needs no decoder or encoder (PyAV, OpenCV)
+    from recorder.video import ImageReader
     from recorder.writer import SessionWriter
 
 
@@ -86,6 +88,13 @@ class Adapter(Protocol):
 STAGES = PIPELINE_STAGES  # each setting declares the stage it changes, in carpe/config.py
 # What each stage reads from the recording when the replay starts there.
 _INPUT_OF = {"detector": "frames", "tracker": "detections", "extractor": "tracks", "decision": "embeddings"}
+
+
+# What a replay from frames decodes, when it is not the camera's pixels
+_LOSSY = {
+    TOPIC_VIDEO: "; frames decoded from the recorded H.264 video (lossy: not the camera's pixels)",
+    TOPIC_IMAGE: "; frames decoded from the recorded JPEG images (lossy: not the camera's pixels)",
+}
 
 
 class ReplayError(UsageError):
@@ -166,6 +175,9 @@ class ReplaySummary:
     incomplete_frames: list[int] = field(default_factory=list)  # lacked a stage output (a recovered file's end)
     swaps: list[tuple[int, str]] = field(default_factory=list)  # weight swaps applied: (frame, weights sha256)
     other_cpu: str | None = None  # embeddings recomputed on a CPU whose kernels differ from the recording's (why)
+    # embeddings recomputed from the recorded frames, which are lossy (JPEG, H.264): they cannot equal the recorded
+    # ones, computed from the camera's pixels (what a verify from the extractor stage or earlier must expect)
+    lossy_frames: str | None = None
     unpicked: str = ""  # why the target was never picked (then no frame reports one): nothing to trust
 
     @property
@@ -198,6 +210,7 @@ class ReplaySummary:
             "incomplete_frames": list(self.incomplete_frames),
             "unpicked": self.unpicked or None,
             "other_cpu": self.other_cpu,
+            "lossy_frames": self.lossy_frames,
             "out": None if self.out is None else str(self.out),
         }
         if verify:
@@ -210,14 +223,14 @@ class ReplaySummary:
         return values
 
 
-@dataclass(frozen=True)
+@dataclass
 class _Snapshot:
     """A recorded /carpe/reid_state message: the follower's state after `frame`."""
 
     frame: int
     stamp_ns: int
     reason: str
-    message: Any  # carpe.v1.ReidState
+    message: Any  # carpe.v1.ReidState; None until `Replay.snapshot_message` reads it (from the session's index)
 
 
 def check_range(start: int | None, end: int | None) -> tuple[int | None, int | None]:
@@ -314,7 +327,7 @@ class Replay:
         decision stage of its own variant and target: others may need a track it did not embed, so they re-embed
         from the recorded images (from the tracks). Without images, or with --from-stage decision, they start at
         the decision stage, and a frame that needs a missing embedding is an error naming it."""
-        if plan.from_stage != "decision" or self.recorded.reid.embed_others_every == 0:
+        if plan.from_stage != "decision" or self.session.embeds_every_track:
             return plan
         decides_otherwise = self.target_changed or any(
             stage_of(key) == "decision" and not key.startswith("camera.") for key in plan.changes
@@ -344,11 +357,27 @@ class Replay:
     def snapshots(self) -> list[_Snapshot]:
         """Every recorded state snapshot, in file order (parts in order)."""
         if self._all_snapshots is None:
-            self._all_snapshots = [
-                _Snapshot(int(m.frame), int(m.stamp_ns), m.reason, m)
-                for _, _, m in self.session.messages([TOPIC_STATE])
-            ]
+            index = self.session.index
+            if index is not None:  # the writer's list: the one snapshot a range restores is read, not the hour
+                self._all_snapshots = [_Snapshot(frame, time, reason, None) for frame, time, reason in index.snapshots]
+            else:
+                self._all_snapshots = [
+                    _Snapshot(int(m.frame), int(m.stamp_ns), m.reason, m)
+                    for _, _, m in self.session.messages([TOPIC_STATE])
+                ]
         return self._all_snapshots
+
+    def snapshot_message(self, snapshot: _Snapshot):
+        """The recorded carpe.v1.ReidState of `snapshot`, read from its own chunk when the index named it."""
+        if snapshot.message is None:
+            message = self.session.message_at(TOPIC_STATE, snapshot.stamp_ns, snapshot.frame)
+            if message is None:
+                raise ReplayError(
+                    f"{self.session.path}: the state snapshot of frame {snapshot.frame} its index names is not in "
+                    "the file (a damaged file: `carpe recover` rebuilds it)"
+                )
+            snapshot.message = message
+        return snapshot.message
 
     def _first_snapshot(self) -> _Snapshot | None:
         for _, _, message in self.session.messages([TOPIC_STATE]):  # the first one only: one chunk read
@@ -418,8 +447,17 @@ class Replay:
             return ""
         return f"embeddings are recomputed on another CPU and may differ from the recording's: {self.other_cpu}"
 
+    def _lossy_frames(self) -> str | None:
+        """What lossy images this replay re-embeds ("JPEG", "H.264"), or None (it reads the recorded embeddings, or
+        the recorded frames are raw)."""
+        if STAGES.index(self.plan.from_stage) > STAGES.index("extractor") or not self._needs_images():
+            return None
+        return {TOPIC_IMAGE: "JPEG", TOPIC_VIDEO: "H.264"}.get(self.session.image_topic() or "")
+
     def _describe_plan(self) -> str:
         text = self.plan.describe()
+        if self._needs_images():
+            text += _LOSSY.get(self.session.image_topic() or "", "")
         if self.start is None and self.end is None:
             return text
         start = self.start or 0
@@ -444,6 +482,13 @@ class Replay:
 
     # -- what is read ------------------------------------------------------------------------------
 
+    @cached_property
+    def images(self) -> ImageReader:
+        """The recorded images, decoded: one reader for the whole replay (video decodes in order)."""
+        from recorder.video import ImageReader
+
+        return ImageReader(self.session)
+
     def _needs_images(self) -> bool:
         return self.plan.from_stage != "decision" or self.plan.faces == "recompute"
 
@@ -466,16 +511,16 @@ class Replay:
         return topics
 
     def _check_inputs(self) -> None:
-        needed = {t for t in self._topics(False) if t not in (TOPIC_FACES, TOPIC_IMAGE, TOPIC_RAW_IMAGE)}
+        needed = {t for t in self._topics(False) if t not in (TOPIC_FACES, TOPIC_VIDEO, TOPIC_IMAGE, TOPIC_RAW_IMAGE)}
         missing = sorted(topic for topic in needed if not self.session.count(topic))
         if self._needs_images() and self.session.image_topic() is None:
-            missing.append("images (/camera/image/compressed or /camera/image)")
+            missing.append(f"images ({', '.join((TOPIC_VIDEO, TOPIC_IMAGE, TOPIC_RAW_IMAGE))})")
         if missing:
             stage = self.plan.from_stage
             raise ReplayError(
                 f"{self.session.path} has no {', '.join(missing)}: it cannot be replayed from "
                 f"{_INPUT_OF[stage]} (stage {stage}, needed by: {', '.join(self.plan.changes) or '--from-stage'}). "
-                "Record with every stage (the default, with record.image_format=jpeg or raw) to replay from frames."
+                "Record with every stage (the default, with record.image_format=h264, jpeg or raw) to replay from frames."
             )
 
     # -- running ---------------------------------------------------------------------------------
@@ -587,7 +632,12 @@ class Replay:
                 continue
             image_message = bundle.get(image_topic) if image_topic else None
             if needs_images:
-                frame = Frame(index, stamp, decode_image(image_message))
+                image = self.images.image(index, stamp, image_message)
+                if image is None:  # video whose references were lost (a recovered file), until its next keyframe
+                    if incomplete is not None and reported:
+                        incomplete.append(index)
+                    continue
+                frame = Frame(index, stamp, image)
             else:
                 frame = placeholders.frame(index, stamp, width, height)
             if start < 1:
@@ -620,7 +670,7 @@ class Replay:
         made = [self.switches[frame] for frame in sorted(self.switches) if frame <= origin.frame]
         if made:  # the target in force then; the snapshot holds the state of following it
             pipeline.retarget(made[-1], made[-1].frame)
-        pipeline.follower.state, pipeline.follower.selected = codec.state_from_pb(origin.message)
+        pipeline.follower.state, pipeline.follower.selected = codec.state_from_pb(self.snapshot_message(origin))
         in_force = [swaps[frame] for frame in sorted(swaps) if frame <= origin.frame]
         if in_force and "extractor" in pipeline.__dict__:  # loaded: this replay computes the embeddings
             extractor = pipeline.extractor
@@ -685,7 +735,8 @@ class Replay:
 
         if max_frames is not None and max_frames < 1:
             raise ReplayError(f"--max-frames {max_frames}: replay at least one frame")
-        summary = ReplaySummary(self.plan, other_cpu=self.other_cpu)
+        summary = ReplaySummary(self.plan, other_cpu=self.other_cpu, lossy_frames=self._lossy_frames())
+        self._copy_video = None  # an output's video copier (`_output_image`), one per run
         try:
             with ExitStack() as stack:
                 pipeline = self.build_pipeline(stack)
@@ -720,7 +771,11 @@ class Replay:
                     if writer is not None and summary.frames == 0:
                         origin = self._run_origin  # the snapshot the replay started from, if any
                         if before is None and origin is not None:
-                            before = (origin.frame, origin.stamp_ns, *codec.state_from_pb(origin.message))
+                            before = (
+                                origin.frame,
+                                origin.stamp_ns,
+                                *codec.state_from_pb(self.snapshot_message(origin)),
+                            )
                         self._write_start(writer, result.frame.index, before)
                     record = result.decision.to_json_dict()
                     summary.decisions.append(record)
@@ -729,7 +784,7 @@ class Replay:
                     if result.swap is not None:
                         summary.swaps.append((result.frame.index, result.swap.weights_sha256))
                     if writer is not None:
-                        writer.write_frame(result, image=image_message)
+                        writer.write_frame(result, image=self._output_image(result, image_message))
                     if decision_of is not None:
                         self._compare(summary, codec.decision_from_pb(decision_of(recorded)), result)
                     bar.update(1)
@@ -744,6 +799,23 @@ class Replay:
         if writer is not None:
             summary.out = Path(out)
         return summary
+
+    def _output_image(self, result: FrameResult, recorded: Any) -> Any:
+        """The image message an output session gets for a frame: the recorded one; for video, copied while the
+        output's messages chain from a keyframe, else re-encoded (`recorder.video.copier`)."""
+        if recorded is None or self.session.image_topic() != TOPIC_VIDEO:
+            return recorded
+        if self._copy_video is None:
+            from recorder.video import copier
+
+            self._copy_video = copier(self.variant.record, self.session.fps)
+        frame = result.frame
+        needs_images = self._needs_images()
+
+        def pixels():
+            return frame.image if needs_images else self.images.image(frame.index, frame.stamp_ns, recorded)
+
+        return self._copy_video(frame, recorded, pixels)
 
     def _decision_only(self) -> bool:
         """Whether this replay computes nothing but decisions (from the recorded embeddings and faces)."""
@@ -766,7 +838,7 @@ class Replay:
         if before is not None:
             frame, stamp, state, selected = before
             message = codec.state_to_pb(state, selected, frame, stamp, "resume")
-            writer.write_message(TOPIC_STATE, message, stamp, frame)
+            writer.write_state(message, stamp)
 
     @staticmethod
     def _compare(summary: ReplaySummary, recorded: tuple[Decision, str], result: FrameResult) -> None:
@@ -852,8 +924,17 @@ class Replay:
             models=pipeline.model_files(),
             model_hashes=self._reused_model_hashes(),
             lineage=self.lineage(),
+            embedded=self._output_embeds(),
         )
         return SessionWriter(temporary, session, started_at=info.get("started_at", ""))
+
+    def _output_embeds(self) -> str:
+        """Which tracks' embeddings this replay's output holds: every one when it copies them from a recording that
+        holds every one, or when its variant embeds everybody (a replay does not embed what its decisions skip)."""
+        from recorder.completion import EVERY_TRACK, NEEDED
+
+        copied = self.plan.from_stage == "decision" and self.session.embeds_every_track
+        return EVERY_TRACK if copied or self.variant.reid.embed_others_every == 0 else NEEDED
 
     def _reused_model_hashes(self) -> dict[str, str]:
         """The recorded models whose outputs this replay reads from the recording (by name: sha256)."""

@@ -14,7 +14,8 @@ from carpe.boxes import iou
 from carpe.types import Decision
 from recorder import codec
 from recorder.format import TOPIC_TRACKS
-from recorder.session import Session, SessionError, decode_image
+from recorder.session import Session, SessionError
+from recorder.video import ImageReader
 from replay.groundtruth import GroundTruth
 from replay.metrics import EvalResult, evaluate
 
@@ -90,10 +91,10 @@ def frame_outcomes(decisions: list[tuple[Decision, str]], gt: GroundTruth, num_f
     return outcomes
 
 
-def _image_or_none(message) -> np.ndarray | None:
+def _image_or_none(images: ImageReader, frame: int, stamp_ns: int, message) -> np.ndarray | None:
     """The recorded image as BGR pixels, or None when it does not decode (the report shows no crop then)."""
     try:
-        return decode_image(message)
+        return images.image(frame, stamp_ns, message)
     except SessionError:
         return None
 
@@ -122,11 +123,12 @@ def read_crops(session: Session, decisions: list[tuple[Decision, str]], limit: i
         return []
     crops: dict[int, Crop] = {}
     last = max(wanted)
-    for _, sequence, _, message in session.raw_messages([topic]):
+    images = ImageReader(session, topic)  # a video frame decodes from its keyframe: the reader seeks to it
+    for _, sequence, stamp, message in session.raw_messages([topic]):
         if sequence > last:
             break  # file order is frame order: nothing wanted is left
         decision = wanted.get(sequence)
-        image = None if decision is None or sequence in crops else _image_or_none(message)
+        image = None if decision is None or sequence in crops else _image_or_none(images, sequence, stamp, message)
         jpeg = None if image is None else crop_target(image, decision.box)
         if jpeg is not None:
             crops[sequence] = Crop(

@@ -111,10 +111,9 @@ def record_session(video: Path, target: str, path: Path, frames: int | None, ove
     return path
 
 
-# The shared sessions embed every track in every frame, so that any decision variant or target replays from their
-# embeddings (the decision stage, what most replay tests are about). A default recording embeds only what its own
-# decisions need (reid.embed_others_every): tests/test_embed_plan.py records and tests those.
-EMBED_ALL = ("reid.embed_others_every=0",)
+# The shared sessions are recorded with the defaults: the recorder embeds every track the decisions did not need
+# (record.embed_every_track), so that any decision variant or target replays from their embeddings (the decision
+# stage, what most replay tests are about). tests/test_embed_plan.py tests that contract.
 
 
 @pytest.fixture(scope="session")
@@ -123,7 +122,7 @@ def pets_session(tmp_path_factory) -> Path:
     if not PETS_VIDEO.exists():
         pytest.skip(f"PETS09 data not found at {PETS_VIDEO}")
     path = tmp_path_factory.mktemp("sessions") / "pets.mcap"
-    return record_session(PETS_VIDEO, PETS_TARGET, path, 200, EMBED_ALL)
+    return record_session(PETS_VIDEO, PETS_TARGET, path, 200)
 
 
 @pytest.fixture(scope="session")
@@ -131,7 +130,7 @@ def tud_session(tmp_path_factory) -> Path:
     """TUD-Stadtmitte recorded whole (179 frames)."""
     if not TUD_VIDEO.exists():
         pytest.skip(f"TUD-Stadtmitte not found at {TUD_VIDEO}")
-    return record_session(TUD_VIDEO, TUD_TARGET, tmp_path_factory.mktemp("sessions") / "tud.mcap", None, EMBED_ALL)
+    return record_session(TUD_VIDEO, TUD_TARGET, tmp_path_factory.mktemp("sessions") / "tud.mcap", None)
 
 
 @pytest.fixture(scope="module")

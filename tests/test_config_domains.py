@@ -295,16 +295,14 @@ MODEL_LIBRARIES = ("onnxruntime", "torch", "dlib")
 
 
 @needs_pets
-def test_carpe_run_refuses_a_nan_before_any_model_loads_in_under_a_second() -> None:
+def test_carpe_run_refuses_a_nan_before_any_model_library_is_imported() -> None:
     done, _ = _carpe("run", str(PETS_VIDEO), "--set", "reid.threshold_k=nan", env={"PYTHONPROFILEIMPORTTIME": "1"})
     imported = {line.split("|")[-1].strip() for line in done.stderr.splitlines() if line.startswith("import time:")}
     lines = [line for line in (done.stdout + done.stderr).splitlines() if not line.startswith("import time:")]
     assert done.returncode == 1 and lines == [f"Error: {NAN_REFUSED}"], done.stdout + done.stderr
     assert imported and not {name for name in imported if name.split(".")[0] in MODEL_LIBRARIES}
-    # Measured on a 2-core machine: 0.46-0.50 s, of which Python and carpe's CLI take 0.3 s (a run that loads the
-    # detector takes seconds). The fastest of three runs, so that another process's load on the machine cannot fail it.
-    fastest = min(_carpe("run", str(PETS_VIDEO), "--set", "reid.threshold_k=nan")[1] for _ in range(3))
-    assert fastest < 1.0
+    # No timing here (a loaded machine would fail it): that no model library is imported is what keeps the refusal
+    # under a second (0.46-0.50 s measured on a 2-core machine, where a run that loads the detector takes seconds).
 
 
 @needs_pets

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import struct
 import time
+import zlib
 from pathlib import Path
 
 import numpy as np
@@ -19,8 +20,8 @@ from mcap.records import Chunk, Message
 from mcap.stream_reader import breakup_chunk
 
 from carpe.cli import BUG_LINE, main
-from recorder.format import PER_FRAME_TOPICS, TOPIC_DECISION, TOPIC_EMBEDDINGS, TOPIC_TRACKS
-from recorder.recover import recover
+from recorder.format import IMAGE_TOPICS, PER_FRAME_TOPICS, TOPIC_DECISION, TOPIC_EMBEDDINGS, TOPIC_TRACKS
+from recorder.recover import frames_text, recover
 from recorder.session import Session, SessionError
 from tests.conftest import TUD_TARGET, TUD_VIDEO, needs_tud, record_session
 
@@ -29,6 +30,10 @@ pytestmark = needs_tud
 FRAMES = 40
 CHUNK_SIZE = 256 * 1024
 MAGIC = b"\x89MCAP0\r\n"
+
+
+# a frame's messages, its image in whatever format it was recorded (what recover counts a frame by)
+FRAME_TOPICS = (*PER_FRAME_TOPICS, *IMAGE_TOPICS)
 
 
 class Intact:
@@ -50,7 +55,7 @@ class Intact:
                     {
                         (topics[m.channel_id], m.sequence)
                         for m in records
-                        if isinstance(m, Message) and topics[m.channel_id] in PER_FRAME_TOPICS
+                        if isinstance(m, Message) and topics[m.channel_id] in FRAME_TOPICS
                     }
                 )
         self.summary_start = struct.unpack_from("<Q", self.data, len(self.data) - 8 - 29 + 9)[0]
@@ -65,7 +70,9 @@ class Intact:
 @pytest.fixture(scope="module")
 def intact(tmp_path_factory) -> Intact:
     path = tmp_path_factory.mktemp("damage") / "tud.mcap"
-    record_session(TUD_VIDEO, TUD_TARGET, path, FRAMES, overrides=[f"record.chunk_size={CHUNK_SIZE}"])
+    # JPEG images: a frame's image in one message, and chunks enough to damage one of them
+    overrides = [f"record.chunk_size={CHUNK_SIZE}", "record.image_format=jpeg"]
+    record_session(TUD_VIDEO, TUD_TARGET, path, FRAMES, overrides=overrides)
     session = Intact(path)
     assert len(session.indexes) >= 8 and {s for _, s in session.all} == set(range(FRAMES))
     return session
@@ -76,7 +83,7 @@ def per_frame_messages(path: Path) -> set[tuple[str, int]]:
         return {
             (channel.topic, message.sequence)
             for _, channel, message in make_reader(stream, validate_crcs=True).iter_messages(log_time_order=False)
-            if channel.topic in PER_FRAME_TOPICS
+            if channel.topic in FRAME_TOPICS
         }
 
 
@@ -228,3 +235,125 @@ def test_fuzz_no_traceback_and_every_recovered_file_replays(intact: Intact, tmp_
         assert time.monotonic() - case < CASE_SECONDS, f"{name} took {time.monotonic() - case:.1f} s"
     assert len(kept) >= 45  # all but the copies that are not MCAP at all
     assert time.monotonic() - started < 120
+
+
+# -- a damaged summary: checked before it is trusted, the data section read instead --------------------------
+
+FOOTER_RECORD = 9 + 20
+
+
+def _summary_record(data: bytes, opcode: int, summary_start: int) -> int:
+    """The offset of the first record with `opcode` in the summary section."""
+    offset = summary_start
+    while offset < len(data) - len(MAGIC) - FOOTER_RECORD:
+        found, length = struct.unpack_from("<BQ", data, offset)
+        if found == opcode:
+            return offset
+        offset += 9 + length
+    raise AssertionError(f"no record {opcode:#x} in the summary")
+
+
+def _with_crc(data: bytearray, summary_start: int) -> bytes:
+    """`data` with its footer's summary CRC made right again: only the summary's own checks can find the damage."""
+    footer = len(data) - len(MAGIC) - FOOTER_RECORD
+    crc = zlib.crc32(bytes(data[footer : footer + FOOTER_RECORD - 4]), zlib.crc32(bytes(data[summary_start:footer])))
+    struct.pack_into("<I", data, footer + FOOTER_RECORD - 4, crc)
+    return bytes(data)
+
+
+def _bad_channel_in_chunk_index(intact: Intact) -> bytes:
+    # the flip-tail case: a chunk index's first message index names channel 0x100 + id, which does not exist
+    damaged = bytearray(intact.data)
+    damaged[_summary_record(intact.data, 0x08, intact.summary_start) + 9 + 36 + 1] ^= 0x01
+    return _with_crc(damaged, intact.summary_start)
+
+
+def _bad_channel_in_statistics(intact: Intact) -> bytes:
+    damaged = bytearray(intact.data)
+    damaged[_summary_record(intact.data, 0x0B, intact.summary_start) + 9 + 46 + 1] ^= 0x01
+    return _with_crc(damaged, intact.summary_start)
+
+
+def _summary_crc_mismatch(intact: Intact) -> bytes:
+    damaged = bytearray(intact.data)  # a byte of the summary's first schema record, the CRC left as it was
+    damaged[_summary_record(intact.data, 0x03, intact.summary_start) + 12] ^= 0x20
+    return bytes(damaged)
+
+
+@pytest.mark.parametrize(
+    "damage, why",
+    [
+        (_bad_channel_in_chunk_index, "names channel"),
+        (_summary_crc_mismatch, "its CRC does not match"),
+        (_bad_channel_in_statistics, "its statistics name channel"),
+    ],
+    ids=["chunk-index-channel", "summary-crc", "statistics-channel"],
+)
+def test_a_damaged_summary_is_read_from_the_data_section(intact: Intact, tmp_path: Path, damage, why, capsys) -> None:
+    broken = tmp_path / "broken.mcap"
+    broken.write_bytes(damage(intact))
+    assert broken.read_bytes() != intact.data
+    session = Session(broken)
+    warning = capsys.readouterr().err.strip().splitlines()
+    assert len(warning) == 1 and warning[0].startswith(f"warning: {broken}: its summary is damaged (")
+    assert why in warning[0] and f"carpe recover {broken} FIXED.mcap" in warning[0]
+    assert session.rebuilt and len(session._chunk_indexes) == len(intact.indexes)
+    original = Session(intact.path)
+    assert session.channels == original.channels and session.statistics == original.statistics
+    assert session.decision_records() == original.decision_records()
+    assert session.metadata == original.metadata
+    for number, command in enumerate((["replay", "--verify", "--quiet"], ["info"])):
+        copy = tmp_path / f"copy{number}.mcap"  # a file not opened yet in this process: its warning is given
+        copy.write_bytes(broken.read_bytes())
+        result = CliRunner().invoke(main, [*command, str(copy)])
+        assert result.exit_code == 0, result.output
+        assert result.output.count("warning: ") == 1 and "its summary is damaged" in result.output
+        expected = f"verify: OK ({FRAMES} frames" if command[0] == "replay" else f"recorded    {FRAMES} frames"
+        assert expected in result.output, result.output
+
+
+def test_a_damaged_summary_and_a_damaged_chunk_lose_that_chunk_alone(intact: Intact, tmp_path: Path, capsys) -> None:
+    k = len(intact.indexes) // 2
+    damaged = bytearray(_flip(intact, k))
+    damaged[_summary_record(intact.data, 0x08, intact.summary_start) + 9 + 36 + 1] ^= 0x01  # CRC now wrong too
+    broken = tmp_path / "broken.mcap"
+    broken.write_bytes(damaged)
+    session = Session(broken)
+    warning = capsys.readouterr().err
+    assert session.rebuilt and len(session._chunk_indexes) == len(intact.indexes) - 1
+    report = recover(broken, tmp_path / "fixed.mcap")  # the same frames lost as `carpe recover` reports
+    assert (
+        len(report.frames_lost) == 1 and f"lost frames {frames_text(report.frames_lost)} in 1 damaged chunk" in warning
+    )
+    lost = {sequence for topic, sequence in intact.chunk_messages[k] if topic == TOPIC_DECISION}
+    frames = [record["frame"] for record in session.decision_records()]
+    assert frames == [f for f in range(FRAMES) if f not in lost]
+
+
+def test_a_damaged_chunk_under_an_intact_summary_is_skipped(intact: Intact, tmp_path: Path, capsys) -> None:
+    k = len(intact.indexes) // 2
+    broken = tmp_path / "broken.mcap"
+    broken.write_bytes(_flip(intact, k))
+    session = Session(broken)
+    assert not session.rebuilt
+    lost = {sequence for topic, sequence in intact.chunk_messages[k] if topic == TOPIC_DECISION}
+    assert [r["frame"] for r in session.decision_records()] == [f for f in range(FRAMES) if f not in lost]
+    warning = capsys.readouterr().err.strip().splitlines()
+    assert len(warning) == 1 and f"chunk {k + 1} of {len(intact.indexes)}" in warning[0]
+    assert "fails its CRC check" in warning[0]
+
+
+def test_seeded_tail_flips_give_no_traceback(intact: Intact, tmp_path: Path) -> None:
+    rng = np.random.default_rng(2026)
+    runner = CliRunner()
+    for number in range(8):
+        offset = int(rng.integers(intact.summary_start, len(intact.data) - len(MAGIC)))
+        damaged = bytearray(intact.data)
+        damaged[offset] ^= int(rng.integers(1, 256))
+        broken = tmp_path / f"{number}.mcap"
+        broken.write_bytes(damaged)
+        for command in (["info", str(broken)], ["replay", str(broken), "--verify", "--quiet"]):
+            result = runner.invoke(main, command)
+            assert_no_traceback(result, f"{command[0]} on a flip at {offset}")
+            if result.exit_code == 0 and command[0] == "replay":  # a summary flip loses no frame
+                assert f"verify: OK ({FRAMES} frames" in result.output, result.output

@@ -13,7 +13,7 @@ from carpe.types import Embeddings, Tracks
 from recorder.format import TOPIC_EMBEDDINGS, TOPIC_TRACKS
 from recorder.session import Session
 from replay.engine import Replay
-from tests.conftest import PETS_TARGET, PETS_VIDEO, needs_pets, record_session
+from tests.conftest import PETS_TARGET, PETS_VIDEO, TUD_TARGET, TUD_VIDEO, needs_pets, record_session
 
 IDS = np.array([2, 3, 5, 7, 10], dtype=np.int64)
 
@@ -77,49 +77,62 @@ FRAMES = 120
 
 
 @pytest.fixture(scope="module")
-def pets_default(tmp_path_factory):
-    """The first 120 PETS frames recorded with the defaults (only what the decisions need is embedded)."""
+def pets_needed(tmp_path_factory):
+    """The first 120 PETS frames recorded holding only the embeddings the decisions needed (as before
+    record.embed_every_track, and as the float backends record)."""
     if not PETS_VIDEO.exists():
         pytest.skip("no PETS data")
-    return record_session(PETS_VIDEO, PETS_TARGET, tmp_path_factory.mktemp("plan") / "default.mcap", FRAMES)
+    path = tmp_path_factory.mktemp("plan") / "needed.mcap"
+    return record_session(PETS_VIDEO, PETS_TARGET, path, FRAMES, ["record.embed_every_track=false"])
 
 
-@pytest.fixture(scope="module")
-def pets_all(tmp_path_factory):
-    """The first 120 PETS frames recorded with every track embedded in every frame."""
-    if not PETS_VIDEO.exists():
-        pytest.skip("no PETS data")
-    path = tmp_path_factory.mktemp("plan") / "all.mcap"
-    return record_session(PETS_VIDEO, PETS_TARGET, path, FRAMES, ["reid.embed_others_every=0"])
-
-
-@needs_pets
-def test_a_live_run_embeds_less_and_records_which_tracks(pets_default) -> None:
-    session = Session(pets_default)
-    tracks = {m.frame: len(m.ids) for _, _, m in session.messages([TOPIC_TRACKS])}
-    embedded = {m.frame: len(m.ids) for _, _, m in session.messages([TOPIC_EMBEDDINGS])}
-    assert sum(embedded.values()) < 0.75 * sum(tracks.values())  # measured: about half on these frames
-    assert all(embedded[frame] <= tracks[frame] for frame in tracks)
-    assert Replay(pets_default).run(verify=True).verified  # the recorded decisions, from what was embedded
+def _embedded_ids(path) -> tuple[dict, dict]:
+    session = Session(path)
+    tracks = {m.frame: list(m.ids) for _, _, m in session.messages([TOPIC_TRACKS])}
+    embedded = {m.frame: list(m.ids) for _, _, m in session.messages([TOPIC_EMBEDDINGS])}
+    return tracks, embedded
 
 
 @needs_pets
-def test_embedding_less_decides_as_a_replay_of_everything_masked_to_the_rule(pets_all, tmp_path) -> None:
-    # The int8 extractor's embedding of a crop does not depend on the batch beside it, so a live run that embeds
-    # only what it needs decides exactly as a replay of an all-embedding recording that uses only that.
-    live = run_pipeline(str(PETS_VIDEO), PETS_TARGET, max_frames=FRAMES, progress=False)
-    masked = Replay(pets_all, ["reid.embed_others_every=5"]).run()
-    assert masked.decisions == live.decisions
-    assert Replay(pets_all).run(verify=True).verified  # and the recording's own variant, embedding everybody
+def test_a_default_recording_holds_every_track_and_a_needed_one_what_was_used(pets_session, pets_needed) -> None:
+    tracks, embedded = _embedded_ids(pets_session)
+    assert embedded == tracks and Session(pets_session).embeds_every_track
+    tracks, embedded = _embedded_ids(pets_needed)
+    assert sum(map(len, embedded.values())) < 0.75 * sum(map(len, tracks.values()))  # measured: about half
+    assert all(set(embedded[frame]) <= set(tracks[frame]) for frame in tracks)
+    assert not Session(pets_needed).embeds_every_track
+    assert Replay(pets_needed).run(verify=True).verified  # the recorded decisions, from what was embedded
+
+
+def _live(video, target, overrides, frames):
+    return run_pipeline(str(video), target, overrides=overrides, max_frames=frames, progress=False).decisions
 
 
 @needs_pets
-def test_a_variant_that_needs_more_than_was_embedded_replays_from_tracks_and_says_so(pets_default) -> None:
-    replay = Replay(pets_default, ["reid.threshold_k=1.5"])
+@pytest.mark.parametrize("variant", [["reid.threshold_k=2.5"], ["reid.embed_others_every=0", "reid.confirm_frames=5"]])
+def test_any_variant_of_a_default_pets_recording_replays_from_the_decision_stage_as_its_live_run(
+    pets_session, variant
+) -> None:
+    # The recorder embedded what the run's decisions skipped with an extractor of its own, off the frame loop; the
+    # int8 embedding of a crop does not depend on the crops beside it, so these are the variant's live embeddings.
+    replay = Replay(pets_session, variant)
+    assert replay.plan.from_stage == "decision"
+    assert replay.run(max_frames=FRAMES).decisions == _live(PETS_VIDEO, PETS_TARGET, variant, FRAMES)
+
+
+def test_a_variant_of_a_default_tud_recording_replays_from_the_decision_stage_as_its_live_run(tud_session) -> None:
+    replay = Replay(tud_session, ["reid.threshold_k=2.5"])
+    assert replay.plan.from_stage == "decision"
+    assert replay.run().decisions == _live(TUD_VIDEO, TUD_TARGET, ["reid.threshold_k=2.5"], None)
+
+
+@needs_pets
+def test_a_variant_that_needs_more_than_was_embedded_replays_from_tracks_and_says_so(pets_needed) -> None:
+    replay = Replay(pets_needed, ["reid.threshold_k=1.5"])
     assert replay.plan.from_stage == "extractor" and "embed_others_every" in replay.plan.describe()
     assert replay.run(max_frames=60).frames == 60
     # the recorded variant needs nothing more: its decision stage replays from the embeddings
-    assert Replay(pets_default).plan.from_stage == "decision"
+    assert Replay(pets_needed).plan.from_stage == "decision"
     # asked to decide from the embeddings anyway, the first frame that needs a missing one is named
     with pytest.raises(MissingEmbeddings, match=r"frame \d+: the decision needs the embeddings of track"):
-        Replay(pets_default, ["reid.embed_others_every=1"], from_stage="decision").run()
+        Replay(pets_needed, ["reid.embed_others_every=1"], from_stage="decision").run()

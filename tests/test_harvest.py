@@ -6,7 +6,6 @@ import json
 from collections import defaultdict
 from pathlib import Path
 
-import cv2
 import numpy as np
 import pytest
 
@@ -23,8 +22,9 @@ from carpe.boxes import box_iou
 from carpe.models import sha256_of
 from carpe.perception.extractor import crop_box
 from recorder import codec
-from recorder.format import TOPIC_DECISION, TOPIC_IMAGE, TOPIC_TRACKS
+from recorder.format import TOPIC_DECISION, TOPIC_TRACKS
 from recorder.session import Session
+from recorder.video import ImageReader
 from replay.groundtruth import load_mot_gt
 from tests.conftest import PETS_GT, PETS_TARGET, PETS_VIDEO, needs_pets, record_session
 
@@ -34,13 +34,17 @@ DEFAULTS = HarvestConfig()
 
 @pytest.fixture(scope="module")
 def recorded(pets_session):
-    """frame -> (decision, event, tracks, JPEG message) of the recorded session."""
-    frames: dict[int, dict] = defaultdict(dict)
-    for topic, sequence, _, message in Session(pets_session).raw_messages([TOPIC_DECISION, TOPIC_TRACKS, TOPIC_IMAGE]):
-        frames[sequence][topic] = message
+    """frame -> (decision, event, tracks, image) of the recorded session (its video decoded in order)."""
+    session = Session(pets_session)
+    topic = session.image_topic()
+    images = ImageReader(session, topic)
     return {
-        index: (*codec.decision_from_pb(b[TOPIC_DECISION]), codec.tracks_from_pb(b[TOPIC_TRACKS]), b[TOPIC_IMAGE])
-        for index, b in frames.items()
+        index: (
+            *codec.decision_from_pb(b[TOPIC_DECISION]),
+            codec.tracks_from_pb(b[TOPIC_TRACKS]),
+            images.image(index, stamp, b[topic]),
+        )
+        for index, stamp, b in session.frames([TOPIC_DECISION, TOPIC_TRACKS, topic])
     }
 
 
@@ -102,16 +106,18 @@ def test_provenance_and_trust_reasons(crops, recorded, pets_session):
             if reason_kind(c.reason) == "first appearance":
                 assert event == "init" or (decision.threshold is None and c.frame < DEFAULTS.warmup_frames)
         else:
-            candidate = next(k for k in decision.candidates if k.track_id == c.track_id)
-            assert c.track_id != decision.target_id and c.distance == candidate.distance
-            assert (c.reason == "blacklisted") == candidate.blacklisted
+            # a track the decision did not compare this frame (reid.embed_others_every) has no candidate entry
+            candidate = next((k for k in decision.candidates if k.track_id == c.track_id), None)
+            assert c.track_id != decision.target_id and c.track_id in tracks.ids
+            assert c.distance == (None if candidate is None else candidate.distance)
+            assert (c.reason == "blacklisted") == (candidate is not None and candidate.blacklisted)
             assert c.reason in ("blacklisted", "visible beside a trusted target")
     assert crops[0].frame == 0 and crops[0].reason == "first appearance"  # the user's pick
 
 
 def test_crops_are_the_recorded_pixels_at_the_box(crops, recorded):
     for c in crops:
-        image = cv2.imdecode(np.frombuffer(recorded[c.frame][3].data, np.uint8), cv2.IMREAD_COLOR)
+        image = recorded[c.frame][3]
         x1, y1, x2, y2 = crop_box(np.array(c.box, np.float32), image.shape[1], image.shape[0])
         assert np.array_equal(c.image, image[y1:y2, x1:x2])
 
@@ -130,7 +136,8 @@ def test_write_read_back_and_byte_identical_harvests(crops, pets_session, tmp_pa
     assert [c.to_record() for c in back] == [c.to_record() for c in crops]
     for original, read in zip(crops, back, strict=True):
         assert read.image.shape == original.image.shape  # JPEG quality 95: close, not equal
-        assert np.abs(read.image.astype(int) - original.image).mean() < 3
+        # a JPEG q95 round trip of crops of the video's frames
+        assert np.abs(read.image.astype(int) - original.image).mean() < 4
     assert read_harvest(tmp_path / "a") == back  # decoding is exact from then on
     assert not [p for p in tmp_path.iterdir() if p.name.endswith(".partial")]
     written = json.loads((tmp_path / "a" / "summary.json").read_text())

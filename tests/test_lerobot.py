@@ -58,7 +58,8 @@ from recorder.lerobot import (
 )
 from recorder.lerobot_video import DEFAULT_EXPORT_CODEC, EXPORT_CODECS, VideoCodecUnavailable, check_encoder
 from recorder.ros2_export import ExportError
-from recorder.session import Session, decode_image
+from recorder.session import Session
+from recorder.video import ImageReader
 from tests.conftest import PETS_TARGET, PETS_VIDEO, needs_pets, record_session
 
 pytestmark = needs_pets
@@ -109,7 +110,8 @@ def _bgr(tensor) -> np.ndarray:
 
 def _recorded_images(session: Session, count: int) -> list[np.ndarray]:
     topic = session.image_topic()
-    return [decode_image(bundle[topic]) for _, _, bundle in islice(session.frames([topic]), count)]
+    images = ImageReader(session, topic)
+    return [images.image(i, stamp, bundle[topic]) for i, stamp, bundle in islice(session.frames([topic]), count)]
 
 
 def test_video_export_reads_back_through_lerobot(pets_session, exported):
@@ -198,8 +200,9 @@ def _export_through_lerobot(session_path: Path, out: Path, frames: int, camera_f
     session = Session(session_path)
     topic, video = session.image_topic(), camera_feature == "video"
     dataset = None
-    for _, _, bundle in islice(session.frames([topic, TOPIC_DECISION]), frames):
-        rgb = cv2.cvtColor(decode_image(bundle[topic]), cv2.COLOR_BGR2RGB)
+    images = ImageReader(session, topic)
+    for index, stamp, bundle in islice(session.frames([topic, TOPIC_DECISION]), frames):
+        rgb = cv2.cvtColor(images.image(index, stamp, bundle[topic]), cv2.COLOR_BGR2RGB)
         if dataset is None:
             features = dataset_features(*rgb.shape[:2], camera_feature)
             dataset = LeRobotDataset.create(
@@ -352,9 +355,10 @@ def test_image_dataset_runs_as_a_source(pets_session, exported_images, tmp_path)
     assert source.camera_key == CAMERA_KEY
     assert (source.info.width, source.info.height, source.info.num_frames, source.fps) == (768, 576, FRAMES, 10.0)
     recorded = list(islice(session.frames([session.image_topic()]), 3))
+    images = ImageReader(session)
     for frame, (index, stamp, bundle) in zip(source, recorded, strict=False):
         assert (frame.index, frame.stamp_ns) == (index, stamp)
-        np.testing.assert_array_equal(frame.image, decode_image(bundle[session.image_topic()]))  # lossless, BGR
+        np.testing.assert_array_equal(frame.image, images.image(index, stamp, bundle[images.topic]))  # lossless, BGR
 
     decisions = tmp_path / "decisions.jsonl"
     args = ["run", str(out), "--target", PETS_TARGET, "--max-frames", str(RUN_FRAMES), "--quiet"]

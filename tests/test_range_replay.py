@@ -149,12 +149,14 @@ def test_a_range_that_starts_before_the_pick_and_one_after_it(late_session):
     full = Replay(late_session).run(verify=True)
     assert full.verified
     before = Replay(late_session, start=10, end=60)
-    assert before.origin.frame == 0 and not before.origin.message.selected  # the pick not yet made at the snapshot
+    assert (
+        before.origin.frame == 0 and not before.snapshot_message(before.origin).selected
+    )  # the pick not yet made at the snapshot
     summary = before.run(verify=True)
     assert summary.verified and summary.decisions == _in_range(full.decisions, 10, 60)
     assert summary.decisions[0]["target_id"] is None and any(r["target_id"] is not None for r in summary.decisions)
     after = Replay(late_session, start=30, end=60)
-    assert after.origin.frame == 25 and after.origin.message.selected
+    assert after.origin.frame == 25 and after.snapshot_message(after.origin).selected
     assert after.run(verify=True).decisions == _in_range(full.decisions, 30, 60)
 
 

@@ -8,7 +8,6 @@ import time
 from dataclasses import replace
 from pathlib import Path
 
-import cv2
 import numpy as np
 import pytest
 from click.testing import CliRunner
@@ -28,12 +27,13 @@ from recorder.format import (
     TOPIC_DETECTIONS,
     TOPIC_DROPPED,
     TOPIC_EMBEDDINGS,
-    TOPIC_IMAGE,
     TOPIC_RAW_IMAGE,
     TOPIC_STATE,
     TOPIC_TRACKS,
+    TOPIC_VIDEO,
 )
 from recorder.session import Session, SessionError, message_class
+from recorder.video import ImageReader
 from recorder.writer import Recorder, RecorderError, SessionInfo, SessionWriter, recorder_factory
 from tests.conftest import FACES, PETS_TARGET, PETS_VIDEO, needs_faces, needs_pets
 
@@ -87,7 +87,7 @@ def test_every_message_decodes_from_the_schemas_in_the_file(live):
     assert summary.statistics.message_count == sum(counts.values())
     assert summary.chunk_indexes and all(index.compression == "zstd" for index in summary.chunk_indexes)
     foxglove = {summary.schemas[c.schema_id].name for c in summary.channels.values() if c.topic.startswith("/camera")}
-    assert foxglove == {"foxglove.CompressedImage", "foxglove.ImageAnnotations"}
+    assert foxglove == {"foxglove.CompressedVideo", "foxglove.ImageAnnotations"}
 
 
 def test_recorded_stage_outputs_equal_the_live_run(live):
@@ -110,8 +110,10 @@ def test_recorded_stage_outputs_equal_the_live_run(live):
         assert np.array_equal(detections.scores, result.detections.scores)
         assert np.array_equal(tracks.ids, result.tracks.ids) and np.array_equal(tracks.boxes, result.tracks.boxes)
         assert np.array_equal(tracks.scores, result.tracks.scores)
-        assert np.array_equal(embeddings.ids, result.embeddings.ids)
-        assert embeddings.vectors.tobytes() == result.embeddings.vectors.tobytes()  # bit for bit
+        # every track's embedding (record.embed_every_track); those the live decisions used, bit for bit
+        assert np.array_equal(embeddings.ids, tracks.ids)
+        rows = np.isin(embeddings.ids, result.embeddings.ids)
+        assert embeddings.vectors[rows].tobytes() == result.embeddings.vectors.tobytes()
         assert emb.dim == 512 and emb.weights_sha256 == result.embeddings.weights_hash
         track_rows += len(tracks)
     assert track_rows == live["summary"].track_count > FRAMES
@@ -164,13 +166,14 @@ def test_metadata_says_how_it_was_made(live):
 
 def test_image_and_annotations_overlay_on_the_same_frame(live):
     by_topic = _messages_by_topic(live["session"])
+    images = ImageReader(Session(live["session"]))
     for result, (*_, image), (*_, notes) in zip(
-        live["results"][:20], by_topic[TOPIC_IMAGE], by_topic[TOPIC_ANNOTATIONS], strict=False
+        live["results"][:20], by_topic[TOPIC_VIDEO], by_topic[TOPIC_ANNOTATIONS], strict=False
     ):
-        assert image.format == "jpeg" and image.frame_id == "camera"
+        assert image.format == "h264" and image.frame_id == "camera"
         assert image.timestamp.ToNanoseconds() == result.frame.stamp_ns
-        decoded = cv2.imdecode(np.frombuffer(image.data, np.uint8), cv2.IMREAD_COLOR)
-        assert np.abs(decoded.astype(int) - result.frame.image.astype(int)).mean() < 3.0
+        decoded = images.image(result.frame.index, result.frame.stamp_ns, image)
+        assert np.abs(decoded.astype(int) - result.frame.image.astype(int)).mean() < 4.0  # the video's loss
         assert len(notes.points) == len(result.tracks)
         assert all(p.timestamp.ToNanoseconds() == result.frame.stamp_ns for p in notes.points)
         thick = [p for p in notes.points if p.thickness > 2]
@@ -214,7 +217,9 @@ def _write(path: Path, results, record: RecordConfig) -> SessionWriter:
 @pytest.mark.parametrize("compression", ["lz4", "none"])
 def test_compression_and_chunk_size_are_honoured(live, tmp_path, compression):
     path = tmp_path / "s.mcap"
-    _write(path, live["results"][:40], RecordConfig(compression=compression, chunk_size=256 * 1024))
+    _write(
+        path, live["results"][:40], RecordConfig(compression=compression, chunk_size=256 * 1024, image_format="jpeg")
+    )
     with open(path, "rb") as stream:
         summary = make_reader(stream).get_summary()
     chunks = summary.chunk_indexes
@@ -234,7 +239,7 @@ def test_raw_images_are_the_frames_byte_for_byte(live, tmp_path):
 
 
 def test_split_by_size_gives_numbered_self_contained_parts(live, tmp_path):
-    writer = _write(tmp_path / "long.mcap", live["results"], RecordConfig(split_size_mb=3.0))
+    writer = _write(tmp_path / "long.mcap", live["results"], RecordConfig(split_size_mb=3.0, image_format="jpeg"))
     parts = writer.summary.paths
     assert [p.name for p in parts] == [f"long_{i:03d}.mcap" for i in range(len(parts))] and len(parts) >= 3
     frames = []

@@ -31,6 +31,8 @@ CARPE = [sys.executable, "-m", "carpe.cli"]
 def _start(record: Path, *extra: str, preexec=None) -> subprocess.Popen:
     command = [*CARPE, "run", str(PETS_VIDEO), "--target", PETS_TARGET, "--quiet"]
     command += ["--record", str(record), "--set", f"record.chunk_size={CHUNK}", *extra]
+    # JPEG images: the sizes waited for below count its chunks (the default H.264 writes a tenth of the bytes)
+    command += ["--set", "record.image_format=jpeg"]
     return subprocess.Popen(
         command, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, preexec_fn=preexec, cwd=Path.cwd()
     )
@@ -78,7 +80,7 @@ def test_sigkill_then_recover_keeps_every_complete_chunk(tmp_path):
     frames = _frames_by_topic(fixed)
     count = len(frames[TOPIC_IMAGE])
     assert count >= 8 and frames[TOPIC_IMAGE] == list(range(count))  # every frame from the first, in order
-    for topic in PER_FRAME_TOPICS:  # a frame's messages may straddle the last good chunk: at most one short
+    for topic in (TOPIC_IMAGE, *PER_FRAME_TOPICS[1:]):  # a frame's messages may straddle the last good chunk
         assert frames[topic] == list(range(len(frames[topic]))) and count - 1 <= len(frames[topic]) <= count + 1
     decisions = session.decisions()
     assert [d.frame for d, _ in decisions] == frames[TOPIC_DECISION]

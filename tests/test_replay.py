@@ -8,12 +8,14 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 from click.testing import CliRunner
 
 from carpe import models
 from carpe.cli import main
 from carpe.config import ConfigError, Flag, OneOf, PipelineConfig, Text, apply_overrides, domain_of_setting
+from recorder import codec
 from recorder.session import Session
 from replay.diff import diff_sessions
 from replay.engine import STAGES, Replay, ReplayError, make_plan, stage_of
@@ -102,7 +104,7 @@ def test_a_changed_threshold_replays_byte_identically_twice(pets_session, tmp_pa
     lineage = replayed.metadata["carpe.lineage"]
     assert lineage["input"] == "pets.mcap" and lineage["replayed_from"] == "decision"
     assert lineage["input_sha256"] == models.sha256_of(pets_session)
-    assert replayed.count("/camera/image/compressed") == 200  # a session like a live one, images copied
+    assert replayed.count("/camera/image/h264") == 200  # a session like a live one, images copied
     summary = Replay(pets_session, ["reid.threshold_k=2.5"]).run(verify=True)
     assert not summary.verified and summary.first_difference["frame"] >= 0
 
@@ -136,7 +138,15 @@ def test_a_raw_image_session_replays_from_frames_exactly(tmp_path):
     summary = Replay(session, from_stage="detector").run(verify=True, out=tmp_path / "again.mcap")
     assert summary.plan.from_stage == "detector" and summary.verified, summary.first_difference
     live, again = Session(session), Session(tmp_path / "again.mcap")
-    assert list(again.messages(["/carpe/embeddings"])) == list(live.messages(["/carpe/embeddings"]))
+    # the live recording holds every track's embedding (record.embed_every_track), the replay what it needed: those
+    # rows bit for bit
+    for (_, _, recorded), (_, _, replayed) in zip(
+        live.messages(["/carpe/embeddings"]), again.messages(["/carpe/embeddings"]), strict=True
+    ):
+        recorded, replayed = codec.embeddings_from_pb(recorded), codec.embeddings_from_pb(replayed)
+        rows = np.isin(recorded.ids, replayed.ids)
+        assert np.array_equal(recorded.ids[rows], replayed.ids) and replayed.ids.size > 0
+        assert recorded.vectors[rows].tobytes() == replayed.vectors.tobytes()
 
 
 def _attached_session(path: Path, overrides: list[str] | None = None) -> Path:

@@ -60,7 +60,7 @@ def folder(tmp_path_factory) -> Path:
 
 @pytest.fixture(scope="module")
 def session(folder) -> Path:
-    return _record(folder / "session.mcap", FRAMES)
+    return _record(folder / "session.mcap", FRAMES, ["record.image_format=jpeg"])  # the same JPEG bytes out
 
 
 @pytest.fixture(scope="module")

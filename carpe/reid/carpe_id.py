@@ -27,8 +27,8 @@ import numpy as np
 from carpe.boxes import box_iou
 from carpe.config import ReidConfig
 from carpe.errors import InputError
+from carpe.reid import compact, maths
 from carpe.reid import head as learned
-from carpe.reid import maths
 from carpe.reid.head import EMPTY_HEAD, HeadState
 from carpe.swap import Recalibration
 from carpe.types import Candidate, DecisionSource
@@ -351,6 +351,8 @@ class CarpeId:
 
         The rules, in order: who is the target by face or by the kept ID (`_identify`), else whom
         re-identification adopts (`_reacquire`), then what this frame teaches (`_learn_from`)."""
+        if self.config.compact_embeddings:  # idempotent: rows the pipeline rounded stay as they are
+            vectors = compact.round_rows(vectors)
         view = self._view(state, ids, boxes, vectors)
         threshold_used = state.lambda_d
         state, found = self._identify(state, view, faces)
@@ -386,6 +388,8 @@ class CarpeId:
         # the learned head's score of every track, from the head before this frame's learning
         head_on = cfg.enabled and cfg.head
         head_units = learned.unit_rows(vectors) if head_on and id_list else None
+        if head_units is not None and cfg.compact_embeddings:  # what the head remembers is compact too
+            head_units = compact.round_rows(head_units)
         scores = None  # no say: the head is off, or has not seen both labels yet
         if head_on and state.head.fitted:
             scores = learned.scores(state.head, head_units) if head_units is not None else np.zeros(0)
@@ -397,7 +401,8 @@ class CarpeId:
             dists=self.distances(state, vectors),
             head=HeadView(id_list, scores),
             head_units=head_units,
-            units=_Units(vectors),  # each track's unit vector, made when a blacklist check first needs it
+            # each track's unit vector, made when a blacklist check first needs it (compact: so are the looks kept)
+            units=_Units(vectors, cfg.compact_embeddings),
         )
 
     # -- rule 1 and 2: the face, then the kept MOT ID ---------------------------------------------------
@@ -837,8 +842,9 @@ class CarpeId:
 class _Units:
     """Row i's unit vector (float64), computed once per frame and only for the rows asked for."""
 
-    def __init__(self, vectors: np.ndarray) -> None:
+    def __init__(self, vectors: np.ndarray, rounded: bool = False) -> None:
         self._vectors = vectors
+        self._rounded = rounded  # reid.compact_embeddings: each unit vector rounded as the embeddings are
         self._as_float64: np.ndarray | None = None
         self._units: dict[int, np.ndarray] = {}
 
@@ -847,7 +853,10 @@ class _Units:
         if unit is None:
             if self._as_float64 is None:  # one conversion for all rows; a row is what _unit would convert
                 self._as_float64 = np.asarray(self._vectors, dtype=np.float64)
-            unit = self._units[row] = _unit64(self._as_float64[row])
+            unit = _unit64(self._as_float64[row])
+            if self._rounded:  # a blacklist look kept from it is then stored exactly in a quarter of the bytes
+                unit = compact.round_rows(unit[None, :].astype(np.float32))[0].astype(np.float64)
+            self._units[row] = unit
         return unit
 
 

@@ -33,20 +33,30 @@ class Tracks(_message.Message):
     def __init__(self, frame: _Optional[int] = ..., stamp_ns: _Optional[int] = ..., ids: _Optional[_Iterable[int]] = ..., boxes: _Optional[_Iterable[float]] = ..., scores: _Optional[_Iterable[float]] = ...) -> None: ...
 
 class Embeddings(_message.Message):
-    __slots__ = ("frame", "stamp_ns", "ids", "dim", "vectors", "weights_sha256")
+    __slots__ = ("frame", "stamp_ns", "ids", "dim", "vectors", "weights_sha256", "compact")
     FRAME_FIELD_NUMBER: _ClassVar[int]
     STAMP_NS_FIELD_NUMBER: _ClassVar[int]
     IDS_FIELD_NUMBER: _ClassVar[int]
     DIM_FIELD_NUMBER: _ClassVar[int]
     VECTORS_FIELD_NUMBER: _ClassVar[int]
     WEIGHTS_SHA256_FIELD_NUMBER: _ClassVar[int]
+    COMPACT_FIELD_NUMBER: _ClassVar[int]
     frame: int
     stamp_ns: int
     ids: _containers.RepeatedScalarFieldContainer[int]
     dim: int
     vectors: bytes
     weights_sha256: str
-    def __init__(self, frame: _Optional[int] = ..., stamp_ns: _Optional[int] = ..., ids: _Optional[_Iterable[int]] = ..., dim: _Optional[int] = ..., vectors: _Optional[bytes] = ..., weights_sha256: _Optional[str] = ...) -> None: ...
+    compact: CompactRows
+    def __init__(self, frame: _Optional[int] = ..., stamp_ns: _Optional[int] = ..., ids: _Optional[_Iterable[int]] = ..., dim: _Optional[int] = ..., vectors: _Optional[bytes] = ..., weights_sha256: _Optional[str] = ..., compact: _Optional[_Union[CompactRows, _Mapping]] = ...) -> None: ...
+
+class CompactRows(_message.Message):
+    __slots__ = ("codes", "exponents")
+    CODES_FIELD_NUMBER: _ClassVar[int]
+    EXPONENTS_FIELD_NUMBER: _ClassVar[int]
+    codes: bytes
+    exponents: bytes
+    def __init__(self, codes: _Optional[bytes] = ..., exponents: _Optional[bytes] = ...) -> None: ...
 
 class Faces(_message.Message):
     __slots__ = ("frame", "stamp_ns", "boxes", "scores", "names", "distances", "vector_dim", "vectors")
@@ -125,14 +135,16 @@ class Decision(_message.Message):
     def __init__(self, frame: _Optional[int] = ..., stamp_ns: _Optional[int] = ..., target_id: _Optional[int] = ..., box: _Optional[_Iterable[float]] = ..., source: _Optional[str] = ..., distance: _Optional[float] = ..., threshold: _Optional[float] = ..., candidates: _Optional[_Iterable[_Union[Candidate, _Mapping]]] = ..., event: _Optional[str] = ..., bearing_rad: _Optional[float] = ..., distance_m: _Optional[float] = ..., pose_method: _Optional[str] = ...) -> None: ...
 
 class BlacklistEntry(_message.Message):
-    __slots__ = ("track_id", "tenure", "look")
+    __slots__ = ("track_id", "tenure", "look", "look_compact")
     TRACK_ID_FIELD_NUMBER: _ClassVar[int]
     TENURE_FIELD_NUMBER: _ClassVar[int]
     LOOK_FIELD_NUMBER: _ClassVar[int]
+    LOOK_COMPACT_FIELD_NUMBER: _ClassVar[int]
     track_id: int
     tenure: int
     look: bytes
-    def __init__(self, track_id: _Optional[int] = ..., tenure: _Optional[int] = ..., look: _Optional[bytes] = ...) -> None: ...
+    look_compact: CompactRows
+    def __init__(self, track_id: _Optional[int] = ..., tenure: _Optional[int] = ..., look: _Optional[bytes] = ..., look_compact: _Optional[_Union[CompactRows, _Mapping]] = ...) -> None: ...
 
 class ReidState(_message.Message):
     __slots__ = ("frame", "stamp_ns", "reason", "selected", "tracked_id", "mu", "var", "mu_d", "var_d", "lambda_d", "n_f", "n_d", "updates", "tenure", "blacklist", "pending_id", "pending_count", "strikes", "head", "head_strikes", "away", "doubt")
@@ -183,7 +195,7 @@ class ReidState(_message.Message):
     def __init__(self, frame: _Optional[int] = ..., stamp_ns: _Optional[int] = ..., reason: _Optional[str] = ..., selected: _Optional[bool] = ..., tracked_id: _Optional[int] = ..., mu: _Optional[bytes] = ..., var: _Optional[bytes] = ..., mu_d: _Optional[float] = ..., var_d: _Optional[float] = ..., lambda_d: _Optional[float] = ..., n_f: _Optional[int] = ..., n_d: _Optional[int] = ..., updates: _Optional[int] = ..., tenure: _Optional[int] = ..., blacklist: _Optional[_Iterable[_Union[BlacklistEntry, _Mapping]]] = ..., pending_id: _Optional[int] = ..., pending_count: _Optional[int] = ..., strikes: _Optional[int] = ..., head: _Optional[_Union[LearnedHead, _Mapping]] = ..., head_strikes: _Optional[int] = ..., away: _Optional[int] = ..., doubt: _Optional[int] = ...) -> None: ...
 
 class LearnedHead(_message.Message):
-    __slots__ = ("dim", "pos_short", "neg_short", "pos_long", "neg_long", "pos_seen", "neg_seen", "weights")
+    __slots__ = ("dim", "pos_short", "neg_short", "pos_long", "neg_long", "pos_seen", "neg_seen", "weights", "pos_short_compact", "neg_short_compact", "pos_long_compact", "neg_long_compact")
     DIM_FIELD_NUMBER: _ClassVar[int]
     POS_SHORT_FIELD_NUMBER: _ClassVar[int]
     NEG_SHORT_FIELD_NUMBER: _ClassVar[int]
@@ -192,6 +204,10 @@ class LearnedHead(_message.Message):
     POS_SEEN_FIELD_NUMBER: _ClassVar[int]
     NEG_SEEN_FIELD_NUMBER: _ClassVar[int]
     WEIGHTS_FIELD_NUMBER: _ClassVar[int]
+    POS_SHORT_COMPACT_FIELD_NUMBER: _ClassVar[int]
+    NEG_SHORT_COMPACT_FIELD_NUMBER: _ClassVar[int]
+    POS_LONG_COMPACT_FIELD_NUMBER: _ClassVar[int]
+    NEG_LONG_COMPACT_FIELD_NUMBER: _ClassVar[int]
     dim: int
     pos_short: bytes
     neg_short: bytes
@@ -200,7 +216,11 @@ class LearnedHead(_message.Message):
     pos_seen: int
     neg_seen: int
     weights: bytes
-    def __init__(self, dim: _Optional[int] = ..., pos_short: _Optional[bytes] = ..., neg_short: _Optional[bytes] = ..., pos_long: _Optional[bytes] = ..., neg_long: _Optional[bytes] = ..., pos_seen: _Optional[int] = ..., neg_seen: _Optional[int] = ..., weights: _Optional[bytes] = ...) -> None: ...
+    pos_short_compact: CompactRows
+    neg_short_compact: CompactRows
+    pos_long_compact: CompactRows
+    neg_long_compact: CompactRows
+    def __init__(self, dim: _Optional[int] = ..., pos_short: _Optional[bytes] = ..., neg_short: _Optional[bytes] = ..., pos_long: _Optional[bytes] = ..., neg_long: _Optional[bytes] = ..., pos_seen: _Optional[int] = ..., neg_seen: _Optional[int] = ..., weights: _Optional[bytes] = ..., pos_short_compact: _Optional[_Union[CompactRows, _Mapping]] = ..., neg_short_compact: _Optional[_Union[CompactRows, _Mapping]] = ..., pos_long_compact: _Optional[_Union[CompactRows, _Mapping]] = ..., neg_long_compact: _Optional[_Union[CompactRows, _Mapping]] = ...) -> None: ...
 
 class DroppedFrame(_message.Message):
     __slots__ = ("frame", "stamp_ns", "queue_size", "cause")
