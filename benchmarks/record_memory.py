@@ -1,6 +1,7 @@
 """Peak memory of the recorder over a long stream: does the process RSS stay flat while a session is recorded?
 
     python benchmarks/record_memory.py [--minutes 10] [--cache-frames 200] [--pipeline] [--set record.KEY=VALUE]
+                                       [--keep SESSION.mcap]
 
 A real threaded `recorder.writer.Recorder` (built by the factory of `carpe run --record`) is fed --minutes of
 source time at PETS09-S2L1's 10 fps (10 minutes = 6000 frames), PETS frames looped, then closed.
@@ -197,7 +198,15 @@ def main() -> int:
     parser.add_argument(
         "--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE", help="config override, repeatable"
     )
+    parser.add_argument(
+        "--keep",
+        type=Path,
+        default=None,
+        help="write the session here and keep it (benchmarks/long_session.py reads it)",
+    )
     args = parser.parse_args()
+    if args.keep is not None and args.keep.exists():
+        parser.error(f"--keep {args.keep}: exists")
     if not PETS.exists():
         print(f"PETS09-S2L1: no data at {PETS} (set CARPE_DATA)", file=sys.stderr)
         return 2
@@ -209,7 +218,7 @@ def main() -> int:
     sampler = Sampler(fps, args.sample_every, [])
 
     with tempfile.TemporaryDirectory(prefix="carpe-record-memory-") as tmp:
-        path = Path(tmp) / "session.mcap"
+        path = args.keep if args.keep is not None else Path(tmp) / "session.mcap"
         side = record_pipeline if args.pipeline else record_cached
         summary, how = side(args, path, total, sampler)
         sampler.sample("closed")

@@ -5,13 +5,15 @@ from __future__ import annotations
 
 import dataclasses
 from collections.abc import Mapping
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import click
 
 from carpe.cli import MAX_FRAMES, Extension, FiniteFloat, Plugin, RunParts, one_line_errors
 from carpe.errors import UsageError
-from ros2node.link import Ros2Link
+
+if TYPE_CHECKING:  # Cyclone DDS is loaded by a run that speaks ROS 2, not by every carpe command
+    from ros2node.link import Ros2Link
 
 _RUN_OPTIONS = (
     click.Option(
@@ -61,6 +63,8 @@ def _apply_run_options(values: Mapping[str, Any], parts: RunParts) -> RunParts:
             if values["ros2_frame_id"] is not None:
                 raise UsageError("--ros2-frame-id: only with a ros2: SOURCE or --ros2-ns")
             return parts
+    from ros2node.link import Ros2Link
+
     link = Ros2Link(namespace=values["ros2_ns"] or "/carpe", frame_id=values["ros2_frame_id"])
     sources = dict(parts.source_options)
     if is_topic:

@@ -293,7 +293,7 @@ def test_the_extractor_runs_an_adapted_checkpoint_and_a_replay_uses_it(pets_sess
     calibration = quantize.calibration_crops("")
     assert embeddings.weights_sha256 == quantize.int8_name(models.sha256_of(run20.out), calibration)
     original = next(m for _, _, m in Session(pets_session).messages(["/carpe/embeddings"]))
-    assert embeddings.vectors != original.vectors and embeddings.dim == original.dim == 512
+    assert embeddings.compact.codes != original.compact.codes and embeddings.dim == original.dim == 512
     assert replayed.models["osnet_x0_25_msmt17"] == models.sha256_of(run20.out)
     with pytest.raises(ValueError, match="extractor.weights: no file"):
         Replay(pets_session, ["extractor.weights=/nonexistent/adapted.pt"]).run(max_frames=1)
