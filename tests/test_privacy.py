@@ -26,23 +26,28 @@ from carpe.boxes import iou
 from carpe.cli import main
 from carpe.config import ConfigError, FaceConfig, RecordConfig, load_config
 from carpe.perception.faces import DlibFaceEncoder, FaceGallery, YuNetFaceDetector
-from carpe.types import Decision, Frame
+from carpe.types import Decision, Detections, Faces, Frame, Tracks
 from recorder import codec
-from recorder.format import TOPIC_DECISION, TOPIC_IMAGE
+from recorder.format import TOPIC_DECISION
 from recorder.privacy import (
+    FOLLOW_GAP,
     PRIVACY_FACES,
     PRIVACY_THREADS,
+    WHOLE_FRAME_EVERY,
     FaceBlur,
     blur_region,
     blurred_region,
     face_blur,
+    input_side,
     inside_share,
+    merged_regions,
     privacy_detector,
     same_face,
     target_face,
     target_known,
 )
-from recorder.session import Session, decode_image
+from recorder.session import Session
+from recorder.video import ImageReader
 from tests.conftest import FACES, needs_faces
 
 CLIP = FACES / "short_hamilton_clip.mp4"
@@ -170,6 +175,7 @@ def test_face_blur_on_a_portrait_copies_memoises_and_is_shared_between_threads()
     assert all(image is shown[0] for image in shown)  # one blurred image for every consumer ...
     searches = blur.detector.calls
     assert searches == blur.apply(result).searches >= 2  # ... from one search of the frame, and one of the blur
+    assert blur.apply(result).whole_frame  # (a frame not in a sequence: the whole frame, each time)
     assert np.array_equal(result.frame.image, before)  # the frame loop's image is untouched
     assert not shown[0].flags.writeable
     assert len(finder.detect(shown[0])[0]) == 0 and blur.apply(result).faces_blurred == 4
@@ -190,6 +196,69 @@ def test_face_blur_on_a_portrait_copies_memoises_and_is_shared_between_threads()
     assert len(found) == 1 and iou(found[0], left) > 0.9
 
 
+def test_regions_by_hand() -> None:
+    # overlapping regions are joined (transitively), touching ones are not; the order given does not matter
+    joined = merged_regions([(50, 0, 60, 10), (0, 0, 10, 10), (5, 5, 20, 20), (18, 0, 30, 4), (60, 0, 70, 10)])
+    assert joined == [(0, 0, 30, 20), (50, 0, 60, 10), (60, 0, 70, 10)]
+    assert merged_regions([(60, 0, 70, 10), (18, 0, 30, 4), (5, 5, 20, 20), (0, 0, 10, 10)])[0] == (0, 0, 30, 20)
+    assert merged_regions([(5, 5, 5, 9)]) == []
+    # a region input's side: multiples of 32, then of 64 from 256, of 128 from 512
+    assert [input_side(p) for p in (1, 32, 33, 256, 257, 300, 512, 513)] == [32, 32, 64, 256, 320, 320, 512, 640]
+
+
+def _sequence_frame(image: np.ndarray, index: int, faces: np.ndarray) -> SimpleNamespace:
+    """A frame of a run: a person box below each of `faces` (the pipeline's detections and tracks), no target and
+    no face recognition."""
+    people = np.array([[x1 - 20, y1 - 10, x2 + 20, y2 + 3 * (y2 - y1)] for x1, y1, x2, y2 in faces], np.float32)
+    scores = np.ones(len(people), np.float32)
+    return SimpleNamespace(
+        frame=Frame(index, 1000 * (index + 1), image),
+        detections=Detections(index, people, scores),
+        tracks=Tracks(index, np.arange(1, len(people) + 1), people, scores),
+        faces=Faces.empty(index),
+        faces_ran=False,
+        decision=_decision(None),
+    )
+
+
+@needs_faces
+@needs_yunet
+def test_the_sequence_searches_regions_between_whole_frames_and_a_live_view_never_changes_it() -> None:
+    # the portrait at half size in a corner of a frame of its size: faces (and the regions around them) a small
+    # part of the frame, as a camera's are (close-ups make regions of most of the frame: the whole frame is searched)
+    portrait = cv2.imread(str(FACES / "two_people.jpg"))
+    image = np.zeros_like(portrait)
+    small = cv2.resize(portrait, (portrait.shape[1] // 2, portrait.shape[0] // 2), interpolation=cv2.INTER_AREA)
+    image[: small.shape[0], : small.shape[1]] = small
+    finder = privacy_detector()
+    people = finder.detect(image)[0]  # the two people, whose person boxes the frames give
+    x1, y1, x2, y2 = (int(v) for v in people[0])
+    image[400 : 400 + y2 - y1, 800 : 800 + x2 - x1] = image[y1:y2, x1:x2]  # a face outside every person box
+    faces = finder.detect(image)[0]
+    assert len(people) == 2 and len(faces) == 3
+    indices = [0, 1, 2, 3, 3 + FOLLOW_GAP + 1, 3 + FOLLOW_GAP + 2, WHOLE_FRAME_EVERY, WHOLE_FRAME_EVERY + 1]
+    frames = [_sequence_frame(image, index, people) for index in indices]
+
+    alone = FaceBlur("all", privacy_detector())
+    recorded = [alone.apply(result) for result in frames]
+    # the whole frame first on frame 0, after a gap of more than FOLLOW_GAP frames, and every WHOLE_FRAME_EVERY-th
+    assert [done.whole_frame for done in recorded] == [True, False, False, False, True, False, True, False]
+    for done in recorded:  # between them, the person boxes and the faces followed (the third): every face, blurred
+        assert done.faces_blurred == 3 and len(finder.detect(done.image)[0]) == 0
+
+    # a live view asking for frames ahead of the recorder (and skipping some) searches the whole frame itself and
+    # does not change what the recorder blurs: the same boxes, in the same order
+    shared = FaceBlur("all", privacy_detector())
+    for number, result in enumerate(frames):
+        if number + 2 < len(frames):
+            shared.image_of(frames[number + 2])
+        done = shared.apply(result)
+        assert (
+            np.array_equal(done.blurred, recorded[number].blurred) and done.whole_frame == recorded[number].whole_frame
+        )
+    assert shared.image_of(frames[3]) is shared.apply(frames[3]).image  # behind: the recorder's plan, not a search
+
+
 # --- real recordings of the Hamilton clip --------------------------------------------------------------------
 
 
@@ -206,6 +275,10 @@ def _record(gallery: Path, path: Path, mode: str, frames: int) -> Path:
     """`carpe run CLIP --target face:TARGET --record PATH --set record.blur_faces=MODE`, the real command."""
     args = ["run", str(CLIP), "--target", f"face:{TARGET}", "--gallery", str(gallery), "--max-frames", str(frames)]
     args += ["--record", str(path), "--set", f"record.blur_faces={mode}", "--quiet"]
+    # JPEG, as `_as_recorded_unblurred` encodes: each 8 x 8 block on its own, so what is blurred elsewhere does not
+    # move the target's face by the codec (H.264's rate control does, by up to 0.045 at the clip's frames 8 and 14:
+    # over the 0.6 of a match from 0.57-0.59)
+    args += ["--set", "record.image_format=jpeg"]
     result = CliRunner().invoke(main, args)
     assert result.exit_code == 0, result.output
     return path
@@ -237,7 +310,10 @@ def source_frames() -> list[np.ndarray]:
 
 
 def _recorded_images(path: Path) -> list[np.ndarray]:
-    return [decode_image(message) for _, _, message in Session(path).messages([TOPIC_IMAGE])]
+    session = Session(path)
+    topic = session.image_topic()
+    images = ImageReader(session, topic)
+    return [images.image(index, stamp, bundle[topic]) for index, stamp, bundle in session.frames([topic])]
 
 
 def _as_recorded_unblurred(image: np.ndarray) -> np.ndarray:
@@ -245,6 +321,15 @@ def _as_recorded_unblurred(image: np.ndarray) -> np.ndarray:
     ok, data = cv2.imencode(".jpg", image, [cv2.IMWRITE_JPEG_QUALITY, RecordConfig().jpeg_quality])
     assert ok
     return cv2.imdecode(data, cv2.IMREAD_COLOR)
+
+
+def _distinct_faces(boxes: np.ndarray) -> int:
+    """Faces among detections: one that is `same_face` as one counted before (a mouth, an eye) is that face."""
+    counted: list = []
+    for box in boxes:
+        if not any(same_face(box, face) for face in counted):
+            counted.append(box)
+    return len(counted)
 
 
 def _found_again(face, found: np.ndarray) -> bool:
@@ -263,13 +348,14 @@ def test_bystanders_faces_are_not_found_nor_recognised_the_targets_still_is(reco
     finder = privacy_detector()  # the same YuNet at the same threshold as what blurred them (0.3)
     encoder, portraits = DlibFaceEncoder(), FaceGallery.load(gallery)
 
-    others_found = target_kept = 0
+    others_found = target_kept = shown_two = 0
     before_blurring = []  # per frame: the faces found in the camera's frame, their scores, the target's among them
     for index in range(FRAMES):
         faces, scores, _ = finder.detect(source_frames[index])
         spared = target_face(faces, decisions[index])
         before_blurring.append((faces, scores, spared))
         found, _, _ = finder.detect(recorded[index])
+        shown_two += _distinct_faces(found) >= 2  # the target's face is left: one face may be found
         for i, face in enumerate(faces):
             if i not in spared:  # every face but the target's: not found in the recorded frame
                 others_found += 1
@@ -277,6 +363,10 @@ def test_bystanders_faces_are_not_found_nor_recognised_the_targets_still_is(reco
         target_kept += len(spared) > 0
     # the target is followed and sure in frames 0-19 and 82-89 (not at the cut, frame 20): its face is left there
     assert target_kept == 28 and others_found >= 150
+    # YuNet on the whole recorded frame finds two faces or more in at most one (un-blurred: in 82): a spot of
+    # 0.3-0.4 beside the target's face, no bystander's (those were checked above; benchmarks/privacy_strength.py
+    # --protection counts the clip's 275 frames)
+    assert shown_two <= 1
 
     # Alex, wherever he is (hand-checked on the clip: the face left of x = 150 at the piano in frames 0-19, the one
     # wider than 120 px in the profile close-up of frames 20-81): no longer his face
@@ -356,8 +446,9 @@ def test_a_replay_writes_the_recorded_blurred_images_as_they_are(recordings, tmp
     out = tmp_path / "replayed.mcap"
     result = CliRunner().invoke(main, ["replay", str(source), "--out", str(out), "--set", "reid.threshold_k=2.5"])
     assert result.exit_code == 0, result.output
-    original = [m.data for _, _, m in Session(source).messages([TOPIC_IMAGE])]
-    assert [m.data for _, _, m in Session(out).messages([TOPIC_IMAGE])] == original
+    topic = Session(source).image_topic()
+    original = [m.data for _, _, m in Session(source).messages([topic])]
+    assert [m.data for _, _, m in Session(out).messages([topic])] == original
     assert json.loads(Session(out).metadata["carpe.config"]["json"])["record"]["blur_faces"] == "bystanders"
     # a replay cannot blur or un-blur: asking is an error, not a session whose metadata says what it is not
     refused = CliRunner().invoke(
