@@ -774,7 +774,7 @@ class CarpeId:
             if track_id in entries:
                 tenure, look = entries[track_id]
                 if float(np.dot(look, seen)) >= self.config.blacklist_min_cos:
-                    seen = _unit64(look + self.config.blacklist_look_alpha * (seen - look))
+                    seen = self._kept(_unit64(look + self.config.blacklist_look_alpha * (seen - look)))
                 entries[track_id] = (tenure, _readonly(seen))
             else:
                 entries[track_id] = (state.tenure, _readonly(seen))
@@ -802,6 +802,13 @@ class CarpeId:
                 blocked.add(track_id)
         return frozenset(blocked)
 
+    def _kept(self, look: np.ndarray) -> np.ndarray:
+        """A blacklist look as kept: rounded as the embeddings are (reid.compact_embeddings), so that a snapshot
+        stores it exactly in a quarter of the bytes."""
+        if not self.config.compact_embeddings:
+            return look
+        return compact.round_rows(look[None, :].astype(np.float32))[0].astype(np.float64)
+
     def _new_tenure(self, state: ReidState, old_look: np.ndarray | None = None) -> ReidState:
         """Forget the blacklist entries gathered under the identity now known to be wrong; the old ID itself
         becomes a distractor, with the look it shows now (`old_look`), else the model's."""
@@ -809,7 +816,7 @@ class CarpeId:
         entries = {state.blacklist[i][0]: (state.blacklist[i][1], state.blacklist_looks[i]) for i in keep}
         look = old_look if old_look is not None else state.mu
         if state.tracked_id is not None and look is not None:
-            entries[state.tracked_id] = (state.tenure + 1, _readonly(_unit(look)))
+            entries[state.tracked_id] = (state.tenure + 1, _readonly(self._kept(_unit(look))))
         ordered = sorted(entries.items())
         return replace(
             state,
