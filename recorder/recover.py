@@ -307,6 +307,8 @@ class _Exact(BytesIO):
     """A buffer whose reads never come up short: mcap's parsers would take a short read as the data itself."""
 
     def read(self, size: int | None = -1) -> bytes:
+        if size is not None and size > len(self.getbuffer()) - self.tell():  # a damaged length, maybe past 2**63
+            raise EndOfFile()
         data = super().read(size)
         if size is not None and 0 <= size != len(data):
             raise EndOfFile()

@@ -15,13 +15,14 @@ import numpy as np
 import pytest
 from click.testing import CliRunner
 from mcap.data_stream import ReadDataStream
+from mcap.exceptions import EndOfFile
 from mcap.reader import make_reader
 from mcap.records import Chunk, Message
 from mcap.stream_reader import breakup_chunk
 
 from carpe.cli import BUG_LINE, main
 from recorder.format import IMAGE_TOPICS, PER_FRAME_TOPICS, TOPIC_DECISION, TOPIC_EMBEDDINGS, TOPIC_TRACKS
-from recorder.recover import frames_text, recover
+from recorder.recover import _Exact, frames_text, recover
 from recorder.session import Session, SessionError
 from tests.conftest import TUD_TARGET, TUD_VIDEO, needs_tud, record_session
 
@@ -357,3 +358,15 @@ def test_seeded_tail_flips_give_no_traceback(intact: Intact, tmp_path: Path) -> 
             assert_no_traceback(result, f"{command[0]} on a flip at {offset}")
             if result.exit_code == 0 and command[0] == "replay":  # a summary flip loses no frame
                 assert f"verify: OK ({FRAMES} frames" in result.output, result.output
+
+
+def test_a_length_past_any_file_and_a_lost_config_record_are_one_line_errors(intact: Intact, tmp_path: Path) -> None:
+    # a damaged length field can claim more than 2**63 bytes: the record reader stops there, it does not overflow
+    with pytest.raises(EndOfFile):
+        _Exact(b"abc").read(2**70)
+    # the carpe.config metadata record renamed by damage (and the summary's CRC no longer matching)
+    broken = tmp_path / "no_config.mcap"
+    broken.write_bytes(intact.data.replace(b"carpe.config", b"carpe.confiX"))
+    result = CliRunner().invoke(main, ["info", str(broken)])
+    assert_no_traceback(result, "info without carpe.config")
+    assert result.exit_code == 1 and "lost its carpe.config metadata record" in result.output, result.output
