@@ -161,17 +161,17 @@ class Session:
                 f"{self.path} is an MCAP file but not a carpe session (no carpe.session metadata); "
                 "to run the pipeline on a ROS 2 bag, use `carpe run BAG.mcap --topic TOPIC`"
             )
-        if "carpe.config" not in self.metadata:  # a damaged metadata record: nothing says how it was decided
-            raise SessionError(
-                f"{self.path} has lost its carpe.config metadata record (damaged): the configuration its frames were "
-                "decided with is unknown, so it cannot be read as a session"
-            )
         version = session.get("schema_version", "?")
         if version != str(SCHEMA_VERSION):
             raise SessionError(
                 f"{self.path} was recorded with carpe schema version {version} (carpe "
                 f"{session.get('carpe_version', '?')}); this carpe reads version {SCHEMA_VERSION}: "
                 "use the carpe release that recorded it"
+            )
+        if "carpe.config" not in self.metadata:  # a damaged metadata record: nothing says how it was decided
+            raise SessionError(
+                f"{self.path} has lost its carpe.config metadata record (damaged): the configuration its frames were "
+                "decided with is unknown, so it cannot be read as a session"
             )
 
     # -- what the session says about itself ---------------------------------------------------------
