@@ -807,7 +807,7 @@ class CarpeId:
         stores it exactly in a quarter of the bytes."""
         if not self.config.compact_embeddings:
             return look
-        return compact.round_rows(look[None, :].astype(np.float32))[0].astype(np.float64)
+        return compact.round_vector(look)
 
     def _new_tenure(self, state: ReidState, old_look: np.ndarray | None = None) -> ReidState:
         """Forget the blacklist entries gathered under the identity now known to be wrong; the old ID itself
@@ -862,7 +862,7 @@ class _Units:
                 self._as_float64 = np.asarray(self._vectors, dtype=np.float64)
             unit = _unit64(self._as_float64[row])
             if self._rounded:  # a blacklist look kept from it is then stored exactly in a quarter of the bytes
-                unit = compact.round_rows(unit[None, :].astype(np.float32))[0].astype(np.float64)
+                unit = compact.round_vector(unit)
             self._units[row] = unit
         return unit
 

@@ -56,6 +56,11 @@ def round_rows(rows: np.ndarray) -> np.ndarray:
     return decode(*encode(rows))
 
 
+def round_vector(vector: np.ndarray) -> np.ndarray:
+    """One float64 vector (a blacklist look) rounded as the embeddings are, as float64 (exact: float32 values)."""
+    return round_rows(np.asarray(vector, np.float32)[None, :])[0].astype(np.float64)
+
+
 def exact_codes(rows: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
     """The codes of rows that are already rounded (decode gives them back bit for bit), else None: a writer
     stores such rows compactly and any other rows as they are."""
