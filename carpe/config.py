@@ -364,6 +364,12 @@ class ReidConfig(_Checked):
     head_switch: bool = setting(True, "decision", FLAG)
     # A blacklisted ID is not blocked while both models call it the target (below lambda_d, head sure).
     head_unblocks: bool = setting(True, "decision", FLAG)
+    # Probation: for this many frames after a re-identification the adopted ID is reported but not trusted: neither
+    # model learns from it and nobody is blacklisted beside it, and the moment the head (with a say) scores someone
+    # else in view higher, or scores it below head_drop, it is rejected: let go and blacklisted with the look it
+    # shows. A wrong adoption is undone before the models learn the stranger, instead of being learnt for good
+    # (0 = off: sessions recorded before it).
+    probation_frames: int = setting(10, "decision", COUNT)
     # --- what gets embedded (the extractor is most of a frame's time) ---
     # While the target is kept in view with no candidate waiting, the others in view are embedded only every N
     # frames (track id + frame index divisible by N: their blacklist looks and the head's negatives come at that
@@ -630,6 +636,7 @@ LATER_ADDITIONS: dict[str, dict[str, Any]] = {
         "head_agree_accept": True,
         "compare_everyone": False,
         "compact_embeddings": False,
+        "probation_frames": 0,
     },
     "extractor": {"int8_recipe": "v3"},
     "record": {"embed_every_track": False},

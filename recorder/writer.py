@@ -74,7 +74,7 @@ if TYPE_CHECKING:  # built only when record.blur_faces asks for it: recorder.pri
     from recorder.video import VideoEncoder
 
 # Re-identifier events after which the state is snapshotted (besides every record.snapshot_every frames).
-SNAPSHOT_EVENTS = frozenset({"init", "reid", "face-switch", "drop"})
+SNAPSHOT_EVENTS = frozenset({"init", "reid", "face-switch", "drop", "reject"})
 
 # where a replay's copied image message goes, by its type
 _IMAGE_TOPIC_OF = {CompressedVideo: TOPIC_VIDEO, CompressedImage: TOPIC_IMAGE, RawImage: TOPIC_RAW_IMAGE}

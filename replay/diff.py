@@ -17,7 +17,7 @@ from carpe.types import Decision
 from recorder.session import Session
 from replay.engine import config_changes
 
-IDENTITY_EVENTS = frozenset({"init", "reid", "face-switch", "drop"})
+IDENTITY_EVENTS = frozenset({"init", "reid", "face-switch", "drop", "reject"})
 
 
 def same_target(a: Sequence[float] | None, b: Sequence[float] | None) -> bool:

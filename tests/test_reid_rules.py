@@ -156,3 +156,69 @@ def test_a_candidate_that_someone_else_in_view_outscores_on_the_head_is_not_adop
     assert outcome.target_id is None
     _, outcome = CarpeId(ReidConfig(confirm_frames=1, compare_everyone=False)).step(state, ids, boxes, vectors)
     assert outcome.target_id == 5  # compared with the free tracks alone, 5 would be taken
+
+
+def _adopted(reid: CarpeId, score: float = 0.9) -> ReidState:
+    """Track 5 re-identified alone at `score` (confirm_frames 1): the state after its adoption frame."""
+    state, outcome = reid.step(warm_state(None), *frame((5, score, 0.0)))
+    assert outcome.target_id == 5 and outcome.event == "reid"
+    return state
+
+
+def test_a_re_identified_id_is_on_probation_and_nothing_is_learnt_from_it() -> None:
+    reid = CarpeId(ReidConfig(confirm_frames=1, probation_frames=3))
+    state = _adopted(reid)
+    assert state.probation == 3
+    before = state
+    # two frames kept with another person beside it (2 at 0.1, far apart): reported, but neither the target model,
+    # nor the head, nor the blacklist learns anything
+    for left in (2, 1):
+        state, outcome = reid.step(state, *frame((2, 0.1, 100.0), (5, 0.9, 0.0)))
+        assert outcome.target_id == 5 and outcome.event == "kept" and state.probation == left
+        assert state.updates == before.updates and state.blacklist == () and state.head is before.head
+    # the third frame ends it (probation 0): this frame is learnt, and 2 is blacklisted beside it
+    state, outcome = reid.step(state, *frame((2, 0.1, 100.0), (5, 0.9, 0.0)))
+    assert outcome.target_id == 5 and state.probation == 0
+    assert state.updates == before.updates + 1 and state.blacklisted_ids == frozenset({2})
+    # sessions recorded before probation (probation_frames 0): trusted, and learnt from, at once
+    old = CarpeId(ReidConfig(confirm_frames=1, probation_frames=0))
+    state = _adopted(old)
+    assert state.probation == 0
+    state, _ = old.step(state, *frame((2, 0.1, 100.0), (5, 0.9, 0.0)))
+    assert state.blacklisted_ids == frozenset({2})
+
+
+def test_on_probation_an_id_someone_else_outscores_is_rejected_and_blacklisted() -> None:
+    reid = CarpeId(ReidConfig(confirm_frames=1, probation_frames=10))
+    state = _adopted(reid, 0.7)
+    # 8 walks in at 0.75: the head ranks it above the adopted 5 (0.7), so the evidence for 5 did not hold
+    # (with the default confirm_frames 3, 8 is not adopted in the same frame: it only starts to wait)
+    ids, boxes, vectors = frame((5, 0.7, 0.0), (8, 0.75, 100.0))
+    after, outcome = CarpeId(ReidConfig(probation_frames=10)).step(state, ids, boxes, vectors)
+    assert outcome.target_id is None and outcome.event == "reject"
+    assert after.tracked_id is None and after.probation == 0 and after.pending_id == 8
+    assert after.blacklisted_ids == frozenset({5}) and after.tenure == state.tenure + 1
+    np.testing.assert_allclose(after.blacklist_looks[0], scored(0.7), atol=1e-2)  # the look it showed
+    # once trusted, the same frame is no rejection: the kept ID is kept (0.7 >= head_accept)
+    trusted = replace(state, probation=0)
+    _, outcome = reid.step(trusted, ids, boxes, vectors)
+    assert outcome.target_id == 5 and outcome.event == "kept"
+
+
+@pytest.mark.parametrize(("score", "event"), [(0.44, "reject"), (0.47, "doubt"), (0.55, "kept")])
+def test_on_probation_an_id_the_head_scores_below_head_drop_is_rejected(score, event) -> None:
+    # head_drop 0.45, head_accept 0.5: below 0.45 rejected; between them held in doubt (hysteresis); above, kept
+    reid = CarpeId(ReidConfig(confirm_frames=1, probation_frames=10))
+    state = _adopted(reid)
+    after, outcome = reid.step(state, *frame((5, score, 0.0)))
+    assert outcome.event == event
+    assert (after.tracked_id is None) == (event == "reject")
+    assert (5 in after.blacklisted_ids) == (event == "reject")
+
+
+def test_everyone_is_embedded_while_an_id_is_on_probation() -> None:
+    reid = CarpeId(ReidConfig(embed_others_every=5))
+    state = warm_state(5, blacklist=((2, 0),), blacklist_looks=(scored(0.9),))
+    ids = np.array([2, 5, 7], dtype=np.int64)
+    assert reid.needs(state, ids, 1).tolist() == [False, True, False]  # kept and trusted: the others 1 frame in 5
+    assert reid.needs(replace(state, probation=4), ids, 1).tolist() == [True, True, True]

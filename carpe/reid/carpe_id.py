@@ -12,7 +12,8 @@ Precedence of identity evidence, highest first (see README, "Face and appearance
 The learned head (`carpe.reid.head`, `ReidState.head`) has a say in 2 and 3: it lets go of a kept ID it
 scores low, vetoes candidates it scores low, confirms at once what both models are sure of, and alone
 re-identifies before the statistics' warm-up. It learns after the decision, so every frame is scored by a
-head that has not seen it.
+head that has not seen it. A re-identified ID is on probation for its first frames (reid.probation_frames):
+reported, never learnt from, and rejected (blacklisted) the moment the head's evidence for it does not hold.
 """
 
 from __future__ import annotations
@@ -102,6 +103,8 @@ class ReidState:
     away: int = _field("int", 0, later=True)
     # consecutive frames the kept ID has been held in doubt, not reported (`_keep_verdict`)
     doubt: int = _field("int", 0, later=True)
+    # frames the re-identified ID has left on probation (reid.probation_frames; 0: trusted), see `_keep_verdict`
+    probation: int = _field("int", 0, later=True)
 
     @property
     def blacklisted_ids(self) -> frozenset[int]:
@@ -171,7 +174,7 @@ class ReidOutcome:
     distance: float | None  # the target's eq. (1) distance to the model before this frame's update
     threshold: float | None  # lambda_d in force when the decision was taken
     candidates: tuple[Candidate, ...]
-    event: str = ""  # "", "init", "kept", "reid", "face", "face-switch", "drop", "pending"
+    event: str = ""  # "", "init", "kept", "reid", "face", "face-switch", "drop", "reject", "pending", "doubt"
 
 
 @dataclass(frozen=True)
@@ -243,13 +246,16 @@ DOUBT_LIMIT = 10
 
 @dataclass(frozen=True)
 class KeepVerdict:
-    """Whether the kept MOT ID is let go, and the counts that carry over to the next frame: strikes, and the
-    frames in a row it has been held in doubt (0: it is reported)."""
+    """Whether the kept MOT ID is let go (`drop`) or rejected (`reject`: let go and blacklisted, a re-identification
+    that failed its probation), and the counts that carry over to the next frame: strikes, the frames in a row it
+    has been held in doubt (0: it is reported) and the frames of probation left (0: trusted)."""
 
     drop: bool
     strikes: int
     head_strikes: int
     doubt: int
+    reject: bool = False
+    probation: int = 0
 
 
 @dataclass(frozen=True)
@@ -276,7 +282,9 @@ class CarpeId:
     @staticmethod
     def select(state: ReidState, track_id: int) -> ReidState:
         """The user picks a MOT ID to follow (Algorithm 1's input `tracking_id`)."""
-        return replace(state, tracked_id=int(track_id), pending_id=None, pending_count=0, strikes=0, head_strikes=0)
+        return replace(
+            state, tracked_id=int(track_id), pending_id=None, pending_count=0, strikes=0, head_strikes=0, probation=0
+        )
 
     @staticmethod
     def recalibrate(state: ReidState, recalibration: Recalibration) -> ReidState:
@@ -323,8 +331,8 @@ class CarpeId:
             return (ids == tracked) | (ids == face_target) if face_target is not None else ids == tracked
         if every <= 0:
             return np.ones(len(ids), dtype=bool)
-        if state.pending_id is not None and self.config.compare_everyone:
-            return np.ones(len(ids), dtype=bool)  # a waiting candidate is compared with everyone in view
+        if (state.pending_id is not None or state.probation > 0) and self.config.compare_everyone:
+            return np.ones(len(ids), dtype=bool)  # a waiting candidate or one on probation is compared with everyone
         mask = (ids + frame_index) % every == 0
         if tracked is None or state.pending_id is not None or not np.any(ids == tracked):
             mask |= ~np.isin(ids, list(state.blacklisted_ids))
@@ -420,9 +428,17 @@ class CarpeId:
         if state.mu is None:
             return state, Identity(tracked, "mot", "init")
         verdict = self._keep_verdict(state, view, tracked)
+        if verdict.reject:
+            return self._reject(state, view, tracked), Identity(None, "none", "reject")
         if verdict.drop:
             return self._drop(state), Identity(None, "none", "drop")
-        state = replace(state, strikes=verdict.strikes, head_strikes=verdict.head_strikes, doubt=verdict.doubt)
+        state = replace(
+            state,
+            strikes=verdict.strikes,
+            head_strikes=verdict.head_strikes,
+            doubt=verdict.doubt,
+            probation=verdict.probation,
+        )
         if verdict.doubt:  # held, not reported: the tracker may have handed the ID to someone else
             return state, Identity(None, "none", "doubt", holding=True)
         return state, Identity(tracked, "mot", "kept")
@@ -435,7 +451,7 @@ class CarpeId:
             old = view.row.get(state.tracked_id)
             state = self._new_tenure(state, None if old is None else view.vectors[old])
             event = "face-switch"
-        state = replace(state, tracked_id=target, pending_id=None, pending_count=0, strikes=0)
+        state = replace(state, tracked_id=target, pending_id=None, pending_count=0, strikes=0, probation=0)
         return self._unblacklist(state, target), Identity(target, "face", event)
 
     def _keep_verdict(self, state: ReidState, view: _FrameView, tracked: int) -> KeepVerdict:
@@ -448,7 +464,11 @@ class CarpeId:
         - doubt held too long: with hold_doubted, a kept ID the head scores below head_accept (the level
           re-identification asks of a candidate) is held without being reported, and let go after DOUBT_LIMIT
           such frames in a row. Reporting asks what adopting asks; letting go (head_drop, lower) asks more:
-          hysteresis."""
+          hysteresis.
+        And on probation (the first probation_frames frames after a re-identification, in which nothing is
+        learnt from it) an ID that someone else in view outscores on the head, or that the head scores below
+        head_drop, is rejected: the evidence that adopted it did not hold, and it is taken for someone else
+        (`_reject`). A stranger adopted on a lucky frame is found out before the models learn him."""
         cfg = self.config
         armed = cfg.drop_gate > 0 and self._warm(state)
         gate = cfg.drop_gate * state.lambda_d if armed else math.inf
@@ -460,7 +480,10 @@ class CarpeId:
         doubted = cfg.hold_doubted and view.head.below(tracked, cfg.head_accept)
         doubt = state.doubt + 1 if doubted else 0
         drop = strikes >= cfg.drop_frames or 0 < cfg.head_drop_frames <= head_strikes or switch or doubt > DOUBT_LIMIT
-        return KeepVerdict(drop, strikes, head_strikes, doubt)
+        # on probation: rejected when a rival in view outscores it, or when it falls to where a kept ID is let go
+        rival = view.head.has_say and not view.head.leads(tracked, -math.inf, view.ids)
+        reject = state.probation > 0 and (rival or view.head.below(tracked, cfg.head_drop))
+        return KeepVerdict(drop, strikes, head_strikes, doubt, reject, max(state.probation - 1, 0))
 
     def _sure_rival(self, state: ReidState, view: _FrameView, tracked: int) -> bool:
         """Another track of this frame's view than `tracked` that both models call the target: below lambda_d
@@ -508,9 +531,10 @@ class CarpeId:
         proposal = self._propose(state, view, blocked, warm)
         state, adopted = self._confirm(state, view, blocked, proposal)
         if adopted is not None:
-            state = replace(state, tracked_id=adopted, tenure=state.tenure + 1, strikes=0)
+            probation = cfg.probation_frames  # trusted only once the evidence has held (`_keep_verdict`)
+            state = replace(state, tracked_id=adopted, tenure=state.tenure + 1, strikes=0, probation=probation)
             return state, Identity(adopted, "reid", "reid"), proposal.distance
-        if state.pending_id is not None:
+        if state.pending_id is not None and found.event != "reject":  # a rejection stays the frame's event
             found = Identity(None, found.source, "pending")
         return state, found, None
 
@@ -628,10 +652,13 @@ class CarpeId:
     ) -> ReidState:
         """Target model update (lines 21-29), the blacklist manager (section III-B) and the head's learning.
         The head's doubt (a score below head_accept; no say is no doubt) stops both models learning: only with
-        hold_doubted off can a doubted target be reported, and so reach here."""
+        hold_doubted off can a doubted target be reported, and so reach here. Nothing is learnt from an ID on
+        probation: a wrong adoption must not teach the models the stranger before it is found out."""
         cfg = self.config
         target = found.target
         assert target is not None
+        if state.probation > 0 and state.mu is not None:
+            return state
         x = np.asarray(view.vectors[view.row[target]], dtype=np.float64)
         doubted = view.head.below(target, cfg.head_accept)
         trusted = self._trusted(found.source, distance, threshold_used)
@@ -825,6 +852,14 @@ class CarpeId:
             tenure=state.tenure + 1,
         )
 
+    def _reject(self, state: ReidState, view: _FrameView, tracked: int) -> ReidState:
+        """A re-identified ID failed its probation: let go, and blacklisted with the look it shows now, so that
+        only the head's un-blocking (both models sure of it) can take it again."""
+        state = self._new_tenure(state, view.vectors[view.row[tracked]])
+        return replace(
+            state, tracked_id=None, strikes=0, head_strikes=0, doubt=0, pending_id=None, pending_count=0, probation=0
+        )
+
     def _drop(self, state: ReidState) -> ReidState:
         """The kept ID no longer looks like the target: let it go and re-identify.
 
@@ -834,7 +869,9 @@ class CarpeId:
         """
         if self.config.drop_forgets_blacklist:
             state = self._new_tenure(replace(state, tracked_id=None))
-        return replace(state, tracked_id=None, strikes=0, head_strikes=0, doubt=0, pending_id=None, pending_count=0)
+        return replace(
+            state, tracked_id=None, strikes=0, head_strikes=0, doubt=0, pending_id=None, pending_count=0, probation=0
+        )
 
     @staticmethod
     def _unblacklist(state: ReidState, track_id: int) -> ReidState:
