@@ -98,6 +98,7 @@ VARIANTS: dict[str, list[str]] = {
     "  without sure confirmation (both models agree: at once)": ["reid.sure_confirm_frames=3"],
     "  without head alone (re-ID before warm-up / above lambda_d)": ["reid.head_alone=false"],
     "  without head un-blocking (of a blacklisted ID)": ["reid.head_unblocks=false"],
+    "  without probation (a re-identified ID trusted and learnt at once)": ["reid.probation_frames=0"],
     "without confirm_frames=3": ["reid.confirm_frames=1"],
     "without update_gate": ["reid.update_gate=0"],
     "without drop_gate": ["reid.drop_gate=0"],
