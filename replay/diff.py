@@ -3,7 +3,7 @@
 Frames are matched by index. Two decisions agree when they follow the same person: both report no
 target, or their boxes overlap at IoU >= 0.5 (track ids are the tracker's numbering, which a variant of
 the tracker or detector renumbers). `identical` counts frames whose decision records are equal field
-by field. Identity events (init, reid, face-switch, drop) that are not the same in both are listed
+by field. Identity events (init, reid, face-switch, drop, reject) that are not the same in both are listed
 with both sides' chosen IDs, distances and thresholds.
 """
 

@@ -90,7 +90,11 @@ def _shade_no_target(ax, data: SessionData, label: str | None = "no target") -> 
 
 
 def _event_markers(ax, data: SessionData) -> None:
-    styles = {"reid": (_REID_COLOUR, "-", "re-identification"), "drop": (_DROP_COLOUR, ":", "drop")}
+    styles = {
+        "reid": (_REID_COLOUR, "-", "re-identification"),
+        "drop": (_DROP_COLOUR, ":", "drop"),
+        "reject": (_DROP_COLOUR, "--", "rejected on probation"),
+    }
     labelled: set[str] = set()
     for decision, event in data.decisions:
         if event in styles:
