@@ -313,6 +313,11 @@ class ReidConfig(_Checked):
     # On a drop, forget the blacklist entries gathered since the last identity change.
     drop_forgets_blacklist: bool = setting(False, "decision", FLAG)
     blacklist_look_alpha: float = setting(0.2, "decision", UNIT)
+    # A blacklisted ID out of view for more than this many frames is forgotten: the tracker has dropped it for good
+    # (ByteTrack keeps a lost track about a second, track_buffer_frames at 30 fps, and never reuses an ID), so the
+    # entry can block nobody. It must exceed that buffer and embed_others_every (how often a blacklisted ID still
+    # tracked is embedded, so in view). 0 = never (sessions recorded before it).
+    blacklist_forget_frames: int = setting(600, "decision", COUNT)
     # --- the learned target model (carpe/reid/head.py), beside the statistical one; head = False is CARPE-ID ---
     # A ridge-regression head over the embeddings, target (1) vs the people beside it (0), learnt from the
     # frames the re-identifier trusts and refitted in closed form (OCL-RPF's heads, Ye et al. 2024).
@@ -637,6 +642,7 @@ LATER_ADDITIONS: dict[str, dict[str, Any]] = {
         "compare_everyone": False,
         "compact_embeddings": False,
         "probation_frames": 0,
+        "blacklist_forget_frames": 0,
     },
     "extractor": {"int8_recipe": "v3"},
     "record": {"embed_every_track": False},

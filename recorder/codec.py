@@ -226,14 +226,15 @@ def state_to_pb(state: ReidState, selected: bool, frame: int, stamp_ns: int, rea
                 setattr(msg, name, value)
         elif kind == "vector":
             setattr(msg, name, _f64_bytes(value))
-        elif kind == "blacklist":  # one entry per ID, with its look (the "looks" field)
+        elif kind == "blacklist":  # one entry per ID, with its look and frames unseen (the "looks", "unseen" fields)
+            unseen = state.blacklist_unseen if len(state.blacklist_unseen) == len(state.blacklist) else ()
             msg.blacklist.extend(
-                _blacklist_entry(track_id, tenure, look)
-                for (track_id, tenure), look in zip(state.blacklist, state.blacklist_looks, strict=True)
+                _blacklist_entry(track_id, tenure, look, unseen[i] if unseen else 0)
+                for i, ((track_id, tenure), look) in enumerate(zip(state.blacklist, state.blacklist_looks, strict=True))
             )
         elif kind == "head":
             msg.head.CopyFrom(_head_to_pb(value))
-        elif kind != "looks":
+        elif kind not in ("looks", "unseen"):
             raise TypeError(f"ReidState.{name}: no carpe.v1 encoding for a field of kind {kind!r}")
     return msg
 
@@ -252,6 +253,8 @@ def state_from_pb(msg: pb.ReidState) -> tuple[ReidState, bool]:
             values[name] = tuple((entry.track_id, entry.tenure) for entry in msg.blacklist)
         elif kind == "looks":
             values[name] = tuple(_look(entry) for entry in msg.blacklist)
+        elif kind == "unseen":  # 0 in sessions written before it
+            values[name] = tuple(int(entry.unseen) for entry in msg.blacklist)
         elif kind == "head":
             values[name] = _head_from_pb(msg.head) if msg.HasField("head") else EMPTY_HEAD
         else:
@@ -259,11 +262,11 @@ def state_from_pb(msg: pb.ReidState) -> tuple[ReidState, bool]:
     return ReidState(**values), msg.selected
 
 
-def _blacklist_entry(track_id: int, tenure: int, look: np.ndarray) -> pb.BlacklistEntry:
+def _blacklist_entry(track_id: int, tenure: int, look: np.ndarray, unseen: int) -> pb.BlacklistEntry:
     packed = compact_to_pb(np.asarray(look)[None, :]) if look is not None and len(look) else None
     if packed is not None:  # a compact look (reid.compact_embeddings): its codes, exactly
-        return pb.BlacklistEntry(track_id=track_id, tenure=tenure, look_compact=packed)
-    return pb.BlacklistEntry(track_id=track_id, tenure=tenure, look=_f64_bytes(look))
+        return pb.BlacklistEntry(track_id=track_id, tenure=tenure, look_compact=packed, unseen=unseen)
+    return pb.BlacklistEntry(track_id=track_id, tenure=tenure, look=_f64_bytes(look), unseen=unseen)
 
 
 def _look(entry: pb.BlacklistEntry) -> np.ndarray:

@@ -222,3 +222,35 @@ def test_everyone_is_embedded_while_an_id_is_on_probation() -> None:
     ids = np.array([2, 5, 7], dtype=np.int64)
     assert reid.needs(state, ids, 1).tolist() == [False, True, False]  # kept and trusted: the others 1 frame in 5
     assert reid.needs(replace(state, probation=4), ids, 1).tolist() == [True, True, True]
+
+
+def test_a_blacklisted_id_out_of_view_too_long_is_forgotten() -> None:
+    # 2 and 3 blacklisted; the target 1 is kept. 2 stays in view, 3 has left (the tracker dropped it for good)
+    reid = CarpeId(ReidConfig(blacklist_forget_frames=3, embed_others_every=0))
+    looks = (scored(0.1), scored(0.2))
+    state = warm_state(1, blacklist=((2, 0), (3, 0)), blacklist_looks=looks)  # made before the counts: 0 each
+    unseen = []
+    for _ in range(4):
+        state, outcome = reid.step(state, *frame((1, 0.9, 0.0), (2, 0.1, 100.0)))
+        assert outcome.target_id == 1
+        unseen.append(dict(zip([t for t, _ in state.blacklist], state.blacklist_unseen, strict=True)))
+    # 3 is counted 1, 2, 3 frames unseen, and forgotten on the frame it passes 3; 2, in view, stays at 0
+    assert unseen == [{2: 0, 3: 1}, {2: 0, 3: 2}, {2: 0, 3: 3}, {2: 0}]
+    assert state.blacklisted_ids == frozenset({2}) and len(state.blacklist_looks) == 1
+    # 0 = never (sessions recorded before it): nothing is counted or forgotten
+    never = CarpeId(ReidConfig(blacklist_forget_frames=0, embed_others_every=0))
+    state = warm_state(1, blacklist=((2, 0), (3, 0)), blacklist_looks=looks)
+    for _ in range(10):
+        state, _ = never.step(state, *frame((1, 0.9, 0.0)))
+    assert state.blacklisted_ids == frozenset({2, 3}) and state.to_dict()["blacklist_unseen"] == [0, 0]
+
+
+def test_the_frames_unseen_travel_with_the_state() -> None:
+    state = warm_state(
+        1, blacklist=((2, 0), (3, 1)), blacklist_looks=(scored(0.1), scored(0.2)), blacklist_unseen=(0, 7)
+    )
+    back = ReidState.from_dict(state.to_dict())
+    assert back.blacklist_unseen == (0, 7) and back == state
+    values = state.to_dict()
+    del values["blacklist_unseen"]  # a snapshot written before the counts existed
+    assert C._entries(ReidState.from_dict(values))[3][2] == 0

@@ -55,6 +55,7 @@ _TO_JSON: dict[str, Any] = {
     "vector": lambda v: None if v is None else v.tolist(),
     "blacklist": lambda v: [list(item) for item in v],
     "looks": lambda v: [look.tolist() for look in v],
+    "unseen": list,
     "head": lambda v: v.to_dict(),
 }
 _FROM_JSON: dict[str, Any] = {
@@ -65,6 +66,7 @@ _FROM_JSON: dict[str, Any] = {
     "vector": lambda v: None if v is None else _floats(v),
     "blacklist": lambda v: tuple((int(a), int(b)) for a, b in v),
     "looks": lambda v: tuple(_floats(look) for look in v),
+    "unseen": lambda v: tuple(int(n) for n in v),
     "head": HeadState.from_dict,
 }
 STATE_KINDS = tuple(_TO_JSON)
@@ -93,6 +95,9 @@ class ReidState:
     blacklist: tuple[tuple[int, int], ...] = _field("blacklist", ())  # (track id, tenure it was added in), by id
     # unit appearance vector of each blacklisted ID as last seen beside the target (aligned with blacklist)
     blacklist_looks: tuple[np.ndarray, ...] = _field("looks", ())
+    # frames since each blacklisted ID was last in view (aligned with blacklist; () or a shorter tuple in states
+    # made before it: 0), so that an ID the tracker has dropped for good is forgotten (reid.blacklist_forget_frames)
+    blacklist_unseen: tuple[int, ...] = _field("unseen", (), later=True)
     pending_id: int | None = _field("optional_int", None)  # candidate waiting for confirmation (confirm_frames > 1)
     pending_count: int = _field("int", 0)
     strikes: int = _field("int", 0)  # consecutive frames the kept target was above the drop gate
@@ -116,7 +121,10 @@ class ReidState:
 
     def to_dict(self) -> dict[str, Any]:
         """A JSON-serialisable snapshot; floats survive a JSON round trip exactly."""
-        return {name: _TO_JSON[kind](getattr(self, name)) for name, kind in STATE_FIELD_KINDS.items()}
+        values = {name: _TO_JSON[kind](getattr(self, name)) for name, kind in STATE_FIELD_KINDS.items()}
+        if len(self.blacklist_unseen) != len(self.blacklist):  # a state made before the counts: each 0
+            values["blacklist_unseen"] = [0] * len(self.blacklist)
+        return values
 
     @staticmethod
     def from_dict(values: dict[str, Any]) -> ReidState:
@@ -154,6 +162,30 @@ def replace(state: ReidState, **changes: Any) -> ReidState:
 def _readonly(array: np.ndarray) -> np.ndarray:
     array.setflags(write=False)
     return array
+
+
+# A blacklist entry as the rules edit it: track id -> (tenure it was added in, look, frames unseen)
+_Entries = dict[int, tuple[int, np.ndarray, int]]
+
+
+def _entries(state: ReidState) -> _Entries:
+    """The blacklist as one dict (a state made before `blacklist_unseen` counts every entry as just seen)."""
+    unseen = state.blacklist_unseen if len(state.blacklist_unseen) == len(state.blacklist) else ()
+    return {
+        track_id: (tenure, look, unseen[i] if unseen else 0)
+        for i, ((track_id, tenure), look) in enumerate(zip(state.blacklist, state.blacklist_looks, strict=True))
+    }
+
+
+def _with_entries(state: ReidState, entries: _Entries) -> ReidState:
+    """`state` with this blacklist, by id (the order every snapshot and replay keeps)."""
+    ordered = sorted(entries.items())
+    return replace(
+        state,
+        blacklist=tuple((track_id, tenure) for track_id, (tenure, _, _) in ordered),
+        blacklist_looks=tuple(look for _, (_, look, _) in ordered),
+        blacklist_unseen=tuple(unseen for _, (_, _, unseen) in ordered),
+    )
 
 
 @dataclass(frozen=True)
@@ -384,6 +416,8 @@ class CarpeId:
         if found.target is not None:
             state = self._learn_from(state, view, found, distance, threshold_used, min_dist)
         state = replace(state, away=0 if found.target is not None else state.away + 1)
+        if self.config.blacklist_forget_frames > 0 and state.blacklist:
+            state = self._forget_gone(state, view.ids)
         return state, ReidOutcome(found.target, found.source, distance, threshold_used, candidates, found.event)
 
     def _view(self, state: ReidState, ids: np.ndarray, boxes: np.ndarray, vectors: np.ndarray) -> _FrameView:
@@ -788,10 +822,7 @@ class CarpeId:
         """
         # IoU of the target box with every box at once (elementwise, so each value is the one-box value)
         overlaps = box_iou(boxes[row[target]], boxes) if self.config.blacklist_max_iou < 1.0 else None
-        entries = {
-            track_id: (tenure, look)
-            for (track_id, tenure), look in zip(state.blacklist, state.blacklist_looks, strict=True)
-        }
+        entries = _entries(state)
         for track_id in ids:
             if track_id == target:
                 continue
@@ -799,18 +830,13 @@ class CarpeId:
                 continue  # a second track on the target itself, not a distractor
             seen = units[row[track_id]]
             if track_id in entries:
-                tenure, look = entries[track_id]
+                tenure, look, unseen = entries[track_id]
                 if float(np.dot(look, seen)) >= self.config.blacklist_min_cos:
                     seen = self._kept(_unit64(look + self.config.blacklist_look_alpha * (seen - look)))
-                entries[track_id] = (tenure, _readonly(seen))
+                entries[track_id] = (tenure, _readonly(seen), unseen)
             else:
-                entries[track_id] = (state.tenure, _readonly(seen))
-        ordered = sorted(entries.items())
-        return replace(
-            state,
-            blacklist=tuple((track_id, tenure) for track_id, (tenure, _) in ordered),
-            blacklist_looks=tuple(look for _, (_, look) in ordered),
-        )
+                entries[track_id] = (state.tenure, _readonly(seen), 0)
+        return _with_entries(state, entries)
 
     def _blocked(self, state: ReidState, ids: list[int], units: _Units) -> frozenset[int]:
         """The blacklisted IDs of this frame that still show the distractor they were blacklisted for.
@@ -839,18 +865,11 @@ class CarpeId:
     def _new_tenure(self, state: ReidState, old_look: np.ndarray | None = None) -> ReidState:
         """Forget the blacklist entries gathered under the identity now known to be wrong; the old ID itself
         becomes a distractor, with the look it shows now (`old_look`), else the model's."""
-        keep = [i for i, (_, tenure) in enumerate(state.blacklist) if tenure != state.tenure]
-        entries = {state.blacklist[i][0]: (state.blacklist[i][1], state.blacklist_looks[i]) for i in keep}
+        entries = {track_id: entry for track_id, entry in _entries(state).items() if entry[0] != state.tenure}
         look = old_look if old_look is not None else state.mu
         if state.tracked_id is not None and look is not None:
-            entries[state.tracked_id] = (state.tenure + 1, _readonly(self._kept(_unit(look))))
-        ordered = sorted(entries.items())
-        return replace(
-            state,
-            blacklist=tuple((track_id, tenure) for track_id, (tenure, _) in ordered),
-            blacklist_looks=tuple(look for _, (_, look) in ordered),
-            tenure=state.tenure + 1,
-        )
+            entries[state.tracked_id] = (state.tenure + 1, _readonly(self._kept(_unit(look))), 0)
+        return replace(_with_entries(state, entries), tenure=state.tenure + 1)
 
     def _reject(self, state: ReidState, view: _FrameView, tracked: int) -> ReidState:
         """A re-identified ID failed its probation: let go, and blacklisted with the look it shows now, so that
@@ -875,12 +894,21 @@ class CarpeId:
 
     @staticmethod
     def _unblacklist(state: ReidState, track_id: int) -> ReidState:
-        keep = [i for i, (entry_id, _) in enumerate(state.blacklist) if entry_id != track_id]
-        return replace(
-            state,
-            blacklist=tuple(state.blacklist[i] for i in keep),
-            blacklist_looks=tuple(state.blacklist_looks[i] for i in keep),
-        )
+        return _with_entries(state, {i: entry for i, entry in _entries(state).items() if i != track_id})
+
+    def _forget_gone(self, state: ReidState, in_view: list[int]) -> ReidState:
+        """Count the frames each blacklisted ID has been out of view, and forget those out of it for more than
+        blacklist_forget_frames: the tracker drops a lost track within about a second and never gives its ID
+        again, so such an entry can block nobody; kept, an hour's blacklist grows with everyone who ever
+        walked past (and every snapshot with it). A blacklisted ID still tracked is in view at least every
+        embed_others_every frames, far below the default."""
+        seen = set(in_view)
+        limit = self.config.blacklist_forget_frames
+        entries = {
+            track_id: (tenure, look, 0 if track_id in seen else unseen + 1)
+            for track_id, (tenure, look, unseen) in _entries(state).items()
+        }
+        return _with_entries(state, {i: entry for i, entry in entries.items() if entry[2] <= limit})
 
 
 class _Units:

@@ -135,16 +135,18 @@ class Decision(_message.Message):
     def __init__(self, frame: _Optional[int] = ..., stamp_ns: _Optional[int] = ..., target_id: _Optional[int] = ..., box: _Optional[_Iterable[float]] = ..., source: _Optional[str] = ..., distance: _Optional[float] = ..., threshold: _Optional[float] = ..., candidates: _Optional[_Iterable[_Union[Candidate, _Mapping]]] = ..., event: _Optional[str] = ..., bearing_rad: _Optional[float] = ..., distance_m: _Optional[float] = ..., pose_method: _Optional[str] = ...) -> None: ...
 
 class BlacklistEntry(_message.Message):
-    __slots__ = ("track_id", "tenure", "look", "look_compact")
+    __slots__ = ("track_id", "tenure", "look", "look_compact", "unseen")
     TRACK_ID_FIELD_NUMBER: _ClassVar[int]
     TENURE_FIELD_NUMBER: _ClassVar[int]
     LOOK_FIELD_NUMBER: _ClassVar[int]
     LOOK_COMPACT_FIELD_NUMBER: _ClassVar[int]
+    UNSEEN_FIELD_NUMBER: _ClassVar[int]
     track_id: int
     tenure: int
     look: bytes
     look_compact: CompactRows
-    def __init__(self, track_id: _Optional[int] = ..., tenure: _Optional[int] = ..., look: _Optional[bytes] = ..., look_compact: _Optional[_Union[CompactRows, _Mapping]] = ...) -> None: ...
+    unseen: int
+    def __init__(self, track_id: _Optional[int] = ..., tenure: _Optional[int] = ..., look: _Optional[bytes] = ..., look_compact: _Optional[_Union[CompactRows, _Mapping]] = ..., unseen: _Optional[int] = ...) -> None: ...
 
 class ReidState(_message.Message):
     __slots__ = ("frame", "stamp_ns", "reason", "selected", "tracked_id", "mu", "var", "mu_d", "var_d", "lambda_d", "n_f", "n_d", "updates", "tenure", "blacklist", "pending_id", "pending_count", "strikes", "head", "head_strikes", "away", "doubt", "probation")
