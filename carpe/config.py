@@ -394,6 +394,12 @@ class ReidConfig(_Checked):
             "reid.head_min_samples must be <= reid.head_short + reid.head_long (the head keeps no more samples of a "
             "label, so it would never be fitted)",
         ),
+        Constraint(
+            ("blacklist_forget_frames", "embed_others_every"),
+            lambda forget, every: forget == 0 or forget > every,
+            "reid.blacklist_forget_frames must be 0 (never) or more than reid.embed_others_every (a blacklisted ID "
+            "still tracked is seen only when it is embedded, so it would be forgotten while in view)",
+        ),
     )
 
 

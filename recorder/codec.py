@@ -227,10 +227,11 @@ def state_to_pb(state: ReidState, selected: bool, frame: int, stamp_ns: int, rea
         elif kind == "vector":
             setattr(msg, name, _f64_bytes(value))
         elif kind == "blacklist":  # one entry per ID, with its look and frames unseen (the "looks", "unseen" fields)
-            unseen = state.blacklist_unseen if len(state.blacklist_unseen) == len(state.blacklist) else ()
             msg.blacklist.extend(
-                _blacklist_entry(track_id, tenure, look, unseen[i] if unseen else 0)
-                for i, ((track_id, tenure), look) in enumerate(zip(state.blacklist, state.blacklist_looks, strict=True))
+                _blacklist_entry(track_id, tenure, look, unseen)
+                for (track_id, tenure), look, unseen in zip(
+                    state.blacklist, state.blacklist_looks, state.unseen_counts, strict=True
+                )
             )
         elif kind == "head":
             msg.head.CopyFrom(_head_to_pb(value))

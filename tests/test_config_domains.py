@@ -207,6 +207,12 @@ def test_settings_that_contradict_each_other_are_refused_naming_both() -> None:
     both = apply_overrides(PipelineConfig(), ["camera.fx=700", "camera.fy=700", "tracker.low_threshold=0.5"])
     assert (both.camera.fy, both.tracker.low_threshold) == (700.0, 0.5)
     assert apply_overrides(PipelineConfig(), ["reid.head_min_samples=80"]).reid.head_min_samples == 80  # 16 + 64
+    # a blacklisted ID still tracked is in view every embed_others_every (5) frames: forgetting it after 5 would
+    # forget it while it is there; 6 and 0 (never) hold
+    with pytest.raises(DomainError, match=r"^--set reid.blacklist_forget_frames=5, reid.embed_others_every=5: "):
+        apply_overrides(PipelineConfig(), ["reid.blacklist_forget_frames=5"])
+    assert apply_overrides(PipelineConfig(), ["reid.blacklist_forget_frames=6"]).reid.blacklist_forget_frames == 6
+    assert apply_overrides(PipelineConfig(), ["reid.blacklist_forget_frames=0"]).reid.blacklist_forget_frames == 0
 
 
 def test_a_config_built_in_python_is_checked_too() -> None:

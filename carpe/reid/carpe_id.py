@@ -119,11 +119,17 @@ class ReidState:
     def warm(self) -> bool:
         return self.lambda_d is not None
 
+    @property
+    def unseen_counts(self) -> tuple[int, ...]:
+        """`blacklist_unseen` aligned with the blacklist: a state made before the counts has each entry at 0."""
+        if len(self.blacklist_unseen) == len(self.blacklist):
+            return self.blacklist_unseen
+        return (0,) * len(self.blacklist)
+
     def to_dict(self) -> dict[str, Any]:
         """A JSON-serialisable snapshot; floats survive a JSON round trip exactly."""
         values = {name: _TO_JSON[kind](getattr(self, name)) for name, kind in STATE_FIELD_KINDS.items()}
-        if len(self.blacklist_unseen) != len(self.blacklist):  # a state made before the counts: each 0
-            values["blacklist_unseen"] = [0] * len(self.blacklist)
+        values["blacklist_unseen"] = list(self.unseen_counts)  # so equality ignores a state made before the counts
         return values
 
     @staticmethod
@@ -169,11 +175,12 @@ _Entries = dict[int, tuple[int, np.ndarray, int]]
 
 
 def _entries(state: ReidState) -> _Entries:
-    """The blacklist as one dict (a state made before `blacklist_unseen` counts every entry as just seen)."""
-    unseen = state.blacklist_unseen if len(state.blacklist_unseen) == len(state.blacklist) else ()
+    """The blacklist as one dict."""
     return {
-        track_id: (tenure, look, unseen[i] if unseen else 0)
-        for i, ((track_id, tenure), look) in enumerate(zip(state.blacklist, state.blacklist_looks, strict=True))
+        track_id: (tenure, look, unseen)
+        for (track_id, tenure), look, unseen in zip(
+            state.blacklist, state.blacklist_looks, state.unseen_counts, strict=True
+        )
     }
 
 
@@ -874,10 +881,7 @@ class CarpeId:
     def _reject(self, state: ReidState, view: _FrameView, tracked: int) -> ReidState:
         """A re-identified ID failed its probation: let go, and blacklisted with the look it shows now, so that
         only the head's un-blocking (both models sure of it) can take it again."""
-        state = self._new_tenure(state, view.vectors[view.row[tracked]])
-        return replace(
-            state, tracked_id=None, strikes=0, head_strikes=0, doubt=0, pending_id=None, pending_count=0, probation=0
-        )
+        return _let_go(self._new_tenure(state, view.vectors[view.row[tracked]]))
 
     def _drop(self, state: ReidState) -> ReidState:
         """The kept ID no longer looks like the target: let it go and re-identify.
@@ -888,9 +892,7 @@ class CarpeId:
         """
         if self.config.drop_forgets_blacklist:
             state = self._new_tenure(replace(state, tracked_id=None))
-        return replace(
-            state, tracked_id=None, strikes=0, head_strikes=0, doubt=0, pending_id=None, pending_count=0, probation=0
-        )
+        return _let_go(state)
 
     @staticmethod
     def _unblacklist(state: ReidState, track_id: int) -> ReidState:
@@ -903,12 +905,22 @@ class CarpeId:
         walked past (and every snapshot with it). A blacklisted ID still tracked is in view at least every
         embed_others_every frames, far below the default."""
         seen = set(in_view)
+        counts = tuple(
+            0 if track_id in seen else unseen + 1
+            for (track_id, _), unseen in zip(state.blacklist, state.unseen_counts, strict=True)
+        )
+        state = replace(state, blacklist_unseen=counts)
         limit = self.config.blacklist_forget_frames
-        entries = {
-            track_id: (tenure, look, 0 if track_id in seen else unseen + 1)
-            for track_id, (tenure, look, unseen) in _entries(state).items()
-        }
-        return _with_entries(state, {i: entry for i, entry in entries.items() if entry[2] <= limit})
+        if max(counts) <= limit:  # the usual frame: nobody passes the limit, the blacklist itself is kept as it is
+            return state
+        return _with_entries(state, {i: entry for i, entry in _entries(state).items() if entry[2] <= limit})
+
+
+def _let_go(state: ReidState) -> ReidState:
+    """No ID followed: the counters of the kept ID and of a pending candidate start again."""
+    return replace(
+        state, tracked_id=None, strikes=0, head_strikes=0, doubt=0, pending_id=None, pending_count=0, probation=0
+    )
 
 
 class _Units:
