@@ -375,6 +375,14 @@ class ReidConfig(_Checked):
     # shows. A wrong adoption is undone before the models learn the stranger, instead of being learnt for good
     # (0 = off: sessions recorded before it).
     probation_frames: int = setting(10, "decision", COUNT)
+    # On probation the statistics have a say too: a track of this frame's view whose eq. (1) distance is below
+    # probation_rival_ratio times the ID's own, and that the head scores at most probation_rival_band below it, is
+    # a rival both models find at least as likely, and the ID is rejected (0 = off: sessions recorded before it).
+    probation_rival_ratio: float = setting(0.9, "decision", UNIT)
+    probation_rival_band: float = setting(0.1, "decision", NON_NEGATIVE)
+    # A blacklisted ID that the head un-blocks (head_unblocks) is a known distractor: it must win confirm_frames
+    # frames in a row, never be confirmed at once (False: sessions recorded before it).
+    unblocked_waits: bool = setting(True, "decision", FLAG)
     # --- what gets embedded (the extractor is most of a frame's time) ---
     # While the target is kept in view with no candidate waiting, the others in view are embedded only every N
     # frames (track id + frame index divisible by N: their blacklist looks and the head's negatives come at that
@@ -649,6 +657,8 @@ LATER_ADDITIONS: dict[str, dict[str, Any]] = {
         "compact_embeddings": False,
         "probation_frames": 0,
         "blacklist_forget_frames": 0,
+        "probation_rival_ratio": 0.0,
+        "unblocked_waits": False,
     },
     "extractor": {"int8_recipe": "v3"},
     "record": {"embed_every_track": False},

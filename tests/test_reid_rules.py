@@ -216,6 +216,43 @@ def test_on_probation_an_id_the_head_scores_below_head_drop_is_rejected(score, e
     assert (5 in after.blacklisted_ids) == (event == "reject")
 
 
+@pytest.mark.parametrize(("rival", "event"), [(0.82, "reject"), (0.78, "kept")])
+def test_on_probation_an_id_the_statistics_put_someone_else_clearly_nearer_than_is_rejected(rival, event) -> None:
+    # mu = e2, unit variance: d(scored(s)) = sqrt((s^2 + (sqrt(1 - s^2) - 1)^2) / 4). The adopted 5 at 0.9:
+    # d = 0.5311, so a rival must be below 0.9 * 0.5311 = 0.4780 and score >= 0.9 - 0.1 = 0.8 on the head.
+    # 0.82: d = 0.4624 and 0.82 >= 0.8: the statistics prefer it and the head does not clearly disagree: rejected.
+    # 0.78: d = 0.4326, nearer still, but the head scores it 0.12 below 5: it clearly disagrees, 5 is kept.
+    reid = CarpeId(ReidConfig(confirm_frames=1, probation_frames=10))
+    state = _adopted(reid)
+    ids, boxes, vectors = frame((5, 0.9, 0.0), (8, rival, 100.0))
+    np.testing.assert_allclose(reid.distances(state, vectors), [0.5311, 0.4624 if rival == 0.82 else 0.4326], atol=1e-4)
+    after, outcome = CarpeId(ReidConfig(probation_frames=10)).step(state, ids, boxes, vectors)
+    assert outcome.event == event and (after.tracked_id is None) == (event == "reject")
+    # ratio 0 (sessions recorded before it): the statistics have no say on probation, 5 is kept either way
+    off = CarpeId(ReidConfig(probation_frames=10, probation_rival_ratio=0.0))
+    assert off.step(state, ids, boxes, vectors)[1].event == "kept"
+
+
+def test_a_blacklisted_id_the_head_unblocks_waits_confirm_frames() -> None:
+    # 2 is blacklisted and still shows its look, but both models call it the target (d 0.53 < lambda_d 2, the head
+    # sure at 0.9 with nobody beside it): un-blocked. A known distractor is not confirmed at once: it waits the
+    # confirm_frames (3) frames an ordinary candidate waits, where a free track as sure is taken on its first frame.
+    reid = CarpeId(ReidConfig(probation_frames=0))
+    state = warm_state(None, blacklist=((2, 0),), blacklist_looks=(scored(0.9),))
+    events = []
+    for _ in range(3):
+        state, outcome = reid.step(state, *frame((2, 0.9, 0.0)))
+        events.append((outcome.target_id, outcome.event))
+    assert events == [(None, "pending"), (None, "pending"), (2, "reid")]
+    _, outcome = reid.step(warm_state(None), *frame((5, 0.9, 0.0)))
+    assert (outcome.target_id, outcome.event) == (5, "reid")
+    # unblocked_waits off (sessions recorded before it): the un-blocked distractor is taken at once
+    old = CarpeId(ReidConfig(probation_frames=0, unblocked_waits=False))
+    blacklisted = warm_state(None, blacklist=((2, 0),), blacklist_looks=(scored(0.9),))
+    _, outcome = old.step(blacklisted, *frame((2, 0.9, 0.0)))
+    assert (outcome.target_id, outcome.event) == (2, "reid")
+
+
 def test_everyone_is_embedded_while_an_id_is_on_probation() -> None:
     reid = CarpeId(ReidConfig(embed_others_every=5))
     state = warm_state(5, blacklist=((2, 0),), blacklist_looks=(scored(0.9),))

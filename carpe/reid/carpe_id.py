@@ -298,6 +298,15 @@ class KeepVerdict:
 
 
 @dataclass(frozen=True)
+class Blocking:
+    """The blacklisted IDs of a frame that re-identification may not adopt (`blocked`), and those the head
+    un-blocked (`unblocked`: both models call them the target, but they are known distractors)."""
+
+    blocked: frozenset[int]
+    unblocked: frozenset[int] = frozenset()
+
+
+@dataclass(frozen=True)
 class Proposal:
     """Re-identification's candidate of one frame (None: nobody), its eq. (1) distance (None: not finite) and
     whether it may be confirmed at once (both models agree on it with a margin)."""
@@ -403,10 +412,12 @@ class CarpeId:
         view = self._view(state, ids, boxes, vectors)
         threshold_used = state.lambda_d
         state, found = self._identify(state, view, faces)
-        blocked = self._blocked_candidates(state, view)
+        blocking = self._blocked_candidates(state, view)
+        blocked = blocking.blocked
         min_dist: float | None = None
         if found.target is None and not found.holding:
-            state, found, min_dist = self._reacquire(state, view, blocked | set(faces.other_tracks), found)
+            excluded = blocked | set(faces.other_tracks)
+            state, found, min_dist = self._reacquire(state, view, excluded, found, blocking.unblocked)
         distance = None
         if found.target is not None and state.mu is not None:
             distance = float(view.dists[view.row[found.target]])
@@ -521,10 +532,28 @@ class CarpeId:
         doubted = cfg.hold_doubted and view.head.below(tracked, cfg.head_accept)
         doubt = state.doubt + 1 if doubted else 0
         drop = strikes >= cfg.drop_frames or 0 < cfg.head_drop_frames <= head_strikes or switch or doubt > DOUBT_LIMIT
-        # on probation: rejected when a rival in view outscores it, or when it falls to where a kept ID is let go
-        rival = view.head.has_say and not view.head.leads(tracked, -math.inf, view.ids)
-        reject = state.probation > 0 and (rival or view.head.below(tracked, cfg.head_drop))
+        # on probation: rejected when a rival in view is as likely, or when it falls to where a kept ID is let go
+        reject = state.probation > 0 and (
+            self._probation_rival(view, tracked) or view.head.below(tracked, cfg.head_drop)
+        )
         return KeepVerdict(drop, strikes, head_strikes, doubt, reject, max(state.probation - 1, 0))
+
+    def _probation_rival(self, view: _FrameView, tracked: int) -> bool:
+        """Someone else in this frame's view is at least as likely the target as the ID on probation: the head
+        (with a say) scores them higher, or the statistics put them nearer, below probation_rival_ratio times
+        the ID's own distance, while the head scores them no more than probation_rival_band below it (either
+        model prefers them, and the other does not clearly disagree)."""
+        cfg = self.config
+        if view.head.has_say and not view.head.leads(tracked, -math.inf, view.ids):
+            return True
+        if cfg.probation_rival_ratio <= 0:
+            return False
+        near = cfg.probation_rival_ratio * float(view.dists[view.row[tracked]])
+        band = view.head.score(tracked) - cfg.probation_rival_band if view.head.has_say else -math.inf
+        return any(
+            t != tracked and float(view.dists[i]) < near and not view.head.below(t, band)
+            for i, t in enumerate(view.ids)
+        )
 
     def _sure_rival(self, state: ReidState, view: _FrameView, tracked: int) -> bool:
         """Another track of this frame's view than `tracked` that both models call the target: below lambda_d
@@ -538,38 +567,47 @@ class CarpeId:
 
     # -- rule 3: re-identification (lines 12-19) ----------------------------------------------------------
 
-    def _blocked_candidates(self, state: ReidState, view: _FrameView) -> frozenset[int]:
+    def _blocked_candidates(self, state: ReidState, view: _FrameView) -> Blocking:
         """The blacklisted IDs that may not be re-identified this frame (after rules 1-2, which may have changed
         the blacklist): those still showing their distractor's look (`_blocked`), except, with head_unblocks,
         one both models call the target (below lambda_d, the head sure): a tracker that hands a distractor's ID
-        to the target between look-alikes can fool the look check."""
+        to the target between look-alikes can fool the look check. Those are returned apart (`unblocked`)."""
         cfg = self.config
         blocked = self._blocked(state, view.ids, view.units)
         if not (blocked and view.head.has_say and cfg.head_unblocks and self._warm(state)):
-            return blocked
+            return Blocking(blocked)
         assert state.lambda_d is not None
-        return frozenset(
+        still = frozenset(
             t
             for t in blocked
             if t not in view.row or not (view.dists[view.row[t]] < state.lambda_d and self._head_sure(view, t))
         )
+        return Blocking(still, blocked - still)
 
     def _warm(self, state: ReidState) -> bool:
         """The statistical model has had its warm-up: it may re-identify."""
         return state.warm and state.updates >= self.config.warmup_updates
 
     def _reacquire(
-        self, state: ReidState, view: _FrameView, blocked: frozenset[int] | set[int], found: Identity
+        self,
+        state: ReidState,
+        view: _FrameView,
+        blocked: frozenset[int] | set[int],
+        found: Identity,
+        unblocked: frozenset[int] = frozenset(),
     ) -> tuple[ReidState, Identity, float | None]:
         """Re-identification when the target is not in view under its ID: after the warm-up, or before it when
         the head may re-identify alone. Returns the state, who was adopted (or `found`, maybe with "pending"),
-        and the statistics' min_dist (for the paper's threshold update)."""
+        and the statistics' min_dist (for the paper's threshold update). `unblocked`: the blacklisted IDs the
+        head un-blocked this frame (`_blocked_candidates`)."""
         cfg = self.config
         warm = self._warm(state)
         early = view.head.has_say and cfg.head_alone  # the head may re-identify before the warm-up
         if not (cfg.enabled and (warm or early)):
             return state, found, None
         proposal = self._propose(state, view, blocked, warm)
+        if proposal.instant and cfg.unblocked_waits and proposal.chosen in unblocked:
+            proposal = dataclasses.replace(proposal, instant=False)  # a known distractor waits confirm_frames
         state, adopted = self._confirm(state, view, blocked, proposal)
         if adopted is not None:
             probation = cfg.probation_frames  # trusted only once the evidence has held (`_keep_verdict`)
