@@ -101,6 +101,7 @@ VARIANTS: dict[str, list[str]] = {
     "  without probation (a re-identified ID trusted and learnt at once)": ["reid.probation_frames=0"],
     "  without the statistics on probation (only the head's rival rejects)": ["reid.probation_rival_ratio=0"],
     "  without un-blocked waiting (a distractor the head un-blocks taken at once)": ["reid.unblocked_waits=false"],
+    "  without cold re-identification (none before the warm-up while the head is silent)": ["reid.cold_reid=false"],
     "without confirm_frames=3": ["reid.confirm_frames=1"],
     "without update_gate": ["reid.update_gate=0"],
     "without drop_gate": ["reid.drop_gate=0"],

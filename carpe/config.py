@@ -383,6 +383,11 @@ class ReidConfig(_Checked):
     # A blacklisted ID that the head un-blocks (head_unblocks) is a known distractor: it must win confirm_frames
     # frames in a row, never be confirmed at once (False: sessions recorded before it).
     unblocked_waits: bool = setting(True, "decision", FLAG)
+    # Before the warm-up, while the head has no say yet (a picked track that dies in its first frames, as at a low
+    # frame rate), the statistics may re-identify a clear winner: a track that is not blacklisted and is nearer
+    # the model than clear_winner_ratio times everybody else in view, for confirm_frames frames in a row, then on
+    # probation (False: sessions recorded before it; nobody is re-identified before the warm-up but by the head).
+    cold_reid: bool = setting(True, "decision", FLAG)
     # --- what gets embedded (the extractor is most of a frame's time) ---
     # While the target is kept in view with no candidate waiting, the others in view are embedded only every N
     # frames (track id + frame index divisible by N: their blacklist looks and the head's negatives come at that
@@ -659,6 +664,7 @@ LATER_ADDITIONS: dict[str, dict[str, Any]] = {
         "blacklist_forget_frames": 0,
         "probation_rival_ratio": 0.0,
         "unblocked_waits": False,
+        "cold_reid": False,
     },
     "extractor": {"int8_recipe": "v3"},
     "record": {"embed_every_track": False},

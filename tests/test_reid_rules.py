@@ -253,6 +253,30 @@ def test_a_blacklisted_id_the_head_unblocks_waits_confirm_frames() -> None:
     assert (outcome.target_id, outcome.event) == (2, "reid")
 
 
+def test_before_the_warm_up_and_the_head_the_statistics_take_a_clear_winner() -> None:
+    # 2 model updates (warm-up: 10) and the head not fitted: no say. d(scored(s)) as above: 0.6 -> 0.3162,
+    # 0.8 -> 0.4472, 0.9 -> 0.5311. 5 at 0.6 against 8 at 0.9: 0.3162 <= 0.7 * 0.5311 = 0.3718, a clear winner,
+    # taken after confirm_frames (3) frames and put on probation.
+    cold = replace(warm_state(None), updates=2, head=C.EMPTY_HEAD)
+    reid = CarpeId(ReidConfig())
+    state, events = cold, []
+    for _ in range(3):
+        state, outcome = reid.step(state, *frame((5, 0.6, 0.0), (8, 0.9, 100.0)))
+        events.append((outcome.target_id, outcome.event))
+    assert events == [(None, "pending"), (None, "pending"), (5, "reid")] and state.probation == 10
+    # 5 at 0.8: 0.4472 > 0.3718, no clear winner; alone in view, no contest: nobody, however long
+    for people in (((5, 0.8, 0.0), (8, 0.9, 100.0)), ((5, 0.6, 0.0),)):
+        state = cold
+        for _ in range(5):
+            state, outcome = reid.step(state, *frame(*people))
+            assert outcome.target_id is None and state.pending_id is None
+    # a blacklisted track is never the cold choice; and cold_reid off (sessions recorded before it): nobody
+    blocked = replace(cold, blacklist=((5, 0),), blacklist_looks=(scored(0.6),))
+    assert reid.step(blocked, *frame((5, 0.6, 0.0), (8, 0.9, 100.0)))[0].pending_id is None
+    off = CarpeId(ReidConfig(cold_reid=False))
+    assert off.step(cold, *frame((5, 0.6, 0.0), (8, 0.9, 100.0)))[0].pending_id is None
+
+
 def test_everyone_is_embedded_while_an_id_is_on_probation() -> None:
     reid = CarpeId(ReidConfig(embed_others_every=5))
     state = warm_state(5, blacklist=((2, 0),), blacklist_looks=(scored(0.9),))

@@ -597,15 +597,17 @@ class CarpeId:
         unblocked: frozenset[int] = frozenset(),
     ) -> tuple[ReidState, Identity, float | None]:
         """Re-identification when the target is not in view under its ID: after the warm-up, or before it when
-        the head may re-identify alone. Returns the state, who was adopted (or `found`, maybe with "pending"),
+        the head may re-identify alone, or, while the head has no say yet, the statistics' clear winner
+        (`_cold_choice`). Returns the state, who was adopted (or `found`, maybe with "pending"),
         and the statistics' min_dist (for the paper's threshold update). `unblocked`: the blacklisted IDs the
         head un-blocked this frame (`_blocked_candidates`)."""
         cfg = self.config
         warm = self._warm(state)
         early = view.head.has_say and cfg.head_alone  # the head may re-identify before the warm-up
-        if not (cfg.enabled and (warm or early)):
+        cold = cfg.cold_reid and not (warm or view.head.has_say) and state.mu is not None
+        if not (cfg.enabled and (warm or early or cold)):
             return state, found, None
-        proposal = self._propose(state, view, blocked, warm)
+        proposal = self._cold_choice(view, blocked) if cold else self._propose(state, view, blocked, warm)
         if proposal.instant and cfg.unblocked_waits and proposal.chosen in unblocked:
             proposal = dataclasses.replace(proposal, instant=False)  # a known distractor waits confirm_frames
         state, adopted = self._confirm(state, view, blocked, proposal)
@@ -654,6 +656,19 @@ class CarpeId:
         if cfg.compare_everyone and view.head.has_say and not view.head.leads(best_id, cfg.head_accept, view.ids):
             return None, False  # someone else in view, blacklisted or not, looks more like the target to the head
         return best_id, self._head_sure(view, best_id)
+
+    def _cold_choice(self, view: _FrameView, blocked: frozenset[int] | set[int]) -> Proposal:
+        """cold_reid, before the warm-up and before the head has a say: the nearest free track (ties: the lowest
+        id), if it is nearer the model than clear_winner_ratio times everybody else in view, blacklisted or not
+        (alone in view, there is no contest to win). Never confirmed at once: it waits confirm_frames."""
+        free = [(float(view.dists[i]), t) for i, t in enumerate(view.ids) if t not in blocked]
+        if not free:
+            return Proposal(None, None, False)
+        best, chosen = min(free)
+        second = min((float(d) for t, d in zip(view.ids, view.dists, strict=True) if t != chosen), default=math.inf)
+        if math.isfinite(second) and best <= self.config.clear_winner_ratio * second:
+            return Proposal(chosen, best if math.isfinite(best) else None, False)
+        return Proposal(None, None, False)
 
     def _head_choice(self, view: _FrameView, blocked: frozenset[int] | set[int]) -> int | None:
         """head_alone: the head's highest-scoring free track (ties: the lowest id), when it is sure of it; when
