@@ -430,6 +430,8 @@ PAPER_REID = {
     "drop_forgets_blacklist": False,
     "head": False,
     "compact_embeddings": False,  # the extractor's float vectors, as the paper uses them
+    "probation_frames": 0,  # an adopted ID is trusted and learnt at once
+    "cold_reid": False,  # nobody re-identified before the model's warm-up
 }
 
 

@@ -248,8 +248,12 @@ def test_a_target_lost_before_the_warm_up_is_reidentified_by_the_head():
     back = [[(2, noisy(distractor, rng), 100), (3, noisy(target, rng), 5)] for _ in range(6)]
     _, outcomes = run(reid, state, back)
     assert [o.target_id for o in outcomes] == [None] * (config.confirm_frames - 1) + [3] * (7 - config.confirm_frames)
-    # without the head the statistics alone wait for their warm-up, which a lost target never completes
+    # without the head, the statistics' clear winner (cold_reid: 3 is much nearer the model than 2), after
+    # confirm_frames as well; without cold_reid they wait for their warm-up, which a lost target never completes
     reid, state, rng, target, distractor = _follow(ReidConfig(head=False), 5)
+    _, outcomes = run(reid, state, back)
+    assert [o.target_id for o in outcomes] == [None] * (config.confirm_frames - 1) + [3] * (7 - config.confirm_frames)
+    reid, state, rng, target, distractor = _follow(ReidConfig(head=False, cold_reid=False), 5)
     _, outcomes = run(reid, state, back)
     assert all(o.target_id is None for o in outcomes)
 
