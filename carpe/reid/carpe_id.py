@@ -607,9 +607,7 @@ class CarpeId:
         cold = cfg.cold_reid and not (warm or view.head.has_say) and state.mu is not None
         if not (cfg.enabled and (warm or early or cold)):
             return state, found, None
-        proposal = self._cold_choice(view, blocked) if cold else self._propose(state, view, blocked, warm)
-        if proposal.instant and cfg.unblocked_waits and proposal.chosen in unblocked:
-            proposal = dataclasses.replace(proposal, instant=False)  # a known distractor waits confirm_frames
+        proposal = self._cold_choice(view, blocked) if cold else self._propose(state, view, blocked, warm, unblocked)
         state, adopted = self._confirm(state, view, blocked, proposal)
         if adopted is not None:
             probation = cfg.probation_frames  # trusted only once the evidence has held (`_keep_verdict`)
@@ -619,9 +617,20 @@ class CarpeId:
             found = Identity(None, found.source, "pending")
         return state, found, None
 
-    def _propose(self, state: ReidState, view: _FrameView, blocked: frozenset[int] | set[int], warm: bool) -> Proposal:
-        """This frame's candidate: the statistics' (`_statistical_choice`), else, with head_alone, the head's."""
+    def _propose(
+        self,
+        state: ReidState,
+        view: _FrameView,
+        blocked: frozenset[int] | set[int],
+        warm: bool,
+        unblocked: frozenset[int] = frozenset(),
+    ) -> Proposal:
+        """This frame's candidate: the statistics' (`_statistical_choice`), else, with head_alone, the head's.
+        With unblocked_waits, a candidate the head un-blocked (`unblocked`, a known distractor) is never
+        confirmed at once: it waits confirm_frames."""
         chosen, instant = self._statistical_choice(state, view, blocked) if warm else (None, False)
+        if instant and self.config.unblocked_waits and chosen in unblocked:
+            instant = False
         if chosen is None and self.config.head_alone:
             chosen = self._head_choice(view, blocked)
         if chosen is None:
@@ -638,13 +647,7 @@ class CarpeId:
         candidate (or None) and whether it may be confirmed at once."""
         cfg = self.config
         assert state.lambda_d is not None
-        best_id, best = None, math.inf
-        for index, track_id in enumerate(view.ids):
-            if track_id not in blocked and float(view.dists[index]) < best:
-                best_id, best = track_id, float(view.dists[index])
-        # the runner-up is anyone else in this frame's view, blacklisted or not: how far the other people are
-        others = (float(d) for t, d in zip(view.ids, view.dists, strict=True) if t != best_id)
-        second = min(others, default=math.inf)
+        best_id, best, second = _nearest(view, blocked)
         accepted = best < state.lambda_d
         if accepted and cfg.ratio_test < 1.0 and math.isfinite(second) and best > cfg.ratio_test * second:
             accepted = False  # not clearly better than the runner-up (1.0 = the paper)
@@ -661,13 +664,9 @@ class CarpeId:
         """cold_reid, before the warm-up and before the head has a say: the nearest free track (ties: the lowest
         id), if it is nearer the model than clear_winner_ratio times everybody else in view, blacklisted or not
         (alone in view, there is no contest to win). Never confirmed at once: it waits confirm_frames."""
-        free = [(float(view.dists[i]), t) for i, t in enumerate(view.ids) if t not in blocked]
-        if not free:
-            return Proposal(None, None, False)
-        best, chosen = min(free)
-        second = min((float(d) for t, d in zip(view.ids, view.dists, strict=True) if t != chosen), default=math.inf)
-        if math.isfinite(second) and best <= self.config.clear_winner_ratio * second:
-            return Proposal(chosen, best if math.isfinite(best) else None, False)
+        chosen, best, second = _nearest(view, blocked)
+        if chosen is not None and math.isfinite(second) and best <= self.config.clear_winner_ratio * second:
+            return Proposal(chosen, best, False)
         return Proposal(None, None, False)
 
     def _head_choice(self, view: _FrameView, blocked: frozenset[int] | set[int]) -> int | None:
@@ -967,6 +966,18 @@ class CarpeId:
         if max(counts) <= limit:  # the usual frame: nobody passes the limit, the blacklist itself is kept as it is
             return state
         return _with_entries(state, {i: entry for i, entry in _entries(state).items() if entry[2] <= limit})
+
+
+def _nearest(view: _FrameView, blocked: frozenset[int] | set[int]) -> tuple[int | None, float, float]:
+    """The free track nearest the statistical model (ties: the lowest id; None when no free track has a finite
+    distance), its distance, and the runner-up's: the nearest of everyone else in view, blacklisted or not (how
+    far the other people are; inf when nobody else is)."""
+    best_id, best = None, math.inf
+    for index, track_id in enumerate(view.ids):
+        if track_id not in blocked and float(view.dists[index]) < best:
+            best_id, best = track_id, float(view.dists[index])
+    others = (float(d) for t, d in zip(view.ids, view.dists, strict=True) if t != best_id)
+    return best_id, best, min(others, default=math.inf)
 
 
 def _let_go(state: ReidState) -> ReidState:
