@@ -388,6 +388,12 @@ class ReidConfig(_Checked):
     # the model than clear_winner_ratio times everybody else in view, for confirm_frames frames in a row, then on
     # probation (False: sessions recorded before it; nobody is re-identified before the warm-up but by the head).
     cold_reid: bool = setting(True, "decision", FLAG)
+    # The drop gate asks how far the kept ID is from the statistical model, which does not learn past update_gate:
+    # a target whose look has moved away from it is struck however clearly it is everyone's best. A frame in which
+    # the head is sure of the kept ID (head_strong, head_margin over everyone embedded) and the statistics put it
+    # nearer than each of at least this many other tracks compared is no strike (0 = off: sessions recorded before
+    # it). With fewer people to compare, being the nearest says little.
+    vouch_others: int = setting(4, "decision", COUNT)
     # --- what gets embedded (the extractor is most of a frame's time) ---
     # While the target is kept in view with no candidate waiting, the others in view are embedded only every N
     # frames (track id + frame index divisible by N: their blacklist looks and the head's negatives come at that
@@ -667,6 +673,7 @@ LATER_ADDITIONS: dict[str, dict[str, Any]] = {
         "probation_rival_ratio": 0.0,
         "unblocked_waits": False,
         "cold_reid": False,
+        "vouch_others": 0,
     },
     "extractor": {"int8_recipe": "v3"},
     "record": {"embed_every_track": False},

@@ -315,3 +315,39 @@ def test_the_frames_unseen_travel_with_the_state() -> None:
     values = state.to_dict()
     del values["blacklist_unseen"]  # a snapshot written before the counts existed
     assert C._entries(ReidState.from_dict(values))[3][2] == 0
+
+
+# Two looks the head scores 0.1, for the crowd beside a kept ID. At sigma 0.1 around mu = e2,
+# d(x) = sqrt(sum(((x - e2) / 0.1)^2) / 4): FAR (0.1, 0, sqrt(0.99), 0) -> sqrt(50) = 7.0711,
+# NEAR (0.1, sqrt(0.99), 0, 0) -> sqrt((1 + 0.0501^2) / 4) = 0.5006.
+FAR = np.array([0.1, 0.0, np.sqrt(0.99), 0.0])
+NEAR = np.array([0.1, np.sqrt(0.99), 0.0, 0.0])
+
+
+@pytest.mark.parametrize(
+    ("score", "others", "nearer", "vouch", "kept"),
+    [
+        (0.8, 4, False, 4, True),  # the head sure (0.8, 0.7 over everyone) and nearer than each of 4 others
+        (0.8, 3, False, 4, False),  # 3 others: too few for being the nearest to say much
+        (0.8, 4, True, 4, False),  # one of the 4 nearer the model
+        (0.55, 4, False, 4, False),  # the head not sure: 0.55 < head_strong 0.6
+        (0.8, 4, False, 0, False),  # off (sessions recorded before it)
+    ],
+)
+def test_the_drop_gate_does_not_strike_a_kept_id_that_is_everybodys_best(score, others, nearer, vouch, kept) -> None:
+    # The kept ID 1 at (s, sqrt(1 - s^2), 0, 0): d = sqrt(((10 s)^2 + (10 (sqrt(1 - s^2) - 1))^2) / 4): 0.8 -> 4.4721,
+    # 0.55 -> 2.8708, both above the drop gate 1.2 * lambda_d = 2.4. Two strikes so far (drop_frames 3): a third
+    # drops it, a frame that vouches for it clears them.
+    reid = CarpeId(ReidConfig(vouch_others=vouch))
+    state = warm_state(1, var=np.full(4, 0.01), strikes=2)
+    crowd = [NEAR if nearer and i == 0 else FAR for i in range(others)]
+    vectors = np.array([[score, np.sqrt(1.0 - score**2), 0.0, 0.0], *crowd])
+    ids = np.arange(1, others + 2, dtype=np.int64)
+    boxes = np.array([[100.0 * i, 0.0, 100.0 * i + 10.0, 30.0] for i in range(others + 1)])
+    want = [4.4721 if score == 0.8 else 2.8708] + [0.5006 if v is NEAR else 7.0711 for v in crowd]
+    np.testing.assert_allclose(reid.distances(state, vectors), want, atol=1e-4)
+    after, outcome = reid.step(state, ids, boxes, vectors)
+    if kept:
+        assert (outcome.target_id, outcome.event, after.strikes) == (1, "kept", 0)
+    else:
+        assert outcome.target_id is None and after.tracked_id is None  # let go by the drop gate

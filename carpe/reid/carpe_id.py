@@ -509,7 +509,8 @@ class CarpeId:
     def _keep_verdict(self, state: ReidState, view: _FrameView, tracked: int) -> KeepVerdict:
         """Whether the kept ID still holds the target, and whether it is reported. Documented additions let it go:
         - the statistics: its distance above drop_gate * lambda_d for drop_frames frames in a row (armed after
-          the warm-up: a lambda_d from a few distances is too tight to drop on);
+          the warm-up: a lambda_d from a few distances is too tight to drop on), a frame that vouches for it
+          (`_vouched`: the head sure of it, the statistics' nearest of several) counting as no strike;
         - the head's hand-over test: it scores the kept ID below head_drop for head_drop_frames frames;
         - the head's switch test: the kept ID in doubt (below head_accept) while another track is the target
           to both models (`_sure_rival`);
@@ -524,7 +525,8 @@ class CarpeId:
         cfg = self.config
         armed = cfg.drop_gate > 0 and self._warm(state)
         gate = cfg.drop_gate * state.lambda_d if armed else math.inf
-        strikes = state.strikes + 1 if view.dists[view.row[tracked]] > gate else 0
+        far = view.dists[view.row[tracked]] > gate
+        strikes = state.strikes + 1 if far and not self._vouched(view, tracked) else 0
         head_strikes = state.head_strikes + 1 if view.head.below(tracked, cfg.head_drop) else 0
         switch = (
             cfg.head_switch and view.head.below(tracked, cfg.head_accept) and self._sure_rival(state, view, tracked)
@@ -537,6 +539,17 @@ class CarpeId:
             self._probation_rival(view, tracked) or view.head.below(tracked, cfg.head_drop)
         )
         return KeepVerdict(drop, strikes, head_strikes, doubt, reject, max(state.probation - 1, 0))
+
+    def _vouched(self, view: _FrameView, tracked: int) -> bool:
+        """vouch_others: this frame speaks for the kept ID against the drop gate. The head is sure of it and the
+        statistics put it nearer than each of at least vouch_others other tracks compared this frame (those
+        embedded): its look has moved from the statistical model, but it is still everybody's best on both."""
+        cfg = self.config
+        if cfg.vouch_others <= 0 or not self._head_sure(view, tracked):
+            return False
+        own = float(view.dists[view.row[tracked]])
+        others = [float(d) for t, d in zip(view.ids, view.dists, strict=True) if t != tracked and math.isfinite(d)]
+        return len(others) >= cfg.vouch_others and all(own < d for d in others)
 
     def _probation_rival(self, view: _FrameView, tracked: int) -> bool:
         """Someone else in this frame's view is at least as likely the target as the ID on probation: the head
