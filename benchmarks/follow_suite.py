@@ -103,8 +103,10 @@ VARIANTS: dict[str, list[str]] = {
     "  without un-blocked waiting (a distractor the head un-blocks taken at once)": ["reid.unblocked_waits=false"],
     "  without cold re-identification (none before the warm-up while the head is silent)": ["reid.cold_reid=false"],
     "  without vouching (the drop gate strikes a kept ID however clearly it is everybody's best)": [
-        "reid.vouch_others=0"
+        "reid.vouch_others=0",
+        "reid.gate_memory=false",
     ],
+    "  without the drop gate's memory (the head alone takes back an ID the gate let go)": ["reid.gate_memory=false"],
     "without confirm_frames=3": ["reid.confirm_frames=1"],
     "without update_gate": ["reid.update_gate=0"],
     "without drop_gate": ["reid.drop_gate=0"],

@@ -392,8 +392,13 @@ class ReidConfig(_Checked):
     # a target whose look has moved away from it is struck however clearly it is everyone's best. A frame in which
     # the head is sure of the kept ID (head_strong, head_margin over everyone embedded) and the statistics put it
     # nearer than each of at least this many other tracks compared is no strike (0 = off: sessions recorded before
-    # it). With fewer people to compare, being the nearest says little.
+    # it). With fewer people to compare, being the nearest says little. While the gate counts against the kept ID,
+    # every track is embedded, so that everyone can be compared.
     vouch_others: int = setting(4, "decision", COUNT)
+    # An ID the drop gate let go is taken back by the head alone only on a frame that vouches for it (above): the
+    # gate lets a stranger go whom the head alone adopted while the statistics were against him, and the head
+    # took him back three frames at a time (False: sessions recorded before it).
+    gate_memory: bool = setting(True, "decision", FLAG)
     # --- what gets embedded (the extractor is most of a frame's time) ---
     # While the target is kept in view with no candidate waiting, the others in view are embedded only every N
     # frames (track id + frame index divisible by N: their blacklist looks and the head's negatives come at that
@@ -674,6 +679,7 @@ LATER_ADDITIONS: dict[str, dict[str, Any]] = {
         "unblocked_waits": False,
         "cold_reid": False,
         "vouch_others": 0,
+        "gate_memory": False,
     },
     "extractor": {"int8_recipe": "v3"},
     "record": {"embed_every_track": False},

@@ -233,6 +233,8 @@ def state_to_pb(state: ReidState, selected: bool, frame: int, stamp_ns: int, rea
                     state.blacklist, state.blacklist_looks, state.unseen_counts, strict=True
                 )
             )
+        elif kind == "ids":
+            getattr(msg, name).extend(value)
         elif kind == "head":
             msg.head.CopyFrom(_head_to_pb(value))
         elif kind not in ("looks", "unseen"):
@@ -256,6 +258,8 @@ def state_from_pb(msg: pb.ReidState) -> tuple[ReidState, bool]:
             values[name] = tuple(_look(entry) for entry in msg.blacklist)
         elif kind == "unseen":  # 0 in sessions written before it
             values[name] = tuple(int(entry.unseen) for entry in msg.blacklist)
+        elif kind == "ids":  # () in sessions written before it
+            values[name] = tuple(int(v) for v in getattr(msg, name))
         elif kind == "head":
             values[name] = _head_from_pb(msg.head) if msg.HasField("head") else EMPTY_HEAD
         else:

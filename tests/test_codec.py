@@ -104,12 +104,16 @@ def test_state_restores_exactly_with_blacklist_and_looks():
         pending_id=11,
         pending_count=2,
         strikes=1,
+        probation=4,
+        gated=(8, 2),
     )
     message = _wire(codec.state_to_pb(state, True, 40, 4000, "event"))
     assert len(message.mu) == 24 and message.reason == "event"
     back, selected = codec.state_from_pb(message)
     assert back == state and selected
     assert back.mu.tobytes() == state.mu.tobytes() and back.var[2] == 1e-300
+    assert back.gated == (8, 2) and back.to_dict()["gated"] == [8, 2]  # in the order the drop gate let them go
+    assert ReidState.from_dict(state.to_dict()) == state
     fresh, selected = codec.state_from_pb(_wire(codec.state_to_pb(ReidState(), False, 0, 0, "start")))
     assert fresh == ReidState() and fresh.lambda_d is None and fresh.mu is None and not selected
 

@@ -351,3 +351,45 @@ def test_the_drop_gate_does_not_strike_a_kept_id_that_is_everybodys_best(score, 
         assert (outcome.target_id, outcome.event, after.strikes) == (1, "kept", 0)
     else:
         assert outcome.target_id is None and after.tracked_id is None  # let go by the drop gate
+
+
+def _crowd_frame(score: float, others: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Track 1 at head score `score`, far from the model (see above), beside `others` FAR tracks 2, 3, ..."""
+    vectors = np.array([[score, np.sqrt(1.0 - score**2), 0.0, 0.0], *[FAR] * others])
+    boxes = np.array([[100.0 * i, 0.0, 100.0 * i + 10.0, 30.0] for i in range(others + 1)])
+    return np.arange(1, others + 2, dtype=np.int64), boxes, vectors
+
+
+def test_an_id_the_drop_gate_let_go_is_taken_back_by_the_head_alone_only_on_a_frame_that_vouches_for_it() -> None:
+    # 1 at 0.8 is 4.4721 from the model (drop gate 2.4, and above the clear-winner gate 2 * lambda_d = 4): only the
+    # head can re-identify it, sure of it (0.8, 0.7 over everyone). Three others are too few to vouch for it.
+    reid = CarpeId(ReidConfig())
+    state = warm_state(1, var=np.full(4, 0.01), strikes=2)
+    after, outcome = reid.step(state, *_crowd_frame(0.8, 3))
+    assert (outcome.target_id, outcome.event, after.gated, after.pending_id) == (None, "drop", (1,), None)
+    # without the memory the head takes it back at once: it starts to wait again (three frames, then reported)
+    old = CarpeId(ReidConfig(gate_memory=False))
+    _, outcome = old.step(state, *_crowd_frame(0.8, 3))
+    assert outcome.event == "pending"
+    # remembered: still not taken with three others; with four, the frame vouches for it and it may wait again
+    later, outcome = reid.step(after, *_crowd_frame(0.8, 3))
+    assert outcome.event == "" and later.pending_id is None
+    later, outcome = reid.step(after, *_crowd_frame(0.8, 4))
+    assert outcome.event == "pending" and later.pending_id == 1 and later.gated == (1,)
+
+
+def test_the_drop_gate_remembers_only_the_last_ids_it_let_go() -> None:
+    reid = CarpeId(ReidConfig())
+    state = warm_state(1, var=np.full(4, 0.01), strikes=2, gated=tuple(range(100, 100 + C.GATE_MEMORY)))
+    after, _ = reid.step(state, *_crowd_frame(0.8, 3))
+    assert after.gated == (*range(101, 100 + C.GATE_MEMORY), 1)  # the oldest forgotten, the newest last
+    assert len(after.gated) == C.GATE_MEMORY
+
+
+def test_everyone_is_embedded_while_the_drop_gate_counts_against_the_kept_id() -> None:
+    reid = CarpeId(ReidConfig())  # embed_others_every 5: others on frames where id + frame is a multiple of 5
+    ids = np.array([1, 2, 3, 4])
+    assert list(reid.needs(warm_state(1), ids, frame_index=1)) == [True, False, False, True]
+    assert list(reid.needs(warm_state(1, strikes=1), ids, frame_index=1)) == [True] * 4
+    off = CarpeId(ReidConfig(vouch_others=0))
+    assert list(off.needs(warm_state(1, strikes=1), ids, frame_index=1)) == [True, False, False, True]

@@ -56,6 +56,7 @@ _TO_JSON: dict[str, Any] = {
     "blacklist": lambda v: [list(item) for item in v],
     "looks": lambda v: [look.tolist() for look in v],
     "unseen": list,
+    "ids": list,
     "head": lambda v: v.to_dict(),
 }
 _FROM_JSON: dict[str, Any] = {
@@ -67,6 +68,7 @@ _FROM_JSON: dict[str, Any] = {
     "blacklist": lambda v: tuple((int(a), int(b)) for a, b in v),
     "looks": lambda v: tuple(_floats(look) for look in v),
     "unseen": lambda v: tuple(int(n) for n in v),
+    "ids": lambda v: tuple(int(n) for n in v),
     "head": HeadState.from_dict,
 }
 STATE_KINDS = tuple(_TO_JSON)
@@ -110,6 +112,9 @@ class ReidState:
     doubt: int = _field("int", 0, later=True)
     # frames the re-identified ID has left on probation (reid.probation_frames; 0: trusted), see `_keep_verdict`
     probation: int = _field("int", 0, later=True)
+    # the last GATE_MEMORY IDs the drop gate let go, oldest first: the head alone takes one back only on a frame
+    # that vouches for it (reid.gate_memory, `_propose`)
+    gated: tuple[int, ...] = _field("ids", (), later=True)
 
     @property
     def blacklisted_ids(self) -> frozenset[int]:
@@ -281,6 +286,9 @@ NOBODY = Identity(None, "none")
 # Frames in a row a kept ID may be held in doubt before it is let go (the head's own drop, below head_drop for
 # head_drop_frames, usually comes first).
 DOUBT_LIMIT = 10
+# The IDs the drop gate let go that ReidState.gated remembers (reid.gate_memory): a few a minute on a busy scene,
+# each of them gone from view within seconds or taken back; a fixed bound keeps an hour's state flat.
+GATE_MEMORY = 16
 
 
 @dataclass(frozen=True)
@@ -381,6 +389,8 @@ class CarpeId:
             return np.ones(len(ids), dtype=bool)
         if (state.pending_id is not None or state.probation > 0) and self.config.compare_everyone:
             return np.ones(len(ids), dtype=bool)  # a waiting candidate or one on probation is compared with everyone
+        if state.strikes > 0 and self.config.vouch_others > 0 and np.any(ids == tracked):
+            return np.ones(len(ids), dtype=bool)  # the drop gate counts against the kept ID: everyone may vouch
         mask = (ids + frame_index) % every == 0
         if tracked is None or state.pending_id is not None or not np.any(ids == tracked):
             mask |= ~np.isin(ids, list(state.blacklisted_ids))
@@ -483,6 +493,8 @@ class CarpeId:
         if verdict.reject:
             return self._reject(state, view, tracked), Identity(None, "none", "reject")
         if verdict.drop:
+            if self.config.gate_memory and verdict.strikes >= self.config.drop_frames:  # the drop gate let it go
+                state = replace(state, gated=(*[t for t in state.gated if t != tracked], tracked)[-GATE_MEMORY:])
             return self._drop(state), Identity(None, "none", "drop")
         state = replace(
             state,
@@ -645,11 +657,20 @@ class CarpeId:
         if instant and self.config.unblocked_waits and chosen in unblocked:
             instant = False
         if chosen is None and self.config.head_alone:
-            chosen = self._head_choice(view, blocked)
+            chosen = self._head_choice(view, blocked | self._gated_now(state, view))
         if chosen is None:
             return Proposal(None, None, False)
         distance = float(view.dists[view.row[chosen]])
         return Proposal(chosen, distance if math.isfinite(distance) else None, instant)
+
+    def _gated_now(self, state: ReidState, view: _FrameView) -> frozenset[int]:
+        """gate_memory: the IDs the drop gate let go that the head may not take back alone this frame, all but
+        those this frame vouches for (`_vouched`). The drop gate lets a stranger go whom the head alone adopted
+        while the statistics were against him; taken back the same way, he was followed again three frames at a
+        time until probation found him out."""
+        if not self.config.gate_memory:
+            return frozenset()
+        return frozenset(t for t in state.gated if not (t in view.row and self._vouched(view, t)))
 
     def _statistical_choice(
         self, state: ReidState, view: _FrameView, blocked: frozenset[int] | set[int]
