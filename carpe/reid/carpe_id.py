@@ -376,7 +376,9 @@ class CarpeId:
     def needs(self, state: ReidState, ids: np.ndarray, frame_index: int, face_target: int | None = None) -> np.ndarray:
         """Which of a frame's tracks (`ids`) the next step can use an embedding of, from the state before it: a
         bool mask (reid.embed_others_every = N). With compare_everyone, every track while a candidate waits (it is
-        compared with everyone in view before it is adopted). While the target is kept in view with no candidate waiting: the
+        compared with everyone in view before it is adopted); with vouch_others, every track while the drop gate
+        counts against the kept ID (strikes > 0), so that a frame may vouch for it (`_vouched`). While the target
+        is kept in view with no candidate waiting and nothing against it: the
         target, the track a recognised target face is on, and each other track every N frames. Otherwise every
         candidate (each track not blacklisted) every frame, and the blacklisted ones every N frames, which is
         when a blacklisted ID can show that it no longer holds its distractor. "MOT only" (enabled = False)
