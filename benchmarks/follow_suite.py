@@ -107,6 +107,7 @@ VARIANTS: dict[str, list[str]] = {
         "reid.gate_memory=false",
     ],
     "  without the drop gate's memory (the head alone takes back an ID the gate let go)": ["reid.gate_memory=false"],
+    "  without the update gate's warm-up (the gate refuses the model's first updates)": ["reid.update_gate_warm=false"],
     "without confirm_frames=3": ["reid.confirm_frames=1"],
     "without update_gate": ["reid.update_gate=0"],
     "without drop_gate": ["reid.drop_gate=0"],

@@ -399,6 +399,10 @@ class ReidConfig(_Checked):
     # gate lets a stranger go whom the head alone adopted while the statistics were against him, and the head
     # took him back three frames at a time (False: sessions recorded before it).
     gate_memory: bool = setting(True, "decision", FLAG)
+    # The update gate is armed after the warm-up (warmup_updates), as the drop gate is: a lambda_d made from the
+    # first few distances can be far tighter than the target's own spread (another embedding's scale), and a model
+    # refused its first updates never warms up (False: sessions recorded before it; the gate from the first update).
+    update_gate_warm: bool = setting(True, "decision", FLAG)
     # --- what gets embedded (the extractor is most of a frame's time) ---
     # While the target is kept in view with no candidate waiting, the others in view are embedded only every N
     # frames (track id + frame index divisible by N: their blacklist looks and the head's negatives come at that
@@ -680,6 +684,7 @@ LATER_ADDITIONS: dict[str, dict[str, Any]] = {
         "cold_reid": False,
         "vouch_others": 0,
         "gate_memory": False,
+        "update_gate_warm": False,
     },
     "extractor": {"int8_recipe": "v3"},
     "record": {"embed_every_track": False},

@@ -393,3 +393,16 @@ def test_everyone_is_embedded_while_the_drop_gate_counts_against_the_kept_id() -
     assert list(reid.needs(warm_state(1, strikes=1), ids, frame_index=1)) == [True] * 4
     off = CarpeId(ReidConfig(vouch_others=0))
     assert list(off.needs(warm_state(1, strikes=1), ids, frame_index=1)) == [True, False, False, True]
+
+
+@pytest.mark.parametrize(("updates", "warm_gate", "learnt"), [(3, True, True), (50, True, False), (3, False, False)])
+def test_the_update_gate_is_armed_after_the_warm_up(updates, warm_gate, learnt) -> None:
+    # The kept ID 1 alone at head score 0.8: d = 4.4721 (sigma 0.1, as above), three times the update gate
+    # 1.5 * lambda_d = 3. The head is silent (not fitted), so nothing else keeps the update from happening.
+    # Within the warm-up (10 updates) a lambda_d from a few distances is too tight to refuse learning on.
+    # (compact_embeddings off: the distance as worked out by hand, not of the int8-rounded vector)
+    reid = CarpeId(ReidConfig(update_gate_warm=warm_gate, compact_embeddings=False))
+    state = replace(warm_state(1, var=np.full(4, 0.01), updates=updates), head=C.EMPTY_HEAD)
+    after, outcome = reid.step(state, *_crowd_frame(0.8, 0))
+    assert outcome.target_id == 1 and outcome.distance == pytest.approx(4.4721, abs=1e-4)
+    assert after.updates == updates + (1 if learnt else 0)

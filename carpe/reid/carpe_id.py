@@ -793,7 +793,7 @@ class CarpeId:
         trusted = self._trusted(found.source, distance, threshold_used)
         if state.mu is None:
             state = self._initialise(state, x)
-        elif self._may_update(found.source, distance, threshold_used) and not doubted:
+        elif self._may_update(state, found.source, distance, threshold_used) and not doubted:
             own = distance if distance is not None else 0.0
             # Gap: line 26 feeds min_dist, still MAX_FLOAT when the target kept its ID. "own" uses the
             # target's own distance; "paper" updates the threshold only on re-identification frames.
@@ -857,10 +857,16 @@ class CarpeId:
             return True
         return distance <= gate * threshold
 
-    def _may_update(self, source: DecisionSource, distance: float | None, threshold: float | None) -> bool:
-        """Documented addition: skip the update when a kept target is far from the model (0 = the paper)."""
+    def _may_update(
+        self, state: ReidState, source: DecisionSource, distance: float | None, threshold: float | None
+    ) -> bool:
+        """Documented addition: skip the update when a kept target is far from the model (0 = the paper). With
+        update_gate_warm, armed after the warm-up, as the drop gate is: a lambda_d from a few distances is too
+        tight to refuse learning on, and a model refused its first updates never warms up."""
         gate = self.config.update_gate
         if gate <= 0 or source != "mot" or threshold is None or distance is None:
+            return True
+        if self.config.update_gate_warm and state.updates < self.config.warmup_updates:
             return True
         return distance <= gate * threshold
 
