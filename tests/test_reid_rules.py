@@ -324,6 +324,15 @@ FAR = np.array([0.1, 0.0, np.sqrt(0.99), 0.0])
 NEAR = np.array([0.1, np.sqrt(0.99), 0.0, 0.0])
 
 
+def _crowd_frame(score: float, others: int, nearer: bool = False) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Track 1 at head score `score`, far from the model (below), beside `others` FAR tracks 2, 3, ... (the first
+    of them NEAR when `nearer`), boxes 100 px apart."""
+    crowd = [NEAR if nearer and i == 0 else FAR for i in range(others)]
+    vectors = np.array([[score, np.sqrt(1.0 - score**2), 0.0, 0.0], *crowd])
+    boxes = np.array([[100.0 * i, 0.0, 100.0 * i + 10.0, 30.0] for i in range(others + 1)])
+    return np.arange(1, others + 2, dtype=np.int64), boxes, vectors
+
+
 @pytest.mark.parametrize(
     ("score", "others", "nearer", "vouch", "kept"),
     [
@@ -340,24 +349,14 @@ def test_the_drop_gate_does_not_strike_a_kept_id_that_is_everybodys_best(score, 
     # drops it, a frame that vouches for it clears them.
     reid = CarpeId(ReidConfig(vouch_others=vouch))
     state = warm_state(1, var=np.full(4, 0.01), strikes=2)
-    crowd = [NEAR if nearer and i == 0 else FAR for i in range(others)]
-    vectors = np.array([[score, np.sqrt(1.0 - score**2), 0.0, 0.0], *crowd])
-    ids = np.arange(1, others + 2, dtype=np.int64)
-    boxes = np.array([[100.0 * i, 0.0, 100.0 * i + 10.0, 30.0] for i in range(others + 1)])
-    want = [4.4721 if score == 0.8 else 2.8708] + [0.5006 if v is NEAR else 7.0711 for v in crowd]
+    ids, boxes, vectors = _crowd_frame(score, others, nearer)
+    want = [4.4721 if score == 0.8 else 2.8708] + [0.5006 if nearer and i == 0 else 7.0711 for i in range(others)]
     np.testing.assert_allclose(reid.distances(state, vectors), want, atol=1e-4)
     after, outcome = reid.step(state, ids, boxes, vectors)
     if kept:
         assert (outcome.target_id, outcome.event, after.strikes) == (1, "kept", 0)
     else:
         assert outcome.target_id is None and after.tracked_id is None  # let go by the drop gate
-
-
-def _crowd_frame(score: float, others: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Track 1 at head score `score`, far from the model (see above), beside `others` FAR tracks 2, 3, ..."""
-    vectors = np.array([[score, np.sqrt(1.0 - score**2), 0.0, 0.0], *[FAR] * others])
-    boxes = np.array([[100.0 * i, 0.0, 100.0 * i + 10.0, 30.0] for i in range(others + 1)])
-    return np.arange(1, others + 2, dtype=np.int64), boxes, vectors
 
 
 def test_an_id_the_drop_gate_let_go_is_taken_back_by_the_head_alone_only_on_a_frame_that_vouches_for_it() -> None:

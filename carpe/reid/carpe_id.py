@@ -391,10 +391,11 @@ class CarpeId:
             return np.ones(len(ids), dtype=bool)
         if (state.pending_id is not None or state.probation > 0) and self.config.compare_everyone:
             return np.ones(len(ids), dtype=bool)  # a waiting candidate or one on probation is compared with everyone
-        if state.strikes > 0 and self.config.vouch_others > 0 and np.any(ids == tracked):
+        kept_in_view = bool(np.any(ids == tracked))
+        if state.strikes > 0 and self.config.vouch_others > 0 and kept_in_view:
             return np.ones(len(ids), dtype=bool)  # the drop gate counts against the kept ID: everyone may vouch
         mask = (ids + frame_index) % every == 0
-        if tracked is None or state.pending_id is not None or not np.any(ids == tracked):
+        if tracked is None or state.pending_id is not None or not kept_in_view:
             mask |= ~np.isin(ids, list(state.blacklisted_ids))
         for track_id in (tracked, state.pending_id, face_target):
             if track_id is not None:
@@ -561,9 +562,9 @@ class CarpeId:
         cfg = self.config
         if cfg.vouch_others <= 0 or not self._head_sure(view, tracked):
             return False
-        own = float(view.dists[view.row[tracked]])
-        others = [float(d) for t, d in zip(view.ids, view.dists, strict=True) if t != tracked and math.isfinite(d)]
-        return len(others) >= cfg.vouch_others and all(own < d for d in others)
+        nearest, own, second = _nearest(view, frozenset())
+        compared = sum(1 for t, d in zip(view.ids, view.dists, strict=True) if t != tracked and math.isfinite(d))
+        return nearest == tracked and own < second and compared >= cfg.vouch_others
 
     def _probation_rival(self, view: _FrameView, tracked: int) -> bool:
         """Someone else in this frame's view is at least as likely the target as the ID on probation: the head
@@ -866,7 +867,7 @@ class CarpeId:
         gate = self.config.update_gate
         if gate <= 0 or source != "mot" or threshold is None or distance is None:
             return True
-        if self.config.update_gate_warm and state.updates < self.config.warmup_updates:
+        if self.config.update_gate_warm and not self._warm(state):
             return True
         return distance <= gate * threshold
 
