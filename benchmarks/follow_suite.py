@@ -108,6 +108,10 @@ VARIANTS: dict[str, list[str]] = {
     ],
     "  without the drop gate's memory (the head alone takes back an ID the gate let go)": ["reid.gate_memory=false"],
     "  without the update gate's warm-up (the gate refuses the model's first updates)": ["reid.update_gate_warm=false"],
+    "  without holding a re-blocked candidate (blocked again, it starts from nothing)": ["reid.hold_blocked=false"],
+    "  without the head's first frames on probation (one poor frame rejects all through it)": [
+        "reid.probation_head_frames=0"
+    ],
     "without confirm_frames=3": ["reid.confirm_frames=1"],
     "without update_gate": ["reid.update_gate=0"],
     "without drop_gate": ["reid.drop_gate=0"],

@@ -403,6 +403,15 @@ class ReidConfig(_Checked):
     # first few distances can be far tighter than the target's own spread (another embedding's scale), and a model
     # refused its first updates never warms up (False: sessions recorded before it; the gate from the first update).
     update_gate_warm: bool = setting(True, "decision", FLAG)
+    # head_hold also keeps the count of a waiting candidate that the blacklist blocks again: a blacklisted ID the
+    # head un-blocked on one frame (both models called it the target) and not on the next, while it stays the
+    # head's first choice above head_accept. It must still be chosen on confirm_frames frames (False: sessions
+    # recorded before it; a re-blocked candidate started again from nothing).
+    hold_blocked: bool = setting(True, "decision", FLAG)
+    # On probation the head rejects an ID on one frame below head_drop only in the first N frames (a stranger
+    # adopted on a lucky frame scores low at once); later, as a kept ID is let go, after head_drop_frames frames in
+    # a row (0 = one frame for the whole probation: sessions recorded before it).
+    probation_head_frames: int = setting(3, "decision", COUNT)
     # --- what gets embedded (the extractor is most of a frame's time) ---
     # While the target is kept in view with no candidate waiting, the others in view are embedded only every N
     # frames (track id + frame index divisible by N: their blacklist looks and the head's negatives come at that
@@ -685,6 +694,8 @@ LATER_ADDITIONS: dict[str, dict[str, Any]] = {
         "vouch_others": 0,
         "gate_memory": False,
         "update_gate_warm": False,
+        "hold_blocked": False,
+        "probation_head_frames": 0,
     },
     "extractor": {"int8_recipe": "v3"},
     "record": {"embed_every_track": False},

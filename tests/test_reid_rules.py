@@ -216,6 +216,30 @@ def test_on_probation_an_id_the_head_scores_below_head_drop_is_rejected(score, e
     assert (5 in after.blacklisted_ids) == (event == "reject")
 
 
+@pytest.mark.parametrize(("held", "events"), [(0, ["reject"]), (2, ["reject"]), (3, ["doubt", "reject"])])
+def test_after_its_first_frames_on_probation_the_head_rejects_an_id_as_it_lets_a_kept_one_go(held, events) -> None:
+    # probation_head_frames 3: in the first 3 frames of probation one frame below head_drop (0.44 < 0.45) rejects;
+    # after `held` good frames (0.9) the 4th frame on is past them, and the head's low score must last
+    # head_drop_frames (2) frames in a row, as for a kept ID: the first is a frame of doubt, the second rejects
+    reid = CarpeId(ReidConfig(confirm_frames=1, probation_frames=10))
+    state = _adopted(reid)
+    for _ in range(held):
+        state, outcome = reid.step(state, *frame((5, 0.9, 0.0)))
+        assert outcome.event == "kept"
+    seen = []
+    while not seen or seen[-1] != "reject":
+        state, outcome = reid.step(state, *frame((5, 0.44, 0.0)))
+        seen.append(outcome.event)
+        assert len(seen) <= 2
+    assert seen == events and state.tracked_id is None and 5 in state.blacklisted_ids
+    # 0 (sessions recorded before it): one frame below head_drop rejects for the whole probation
+    old = CarpeId(ReidConfig(confirm_frames=1, probation_frames=10, probation_head_frames=0))
+    state = _adopted(old)
+    for _ in range(5):
+        state, _ = old.step(state, *frame((5, 0.9, 0.0)))
+    assert old.step(state, *frame((5, 0.44, 0.0)))[1].event == "reject"
+
+
 @pytest.mark.parametrize(("rival", "event"), [(0.82, "reject"), (0.78, "kept")])
 def test_on_probation_an_id_the_statistics_put_someone_else_clearly_nearer_than_is_rejected(rival, event) -> None:
     # mu = e2, unit variance: d(scored(s)) = sqrt((s^2 + (sqrt(1 - s^2) - 1)^2) / 4). The adopted 5 at 0.9:
@@ -251,6 +275,28 @@ def test_a_blacklisted_id_the_head_unblocks_waits_confirm_frames() -> None:
     blacklisted = warm_state(None, blacklist=((2, 0),), blacklist_looks=(scored(0.9),))
     _, outcome = old.step(blacklisted, *frame((2, 0.9, 0.0)))
     assert (outcome.target_id, outcome.event) == (2, "reid")
+
+
+@pytest.mark.parametrize(("hold_blocked", "adopted_at"), [(True, 4), (False, 5)])
+def test_a_waiting_candidate_the_blacklist_blocks_again_keeps_its_count_while_the_head_leads(
+    hold_blocked, adopted_at
+) -> None:
+    # 2 is blacklisted with the look scored(0.9). At 0.9 both models call it the target (d 0.53 < lambda_d 2, the
+    # head sure): un-blocked, it waits. At 0.55 the head is not sure (< head_strong 0.6) and the look still matches
+    # (cosine 0.86 >= 0.6): blocked again, but still the head's first choice above head_accept (0.5): a frame of
+    # doubt, and its count is held. So frames 0.9, 0.55, 0.9, 0.9 confirm it on the 4th; without hold_blocked the
+    # 0.55 frame starts it again from nothing and it takes a 5th.
+    reid = CarpeId(ReidConfig(probation_frames=0, hold_blocked=hold_blocked))
+    state = warm_state(None, blacklist=((2, 0),), blacklist_looks=(scored(0.9),))
+    counts, adopted = [], None
+    for number, score in enumerate([0.9, 0.55, 0.9, 0.9, 0.9], start=1):
+        state, outcome = reid.step(state, *frame((2, score, 0.0)))
+        counts.append(state.pending_count)
+        if outcome.event == "reid":
+            adopted = number
+            break
+    assert adopted == adopted_at and state.tracked_id == 2
+    assert counts == ([1, 1, 2, 0] if hold_blocked else [1, 0, 1, 2, 0])
 
 
 def test_before_the_warm_up_and_the_head_the_statistics_take_a_clear_winner() -> None:

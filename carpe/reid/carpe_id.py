@@ -536,7 +536,9 @@ class CarpeId:
         And on probation (the first probation_frames frames after a re-identification, in which nothing is
         learnt from it) an ID that someone else in view outscores on the head, or that the head scores below
         head_drop, is rejected: the evidence that adopted it did not hold, and it is taken for someone else
-        (`_reject`). A stranger adopted on a lucky frame is found out before the models learn him."""
+        (`_reject`). A stranger adopted on a lucky frame is found out before the models learn him. After the first
+        probation_head_frames frames the head's low score must last head_drop_frames frames, as for a kept ID:
+        an ID the head has held for several frames is not blacklisted on one poor crop."""
         cfg = self.config
         armed = cfg.drop_gate > 0 and self._warm(state)
         gate = cfg.drop_gate * state.lambda_d if armed else math.inf
@@ -549,10 +551,11 @@ class CarpeId:
         doubted = cfg.hold_doubted and view.head.below(tracked, cfg.head_accept)
         doubt = state.doubt + 1 if doubted else 0
         drop = strikes >= cfg.drop_frames or 0 < cfg.head_drop_frames <= head_strikes or switch or doubt > DOUBT_LIMIT
-        # on probation: rejected when a rival in view is as likely, or when it falls to where a kept ID is let go
-        reject = state.probation > 0 and (
-            self._probation_rival(view, tracked) or view.head.below(tracked, cfg.head_drop)
-        )
+        # on probation: rejected when a rival in view is as likely, or when the head scores it below head_drop (in
+        # the first probation_head_frames frames at once, later as a kept ID is let go)
+        early = cfg.probation_head_frames == 0 or state.probation > cfg.probation_frames - cfg.probation_head_frames
+        low = view.head.below(tracked, cfg.head_drop) and (early or 0 < cfg.head_drop_frames <= head_strikes)
+        reject = state.probation > 0 and (self._probation_rival(view, tracked) or low)
         return KeepVerdict(drop, strikes, head_strikes, doubt, reject, max(state.probation - 1, 0))
 
     def _vouched(self, view: _FrameView, tracked: int) -> bool:
@@ -753,9 +756,12 @@ class CarpeId:
         return max(base, min(cfg.evidence_max_frames, base + state.away // cfg.evidence_away_frames))
 
     def _still_leading(self, pending: int | None, view: _FrameView, blocked: frozenset[int] | set[int]) -> bool:
-        """The candidate waiting for confirmation is in view, not blocked, scores >= head_accept and is still the
-        head's first choice (a frame of doubt, not a rival)."""
-        if pending is None or pending not in view.row or pending in blocked:
+        """The candidate waiting for confirmation is in view, not blocked (with hold_blocked, blocked again after
+        the head un-blocked it will do), scores >= head_accept and is still the head's first choice among the free
+        tracks (a frame of doubt, not a rival)."""
+        if pending is None or pending not in view.row:
+            return False
+        if pending in blocked and not self.config.hold_blocked:
             return False
         return view.head.leads(pending, self.config.head_accept, [t for t in view.ids if t not in blocked])
 
