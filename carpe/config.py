@@ -412,6 +412,10 @@ class ReidConfig(_Checked):
     # adopted on a lucky frame scores low at once); later, as a kept ID is let go, after head_drop_frames frames in
     # a row (0 = one frame for the whole probation: sessions recorded before it).
     probation_head_frames: int = setting(3, "decision", COUNT)
+    # With compare_everyone, the statistics' candidate must lead the head's score of everyone in view by more than
+    # this: two people the head scores within it of each other are not told apart, and the answer is "no target"
+    # (0 = merely lead: sessions recorded before it).
+    head_lead: float = setting(0.05, "decision", NON_NEGATIVE)
     # --- what gets embedded (the extractor is most of a frame's time) ---
     # While the target is kept in view with no candidate waiting, the others in view are embedded only every N
     # frames (track id + frame index divisible by N: their blacklist looks and the head's negatives come at that
@@ -696,6 +700,7 @@ LATER_ADDITIONS: dict[str, dict[str, Any]] = {
         "update_gate_warm": False,
         "hold_blocked": False,
         "probation_head_frames": 0,
+        "head_lead": 0.0,
     },
     "extractor": {"int8_recipe": "v3"},
     "record": {"embed_every_track": False},

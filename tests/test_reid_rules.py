@@ -147,6 +147,22 @@ def test_a_waiting_candidate_is_compared_with_everyone_in_view() -> None:
     ]
 
 
+@pytest.mark.parametrize(("lead", "pending"), [(0.05, None), (0.0, 5)])
+def test_a_candidate_the_head_scores_within_head_lead_of_someone_else_is_not_taken(lead, pending) -> None:
+    # 5 is the statistics' nearest (d 0.5311 < lambda_d 2) and the head's first (0.90); 8 scores 0.87 on the head but
+    # lies off the model (unit (0.87, 0, 0.493, 0): d = sqrt((0.7569 + 1 + 0.2431) / 4) = 0.7071). 5 leads by 0.03:
+    # within head_lead (0.05) the head does not tell them apart, and nobody is taken; with 0 (sessions recorded
+    # before it) merely leading will do, and 5 starts to wait (not sure: 0.03 is no head_margin).
+    reid = CarpeId(ReidConfig(probation_frames=0, head_lead=lead))
+    ids = np.array([5, 8], dtype=np.int64)
+    boxes = np.array([[0.0, 0.0, 10.0, 30.0], [100.0, 0.0, 110.0, 30.0]])
+    vectors = np.array([scored(0.9), [0.87, 0.0, np.sqrt(1.0 - 0.87**2), 0.0]])
+    state = warm_state(None)
+    np.testing.assert_allclose(reid.distances(state, vectors), [0.5311, 0.7071], atol=1e-4)
+    after, outcome = reid.step(state, ids, boxes, vectors)
+    assert outcome.target_id is None and after.pending_id == pending
+
+
 def test_a_candidate_that_someone_else_in_view_outscores_on_the_head_is_not_adopted() -> None:
     # 5 is the statistics' pick (near mu = e2, not blacklisted); 2 is blacklisted (blocked: it still shows its
     # look) but the head scores it higher: two people look like the target, and "no target" is the answer
@@ -191,9 +207,10 @@ def test_a_re_identified_id_is_on_probation_and_nothing_is_learnt_from_it() -> N
 def test_on_probation_an_id_someone_else_outscores_is_rejected_and_blacklisted() -> None:
     reid = CarpeId(ReidConfig(confirm_frames=1, probation_frames=10))
     state = _adopted(reid, 0.7)
-    # 8 walks in at 0.75: the head ranks it above the adopted 5 (0.7), so the evidence for 5 did not hold
-    # (with the default confirm_frames 3, 8 is not adopted in the same frame: it only starts to wait)
-    ids, boxes, vectors = frame((5, 0.7, 0.0), (8, 0.75, 100.0))
+    # 8 walks in at 0.8: the head ranks it above the adopted 5 (0.7), so the evidence for 5 did not hold
+    # (with the default confirm_frames 3, 8 is not adopted in the same frame: it only starts to wait, leading the
+    # rejected 5 by more than head_lead)
+    ids, boxes, vectors = frame((5, 0.7, 0.0), (8, 0.8, 100.0))
     after, outcome = CarpeId(ReidConfig(probation_frames=10)).step(state, ids, boxes, vectors)
     assert outcome.target_id is None and outcome.event == "reject"
     assert after.tracked_id is None and after.probation == 0 and after.pending_id == 8

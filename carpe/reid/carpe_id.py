@@ -250,12 +250,12 @@ class HeadView:
         others = [float(v) for t, v in zip(self.ids, self.scores, strict=True) if t != track_id]
         return score >= strong and score - max(others, default=0.0) >= margin
 
-    def leads(self, track_id: int, level: float, among: list[int]) -> bool:
-        """The track scores >= `level` and above every other track of `among`."""
+    def leads(self, track_id: int, level: float, among: list[int], by: float = 0.0) -> bool:
+        """The track scores >= `level` and more than `by` above every other track of `among`."""
         if self.scores is None:
             return False
         score = self.score(track_id)
-        return score >= level and all(score > self.score(t) for t in among if t != track_id)
+        return score >= level and all(score > self.score(t) + by for t in among if t != track_id)
 
 
 @dataclass(frozen=True)
@@ -696,8 +696,10 @@ class CarpeId:
             accepted = True  # above lambda_d, but much nearer the model than everybody else (0 = the paper: never)
         if best_id is None or not accepted or view.head.below(best_id, cfg.head_accept):
             return None, False
-        if cfg.compare_everyone and view.head.has_say and not view.head.leads(best_id, cfg.head_accept, view.ids):
-            return None, False  # someone else in view, blacklisted or not, looks more like the target to the head
+        if cfg.compare_everyone and view.head.has_say and not view.head.leads(
+            best_id, cfg.head_accept, view.ids, cfg.head_lead
+        ):
+            return None, False  # someone else in view, blacklisted or not, looks as much like the target to the head
         return best_id, self._head_sure(view, best_id)
 
     def _cold_choice(self, view: _FrameView, blocked: frozenset[int] | set[int]) -> Proposal:
