@@ -28,7 +28,10 @@ def test_a_session_recorded_elsewhere_follows_nobody_else_and_its_rejections_rep
     plan = with_probation.plan
     # the session predates probation; a replay for another target has nothing to reproduce, so it takes today's
     assert plan.changes["reid.probation_frames"] == (0, 10)
-    assert summary.events.get("reject", 0) >= 1  # the rule acts on real embeddings
+    if "int8" in name:  # the rule acts on real embeddings (in the float session its one poor frame on probation
+        # comes after the first probation_head_frames, a frame of doubt, not a rejection)
+        assert summary.events.get("reject", 0) >= 1
+    assert summary.events.get("doubt", 0) >= 1
     gt, others = load_mot_gt(PETS_GT, [3, 11]), load_mot_others(PETS_GT, [3, 11])
     decisions = [d for d in summary.decisions if d["frame"] >= 16]  # scored from the pick on
     result = evaluate(decisions, {f: b for f, b in gt.items() if f >= 16}, session.fps, others=others)
