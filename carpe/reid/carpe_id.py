@@ -696,8 +696,10 @@ class CarpeId:
             accepted = True  # above lambda_d, but much nearer the model than everybody else (0 = the paper: never)
         if best_id is None or not accepted or view.head.below(best_id, cfg.head_accept):
             return None, False
-        if cfg.compare_everyone and view.head.has_say and not view.head.leads(
-            best_id, cfg.head_accept, view.ids, cfg.head_lead
+        if (
+            cfg.compare_everyone
+            and view.head.has_say
+            and not view.head.leads(best_id, cfg.head_accept, view.ids, cfg.head_lead)
         ):
             return None, False  # someone else in view, blacklisted or not, looks as much like the target to the head
         return best_id, self._head_sure(view, best_id)
