@@ -113,6 +113,7 @@ VARIANTS: dict[str, list[str]] = {
         "reid.probation_head_frames=0"
     ],
     "  without the head's lead (a candidate merely ahead of a look-alike on the head is taken)": ["reid.head_lead=0"],
+    "  without early re-identification (nobody before the warm-up but by a sure head)": ["reid.early_reid_updates=0"],
     "without confirm_frames=3": ["reid.confirm_frames=1"],
     "without update_gate": ["reid.update_gate=0"],
     "without drop_gate": ["reid.drop_gate=0"],

@@ -416,6 +416,11 @@ class ReidConfig(_Checked):
     # this: two people the head scores within it of each other are not told apart, and the answer is "no target"
     # (0 = merely lead: sessions recorded before it).
     head_lead: float = setting(0.05, "decision", NON_NEGATIVE)
+    # Before the warm-up (warmup_updates), from this many model updates on, the statistics' candidate (below
+    # lambda_d, as after it) is taken when the head also leads it by head_agree_margin above head_accept: two cues
+    # agree where neither may speak alone yet. It waits confirm_frames, never confirmed at once, then probation
+    # (0 = off: sessions recorded before it; nobody is re-identified before the warm-up but by a head that is sure).
+    early_reid_updates: int = setting(6, "decision", COUNT)
     # --- what gets embedded (the extractor is most of a frame's time) ---
     # While the target is kept in view with no candidate waiting, the others in view are embedded only every N
     # frames (track id + frame index divisible by N: their blacklist looks and the head's negatives come at that
@@ -701,6 +706,7 @@ LATER_ADDITIONS: dict[str, dict[str, Any]] = {
         "hold_blocked": False,
         "probation_head_frames": 0,
         "head_lead": 0.0,
+        "early_reid_updates": 0,
     },
     "extractor": {"int8_recipe": "v3"},
     "record": {"embed_every_track": False},

@@ -316,6 +316,35 @@ def test_a_waiting_candidate_the_blacklist_blocks_again_keeps_its_count_while_th
     assert counts == ([1, 1, 2, 0] if hold_blocked else [1, 0, 1, 2, 0])
 
 
+@pytest.mark.parametrize(
+    ("updates", "rival", "early", "events"),
+    [
+        (7, 0.3, 6, ["pending", "pending", "reid"]),  # both cues agree: taken after confirm_frames, never at once
+        (5, 0.3, 6, ["", "", ""]),  # fewer than early_reid_updates model updates: the statistics do not speak yet
+        (7, 0.45, 6, ["", "", ""]),  # the head leads by 0.10 only (< head_agree_margin 0.15)
+        (7, 0.3, 0, ["", "", ""]),  # 0 (sessions recorded before it): nobody before the warm-up but by a sure head
+    ],
+)
+def test_before_the_warm_up_the_statistics_candidate_the_head_also_leads_is_taken(
+    updates, rival, early, events
+) -> None:
+    # 7 of the 10 warm-up updates. 5 at 0.55 on the head (not sure: < head_strong 0.6) is below lambda_d 2
+    # (d = sqrt((0.3025 + (0.8352 - 1)^2) / 4) = 0.2871) and the statistics' nearest; 8 lies off the model (unit
+    # (s, 0, sqrt(1 - s^2), 0): d = sqrt((s^2 + 1 + 1 - s^2) / 4) = 0.7071 whatever its score s)
+    reid = CarpeId(ReidConfig(early_reid_updates=early))
+    state = warm_state(None, updates=updates)
+    ids = np.array([5, 8], dtype=np.int64)
+    boxes = np.array([[0.0, 0.0, 10.0, 30.0], [100.0, 0.0, 110.0, 30.0]])
+    vectors = np.array([scored(0.55), [rival, 0.0, np.sqrt(1.0 - rival**2), 0.0]])
+    np.testing.assert_allclose(reid.distances(state, vectors), [0.2871, 0.7071], atol=1e-4)
+    seen = []
+    for _ in range(3):
+        state, outcome = reid.step(state, ids, boxes, vectors)
+        seen.append(outcome.event)
+    assert seen == events
+    assert state.tracked_id == (5 if events[-1] == "reid" else None)
+
+
 def test_before_the_warm_up_and_the_head_the_statistics_take_a_clear_winner() -> None:
     # 2 model updates (warm-up: 10) and the head not fitted: no say. d(scored(s)) as above: 0.6 -> 0.3162,
     # 0.8 -> 0.4472, 0.9 -> 0.5311. 5 at 0.6 against 8 at 0.9: 0.3162 <= 0.7 * 0.5311 = 0.3718, a clear winner,

@@ -639,6 +639,8 @@ class CarpeId:
         if not (cfg.enabled and (warm or early or cold)):
             return state, found, None
         proposal = self._cold_choice(view, blocked) if cold else self._propose(state, view, blocked, warm, unblocked)
+        if proposal.chosen is None and not (warm or cold):
+            proposal = self._early_choice(state, view, blocked) or proposal
         state, adopted = self._confirm(state, view, blocked, proposal)
         if adopted is not None:
             probation = cfg.probation_frames  # trusted only once the evidence has held (`_keep_verdict`)
@@ -668,6 +670,20 @@ class CarpeId:
             return Proposal(None, None, False)
         distance = float(view.dists[view.row[chosen]])
         return Proposal(chosen, distance if math.isfinite(distance) else None, instant)
+
+    def _early_choice(self, state: ReidState, view: _FrameView, blocked: frozenset[int] | set[int]) -> Proposal | None:
+        """early_reid_updates: before the warm-up, from that many model updates on, the statistics' candidate (below
+        lambda_d and the rest of `_statistical_choice`) when the head also leads it by head_agree_margin above
+        head_accept: two cues agree on one person where neither may speak alone yet (the head is not sure of it, the
+        statistics are not warm). Never confirmed at once: it waits confirm_frames, then probation."""
+        cfg = self.config
+        if not (0 < cfg.early_reid_updates <= state.updates and view.head.has_say and state.lambda_d is not None):
+            return None
+        chosen, _ = self._statistical_choice(state, view, blocked)
+        if chosen is None or not view.head.leads(chosen, cfg.head_accept, view.ids, cfg.head_agree_margin):
+            return None
+        distance = float(view.dists[view.row[chosen]])
+        return Proposal(chosen, distance if math.isfinite(distance) else None, False)
 
     def _gated_now(self, state: ReidState, view: _FrameView) -> frozenset[int]:
         """gate_memory: the IDs the drop gate let go that the head may not take back alone this frame, all but
