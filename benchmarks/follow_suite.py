@@ -620,6 +620,12 @@ def summary_table(summaries: dict[str, Summary], markdown: bool, label: str = "v
     return render(headers, rows, markdown)
 
 
+def within_delay_bar(seconds: float) -> bool:
+    """The re-ID delay bar, 0.5 s: a mean of frames / fps sums to within a few ulps of a value exactly at it (76 s
+    over 152 waits reads 0.5000000000000003), so it is compared at a microsecond."""
+    return round(seconds, 6) <= 0.5
+
+
 def verdict(value: float | None, passed: Callable[[float], bool]) -> str:
     """PASS or FAIL, or SKIP when nothing was measured."""
     return "SKIP" if value is None else "PASS" if passed(value) else "FAIL"
@@ -641,7 +647,7 @@ def checks(s: Summary, scored: list[tuple[Target, EvalResult]]) -> list[tuple[st
             + (f": not {', '.join(weak)}" if weak else ""),
         ),
         (
-            verdict(s.delay_mean, lambda v: v <= 0.5),
+            verdict(s.delay_mean, within_delay_bar),
             f"pooled re-ID delay mean <= 0.5 s: {cell(s.delay_mean, '.2f')}",
         ),
     ]
@@ -885,7 +891,7 @@ def matrix_checks(
     delays = [d for c in defaults for _, r in scored[c.name] for d in recovered_delays(r)]
     found.append(
         (
-            verdict(mean(delays), lambda v: v <= 0.5),
+            verdict(mean(delays), within_delay_bar),
             f"re-ID delay mean <= 0.5 s, pooled over the default-perception cells "
             f"({', '.join(c.name for c in defaults) or 'none run'}): {cell(mean(delays), '.2f')}",
         )
