@@ -550,11 +550,14 @@ class CarpeId:
         )
         doubted = cfg.hold_doubted and view.head.below(tracked, cfg.head_accept)
         doubt = state.doubt + 1 if doubted else 0
-        drop = strikes >= cfg.drop_frames or 0 < cfg.head_drop_frames <= head_strikes or switch or doubt > DOUBT_LIMIT
+        head_dropped = 0 < cfg.head_drop_frames <= head_strikes
+        drop = strikes >= cfg.drop_frames or head_dropped or switch or doubt > DOUBT_LIMIT
         # on probation: rejected when a rival in view is as likely, or when the head scores it below head_drop (in
         # the first probation_head_frames frames at once, later as a kept ID is let go)
-        early = cfg.probation_head_frames == 0 or state.probation > cfg.probation_frames - cfg.probation_head_frames
-        low = view.head.below(tracked, cfg.head_drop) and (early or 0 < cfg.head_drop_frames <= head_strikes)
+        first_frames = (
+            cfg.probation_head_frames == 0 or state.probation > cfg.probation_frames - cfg.probation_head_frames
+        )
+        low = view.head.below(tracked, cfg.head_drop) and (first_frames or head_dropped)
         reject = state.probation > 0 and (self._probation_rival(view, tracked) or low)
         return KeepVerdict(drop, strikes, head_strikes, doubt, reject, max(state.probation - 1, 0))
 
@@ -639,8 +642,6 @@ class CarpeId:
         if not (cfg.enabled and (warm or early or cold)):
             return state, found, None
         proposal = self._cold_choice(view, blocked) if cold else self._propose(state, view, blocked, warm, unblocked)
-        if proposal.chosen is None and not (warm or cold):
-            proposal = self._early_choice(state, view, blocked) or proposal
         state, adopted = self._confirm(state, view, blocked, proposal)
         if adopted is not None:
             probation = cfg.probation_frames  # trusted only once the evidence has held (`_keep_verdict`)
@@ -658,20 +659,23 @@ class CarpeId:
         warm: bool,
         unblocked: frozenset[int] = frozenset(),
     ) -> Proposal:
-        """This frame's candidate: the statistics' (`_statistical_choice`), else, with head_alone, the head's.
-        With unblocked_waits, a candidate the head un-blocked (`unblocked`, a known distractor) is never
-        confirmed at once: it waits confirm_frames."""
+        """This frame's candidate: the statistics' (`_statistical_choice`), else, with head_alone, the head's, else,
+        before the warm-up, the one both agree on (`_early_choice`, never confirmed at once). With unblocked_waits,
+        a candidate the head un-blocked (`unblocked`, a known distractor) is never confirmed at once: it waits
+        confirm_frames."""
         chosen, instant = self._statistical_choice(state, view, blocked) if warm else (None, False)
         if instant and self.config.unblocked_waits and chosen in unblocked:
             instant = False
         if chosen is None and self.config.head_alone:
             chosen = self._head_choice(view, blocked | self._gated_now(state, view))
+        if chosen is None and not warm:
+            chosen = self._early_choice(state, view, blocked)
         if chosen is None:
             return Proposal(None, None, False)
         distance = float(view.dists[view.row[chosen]])
         return Proposal(chosen, distance if math.isfinite(distance) else None, instant)
 
-    def _early_choice(self, state: ReidState, view: _FrameView, blocked: frozenset[int] | set[int]) -> Proposal | None:
+    def _early_choice(self, state: ReidState, view: _FrameView, blocked: frozenset[int] | set[int]) -> int | None:
         """early_reid_updates: before the warm-up, from that many model updates on, the statistics' candidate (below
         lambda_d and the rest of `_statistical_choice`) when the head also leads it by head_agree_margin above
         head_accept: two cues agree on one person where neither may speak alone yet (the head is not sure of it, the
@@ -682,8 +686,7 @@ class CarpeId:
         chosen, _ = self._statistical_choice(state, view, blocked)
         if chosen is None or not view.head.leads(chosen, cfg.head_accept, view.ids, cfg.head_agree_margin):
             return None
-        distance = float(view.dists[view.row[chosen]])
-        return Proposal(chosen, distance if math.isfinite(distance) else None, False)
+        return chosen
 
     def _gated_now(self, state: ReidState, view: _FrameView) -> frozenset[int]:
         """gate_memory: the IDs the drop gate let go that the head may not take back alone this frame, all but
