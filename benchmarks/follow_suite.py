@@ -396,6 +396,15 @@ def _session(path: str) -> Session:
     return _SESSIONS[path]
 
 
+_TRACKS: dict[str, dict[int, list[Box]]] = {}  # per worker process: each session's track boxes, read once
+
+
+def _track_boxes(path: str) -> dict[int, list[Box]]:
+    if path not in _TRACKS:
+        _TRACKS[path] = _session(path).track_boxes()
+    return _TRACKS[path]
+
+
 @lru_cache(maxsize=64)
 def _ground_truth(path: str, ids: tuple[int, ...]) -> tuple[dict[int, Box], dict[int, list[Box]]]:
     with warnings.catch_warnings():  # id clashes were reported when the targets were made
@@ -436,7 +445,7 @@ def run_job(job: Job) -> Outcome:
     pick = parse_target(spec).frame
     gt = {frame: box for frame, box in gt.items() if frame >= pick}
     decisions = [record for record in summary.decisions if record["frame"] >= pick]
-    result = evaluate(decisions, gt, job.fps, job.num_frames, others=others)
+    result = evaluate(decisions, gt, job.fps, job.num_frames, others=others, tracks=_track_boxes(job.session))
     return Outcome(
         job.target,
         job.variant,
@@ -520,7 +529,7 @@ def render(headers: list[str], rows: list[list[str]], markdown: bool = False, te
 
 
 def per_target_table(variant: str, targets: list[Target], outcomes: dict[tuple[str, str], Outcome]) -> str:
-    headers = ["target", "set", "pick", "visible-correct %", "wrong-person %", "wrong %"]
+    headers = ["target", "set", "pick", "visible-correct %", "on a track %", "wrong-person %", "wrong %"]
     headers += ["delay mean s", "delay max s", "never recovered", "F1"]
     rows, errors = [], []
     for target in targets:
@@ -528,10 +537,11 @@ def per_target_table(variant: str, targets: list[Target], outcomes: dict[tuple[s
         row = [target.name, "tuned" if target.tuned else "other", pick_text(target, outcome)]
         r = outcome.result
         if r is None:
-            rows.append(row + ["error"] + ["-"] * 6)
+            rows.append(row + ["error"] + ["-"] * 7)
             errors.append(f"  {target.name}: {outcome.error}")
             continue
-        row += [cell(r.visible_correct_pct), cell(wrong_person_pct(r)), cell(r.wrong_pct_of_reported or 0.0)]
+        row += [cell(r.visible_correct_pct), cell(r.tracked_visible_pct), cell(wrong_person_pct(r))]
+        row += [cell(r.wrong_pct_of_reported or 0.0)]
         row += [cell(r.reid_delay_mean_s, ".2f"), cell(r.reid_delay_max_s, ".2f"), str(r.unrecovered_waits)]
         rows.append(row + [cell(r.f1, ".3f")])
     return "\n".join([render(headers, rows, text_columns=3), *errors])  # errors below: they are long
@@ -566,6 +576,10 @@ class Summary:
     unrecovered: int
     f1_mean: float | None  # mean over targets of their F1 (each frame scored as decided, before it is learnt from)
     errors: list[str]  # targets without a result
+    # the perception's bound: mean % of visible frames with a track on the target (PETS pairs, TUD, all)
+    tracked_reentry: float | None = None
+    tracked_tud: float | None = None
+    tracked_overall: float | None = None
 
 
 def scored_results(
@@ -577,8 +591,11 @@ def scored_results(
 
 
 def summarise(scored: list[tuple[Target, EvalResult]], errors: list[str]) -> Summary:
-    def mean_of(keep: Callable[[Target], bool]) -> float | None:
-        return mean([r.visible_correct_pct or 0.0 for t, r in scored if keep(t)])
+    def mean_of(keep: Callable[[Target], bool], field: str = "visible_correct_pct") -> float | None:
+        values = [getattr(r, field) for t, r in scored if keep(t)]
+        if field != "visible_correct_pct" and None in values:
+            return None  # not known for every target
+        return mean([value or 0.0 for value in values])
 
     results = [r for _, r in scored]
     reported = sum(r.reported_frames for r in results)
@@ -597,6 +614,9 @@ def summarise(scored: list[tuple[Target, EvalResult]], errors: list[str]) -> Sum
         unrecovered=sum(r.unrecovered_waits for r in results),
         f1_mean=mean([r.f1 or 0.0 for r in results]),
         errors=errors,
+        tracked_reentry=mean_of(lambda t: t.reentry, "tracked_visible_pct"),
+        tracked_tud=mean_of(lambda t: t.clip.key == "tud", "tracked_visible_pct"),
+        tracked_overall=mean_of(lambda t: True, "tracked_visible_pct"),
     )
 
 
@@ -618,6 +638,19 @@ def summary_table(summaries: dict[str, Summary], markdown: bool, label: str = "v
         for name, s in summaries.items()
     ]
     return render(headers, rows, markdown)
+
+
+def bound_table(summaries: dict[str, Summary]) -> str:
+    """Per cell: the perception's bound (`Summary.tracked_*`) and what was followed, PETS pairs, TUD and all."""
+    headers = ["cell", "PETS pairs on a track", "followed", "TUD on a track", "followed", "all on a track", "followed"]
+    rows = [
+        [
+            name,
+            *(cell(v) for v in (s.tracked_reentry, s.reentry, s.tracked_tud, s.tud, s.tracked_overall, s.overall)),
+        ]
+        for name, s in summaries.items()
+    ]
+    return render(headers, rows, markdown=True)
 
 
 def within_delay_bar(seconds: float) -> bool:
@@ -1140,6 +1173,9 @@ def report_matrix(args: argparse.Namespace, runs: list[CellRun], outcomes: list[
         print(f"  {name}, {', '.join(failed)}: {error}")
     print("\nsummary per cell: mean visible-correct %, wrong-person % of the frames reported")
     print(summary_table(summaries, markdown=True, label="cell"))
+    print("\nthe perception's bound per cell: mean % of visible frames with a track on the target (no decision can follow")
+    print("the target in a frame without one), beside the mean visible-correct % followed")
+    print(bound_table(summaries))
     worst = worst_cells(names, {run.cell.name: scored[run.cell.name] for run in runs if not run.cell.adapt})
     if worst:
         print("\neach target's worst cell (cells with a bar)")

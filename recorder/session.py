@@ -38,6 +38,7 @@ from recorder.format import (
     TOPIC_DECISION,
     TOPIC_SWAP,
     TOPIC_SWITCH,
+    TOPIC_TRACKS,
     cpu_from_record,
     part_path,
 )
@@ -417,6 +418,14 @@ class Session:
     def decision_records(self, topic: str = TOPIC_DECISION) -> list[dict]:
         """The decisions as the decisions file has them (`Decision.to_json_dict`)."""
         return [decision.to_json_dict() for decision, _ in self.decisions(topic)]
+
+    def track_boxes(self) -> dict[int, list[tuple[float, ...]]]:
+        """{frame: x1y1x2y2 of every track}, as recorded: the tracks the re-identifier chose among."""
+        boxes: dict[int, list[tuple[float, ...]]] = {}
+        for _, _, message in self.messages([TOPIC_TRACKS]):
+            tracks = codec.tracks_from_pb(message)
+            boxes[tracks.frame_index] = [tuple(float(v) for v in box) for box in tracks.boxes]
+        return boxes
 
 
 # -- split sessions: the parts read as one -------------------------------------------------------------

@@ -368,6 +368,7 @@ def read_scored(path: str, fps: float | None, need_rate: bool = True) -> tuple[l
 @one_line_errors
 def eval_(decisions, gt_path, target_ids, gt_boxes, fps, force, as_json):
     """Score decision files or recorded sessions (.mcap) against ground truth, side by side."""
+    from recorder.session import Session
     from replay.metrics import evaluate, format_table
 
     if gt_path and not gt_boxes and not comma_integers(target_ids, "--target-ids"):
@@ -382,7 +383,8 @@ def eval_(decisions, gt_path, target_ids, gt_boxes, fps, force, as_json):
             raise InputError(f"{path}: no decision in it: nothing to score")
         if not force:
             check_belongs(gt, records, source, path)
-        results[name] = evaluate(records, gt.boxes, rate, len(records), others=gt.others)
+        tracks = Session(path).track_boxes() if path.lower().endswith(".mcap") else None
+        results[name] = evaluate(records, gt.boxes, rate, len(records), others=gt.others, tracks=tracks)
     if as_json:
         click.echo(json.dumps({name: result.to_dict() for name, result in results.items()}, indent=2))
     else:

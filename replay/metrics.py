@@ -76,6 +76,9 @@ class EvalResult:
     tracking_lengths_s: tuple[float, ...]  # runs of one reported non-null target_id, in order
     tracking_length_mean_s: float | None
     tracking_length_max_s: float | None
+    # 100 * visible frames in which some track is on the target (IoU >= iou_threshold) / visible: the most a
+    # decision layer can follow from these tracks (only with `tracks`; None: not known)
+    tracked_visible_pct: float | None = None
 
     def to_dict(self) -> dict[str, Any]:
         """JSON-ready: tuples become lists, waits become dicts."""
@@ -128,6 +131,7 @@ def evaluate(
     num_frames: int | None = None,
     iou_threshold: float = 0.5,
     others: Mapping[int, Sequence[Sequence[float]]] | None = None,
+    tracks: Mapping[int, Sequence[Sequence[float]]] | None = None,
 ) -> EvalResult:
     """Score `decisions` (records of `read_decisions`, or Decisions) against `gt` {0-based frame: x1y1x2y2}.
 
@@ -147,6 +151,9 @@ def evaluate(
     * wrong_on_other_person (only with `others`, {frame: boxes of everybody else in the gt}): the wrong
       frames whose box is another person's (IoU >= iou_threshold with one of theirs), as opposed to a
       box on the target that overlaps its gt box too little (occlusion) or a box on nobody annotated.
+    * tracked_visible_pct (only with `tracks`, {frame: boxes of every track}): the visible frames in which a
+      track is on the target, the perception's bound on visible_correct_pct (a frame without a track on the
+      target cannot be followed, whatever the re-identifier decides).
     """
     if not fps > 0:
         raise UsageError(f"evaluate: fps must be positive, got {fps}")
@@ -166,7 +173,7 @@ def evaluate(
     visible: list[bool] = []
     tp: list[bool] = []
     ids: list[int | None] = []
-    counts = dict(tp=0, tn=0, wrong_visible=0, wrong_absent=0, missed=0, on_other=0)
+    counts = dict(tp=0, tn=0, wrong_visible=0, wrong_absent=0, missed=0, on_other=0, tracked=0)
     for t in range(num_frames):
         record = by_frame.get(t)
         box = None if record is None else record["box"]
@@ -181,6 +188,9 @@ def evaluate(
         if box is not None and not hit and others is not None:
             if any(iou(box, other) >= iou_threshold for other in others.get(t, ())):
                 counts["on_other"] += 1
+        if target is not None and tracks is not None:
+            if any(iou(track, target) >= iou_threshold for track in tracks.get(t, ())):
+                counts["tracked"] += 1
         visible.append(target is not None)
         tp.append(hit)
         ids.append(None if record is None else record["target_id"])
@@ -241,6 +251,7 @@ def evaluate(
         tracking_lengths_s=lengths,
         tracking_length_mean_s=sum(lengths) / len(lengths) if lengths else None,
         tracking_length_max_s=max(lengths) if lengths else None,
+        tracked_visible_pct=None if tracks is None else _ratio(counts["tracked"], visible_n, 100.0),
     )
 
 
@@ -255,6 +266,7 @@ TABLE_ROWS: tuple[tuple[str, str, str], ...] = (
     ("wrong (box not on the target)", "wrong", "d"),
     ("missed", "missed", "d"),
     ("visible frames correct %", "visible_correct_pct", ".1f"),
+    ("  a track on the target %", "tracked_visible_pct", ".1f"),
     ("precision", "precision", ".3f"),
     ("recall", "recall", ".3f"),
     ("F1", "f1", ".3f"),

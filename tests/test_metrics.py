@@ -401,6 +401,26 @@ def test_wrong_frames_on_another_person_by_hand():
     assert evaluate(decisions, target, fps=1.0, num_frames=4).wrong_on_other_person is None
 
 
+def test_tracked_visible_frames_by_hand():
+    """The perception's bound: of the 4 visible frames, a track is on the target in 2 (frame 1's track overlaps it
+    by IoU 0.3, frame 3 has no track at all), so 50 %, whatever was decided; the absent frame 4 does not count."""
+    from replay.metrics import evaluate
+
+    target = {f: (0, 0, 10, 10) for f in range(4)}
+    tracks = {
+        0: [(50, 0, 60, 10), (0, 0, 10, 10)],  # on the target (the second)
+        1: [(0, 0, 10, 3)],  # IoU 0.3
+        2: [(1, 0, 11, 10)],  # IoU 9/11
+        4: [(0, 0, 10, 10)],  # the target is not visible
+    }
+    decisions = [{"frame": f, "box": None, "target_id": None, "source": "none"} for f in range(5)]
+    result = evaluate(decisions, target, fps=1.0, num_frames=5, tracks=tracks)
+    assert result.visible_frames == 4 and result.true_positives == 0
+    assert result.tracked_visible_pct == 50.0
+    assert evaluate(decisions, target, fps=1.0, num_frames=5).tracked_visible_pct is None
+    assert evaluate(decisions, {}, fps=1.0, num_frames=5, tracks=tracks).tracked_visible_pct is None  # nobody visible
+
+
 def test_load_mot_others_excludes_the_target(tmp_path):
     from replay.groundtruth import load_mot_others
 
