@@ -76,7 +76,7 @@ class EvalResult:
     tracking_lengths_s: tuple[float, ...]  # runs of one reported non-null target_id, in order
     tracking_length_mean_s: float | None
     tracking_length_max_s: float | None
-    # 100 * visible frames in which some track is on the target (IoU >= iou_threshold) / visible: the most a
+    # 100 * visible frames in which some track is on the target (see `evaluate`) / visible: about the most a
     # decision layer can follow from these tracks (only with `tracks`; None: not known)
     tracked_visible_pct: float | None = None
 
@@ -124,6 +124,18 @@ def _waits(visible: list[bool], tp: list[bool]) -> list[Wait]:
     return waits
 
 
+def _tracked(
+    target: Sequence[float], tracks: Sequence[Sequence[float]], others: Sequence[Sequence[float]], threshold: float
+) -> bool:
+    """Some track is on the target: IoU >= threshold with its box, and no other annotated person's box overlaps
+    that track more (in a crossing, one box over two people is the front one's)."""
+    for track in tracks:
+        overlap = iou(track, target)
+        if overlap >= threshold and all(iou(track, other) <= overlap for other in others):
+            return True
+    return False
+
+
 def evaluate(
     decisions: Sequence[Mapping[str, Any] | Decision],
     gt: Mapping[int, Sequence[float]],
@@ -152,8 +164,9 @@ def evaluate(
       frames whose box is another person's (IoU >= iou_threshold with one of theirs), as opposed to a
       box on the target that overlaps its gt box too little (occlusion) or a box on nobody annotated.
     * tracked_visible_pct (only with `tracks`, {frame: boxes of every track}): the visible frames in which a
-      track is on the target, the perception's bound on visible_correct_pct (a frame without a track on the
-      target cannot be followed, whatever the re-identifier decides).
+      track is on the target (IoU >= iou_threshold, and, with `others`, no other person's box overlapping it
+      more), the perception's bound on visible_correct_pct: a frame without such a track cannot be followed,
+      whatever the re-identifier decides.
     """
     if not fps > 0:
         raise UsageError(f"evaluate: fps must be positive, got {fps}")
@@ -169,6 +182,9 @@ def evaluate(
     beyond = [frame for frame in by_frame if frame >= num_frames]
     if beyond:
         raise InputError(f"evaluate: decisions for frames {sorted(beyond)[:5]} lie beyond num_frames={num_frames}")
+
+    def others_of(frame: int) -> Sequence[Sequence[float]]:
+        return () if others is None else others.get(frame, ())
 
     visible: list[bool] = []
     tp: list[bool] = []
@@ -188,9 +204,8 @@ def evaluate(
         if box is not None and not hit and others is not None:
             if any(iou(box, other) >= iou_threshold for other in others.get(t, ())):
                 counts["on_other"] += 1
-        if target is not None and tracks is not None:
-            if any(iou(track, target) >= iou_threshold for track in tracks.get(t, ())):
-                counts["tracked"] += 1
+        if target is not None and tracks is not None and _tracked(target, tracks.get(t, ()), others_of(t), iou_threshold):
+            counts["tracked"] += 1
         visible.append(target is not None)
         tp.append(hit)
         ids.append(None if record is None else record["target_id"])

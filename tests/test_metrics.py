@@ -419,6 +419,11 @@ def test_tracked_visible_frames_by_hand():
     assert result.tracked_visible_pct == 50.0
     assert evaluate(decisions, target, fps=1.0, num_frames=5).tracked_visible_pct is None
     assert evaluate(decisions, {}, fps=1.0, num_frames=5, tracks=tracks).tracked_visible_pct is None  # nobody visible
+    # frame 2's track overlaps someone else more (IoU 1 with him, 9/11 with the target): one box over two people
+    # is the other's, 25 %; one who overlaps a track less than the target does (frame 0: IoU 1/3 with the track
+    # (0, 0, 10, 10), which is on the target at IoU 1) changes nothing
+    others = {0: [(5, 0, 15, 10)], 2: [(1, 0, 11, 10)]}
+    assert evaluate(decisions, target, fps=1.0, num_frames=5, tracks=tracks, others=others).tracked_visible_pct == 25.0
 
 
 def test_load_mot_others_excludes_the_target(tmp_path):
