@@ -107,6 +107,9 @@ VARIANTS: dict[str, list[str]] = {
         "reid.gate_memory=false",
     ],
     "  without the drop gate's memory (the head alone takes back an ID the gate let go)": ["reid.gate_memory=false"],
+    "  without the drop gate's memory of probation (the clear winner takes back an ID the gate let go on it)": [
+        "reid.probation_gate_memory=false"
+    ],
     "  without the update gate's warm-up (the gate refuses the model's first updates)": ["reid.update_gate_warm=false"],
     "  without holding a re-blocked candidate (blocked again, it starts from nothing)": ["reid.hold_blocked=false"],
     "  without the head's first frames on probation (one poor frame rejects all through it)": [

@@ -399,6 +399,11 @@ class ReidConfig(_Checked):
     # gate lets a stranger go whom the head alone adopted while the statistics were against him, and the head
     # took him back three frames at a time (False: sessions recorded before it).
     gate_memory: bool = setting(True, "decision", FLAG)
+    # An ID the drop gate let go while it was on probation (the evidence that adopted it did not hold) is not taken
+    # back by the statistics' clear winner above lambda_d either, but on a frame that vouches for it, once lambda_d
+    # rests on its full memory (n_d = n_max; a lambda_d from a few distances is tight, and a young model's target
+    # stands above it). False: sessions recorded before it.
+    probation_gate_memory: bool = setting(True, "decision", FLAG)
     # The update gate is armed after the warm-up (warmup_updates), as the drop gate is: a lambda_d made from the
     # first few distances can be far tighter than the target's own spread (another embedding's scale), and a model
     # refused its first updates never warms up (False: sessions recorded before it; the gate from the first update).
@@ -702,6 +707,7 @@ LATER_ADDITIONS: dict[str, dict[str, Any]] = {
         "cold_reid": False,
         "vouch_others": 0,
         "gate_memory": False,
+        "probation_gate_memory": False,
         "update_gate_warm": False,
         "hold_blocked": False,
         "probation_head_frames": 0,

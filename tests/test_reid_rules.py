@@ -477,6 +477,47 @@ def test_the_drop_gate_remembers_only_the_last_ids_it_let_go() -> None:
     assert len(after.gated) == C.GATE_MEMORY
 
 
+@pytest.mark.parametrize(("probation", "remembered"), [(5, (7, 1)), (0, (7,))])
+def test_the_drop_gate_remembers_apart_the_ids_it_let_go_on_probation(probation, remembered) -> None:
+    # 1, the kept ID, is let go by the drop gate (a third strike, as above); on probation it joins probation_gated,
+    # trusted it leaves it (it was there from an earlier probation); 7, let go on probation before, stays
+    reid = CarpeId(ReidConfig())
+    state = warm_state(
+        1, var=np.full(4, 0.01), strikes=2, probation=probation, gated=(7, 1), probation_gated=(1, 7)
+    )
+    after, outcome = reid.step(state, *_crowd_frame(0.8, 3))
+    assert (outcome.event, after.gated, after.probation_gated) == ("drop", (7, 1), remembered)
+    back = ReidState.from_dict(after.to_dict())
+    assert back.probation_gated == remembered and back == after
+
+
+# 1 at head score 0.6, (0.6, 0.8, 0, 0): d = 5 |x - e2| = 5 sqrt(0.36 + 0.04) = 3.1623, above lambda_d = 2 and below
+# the clear-winner gate 2 * lambda_d = 4, and 0.447 of the others' 7.0711 (the ratio 0.7): the statistics' clear
+# winner, and the head sure of it (0.6, 0.5 over everyone), so adopted at once unless a rule says no.
+@pytest.mark.parametrize(
+    ("gated", "on_probation", "n_d", "others", "setting", "adopted"),
+    [
+        ((1,), (1,), 100, 3, True, False),  # let go on probation, lambda_d on its full memory: not taken back
+        ((1,), (1,), 100, 3, False, True),  # the setting off (sessions recorded before it)
+        ((1,), (1,), 99, 3, True, True),  # lambda_d from fewer distances than n_max: a young model's target is there
+        ((1,), (), 100, 3, True, True),  # let go when trusted
+        ((1,), (1,), 100, 4, True, True),  # four others, all farther, and the head sure: the frame vouches for it
+    ],
+)
+def test_an_id_the_drop_gate_let_go_on_probation_is_no_clear_winner(
+    gated, on_probation, n_d, others, setting, adopted
+) -> None:
+    reid = CarpeId(ReidConfig(probation_gate_memory=setting))
+    state = warm_state(None, var=np.full(4, 0.01), n_d=n_d, gated=gated, probation_gated=on_probation)
+    ids, boxes, vectors = _crowd_frame(0.6, others)
+    np.testing.assert_allclose(reid.distances(state, vectors), [3.1623] + [7.0711] * others, atol=1e-4)
+    after, outcome = reid.step(state, ids, boxes, vectors)
+    if adopted:
+        assert (outcome.target_id, outcome.event, after.probation) == (1, "reid", reid.config.probation_frames)
+    else:
+        assert (outcome.target_id, outcome.event, after.pending_id) == (None, "", None)
+
+
 def test_everyone_is_embedded_while_the_drop_gate_counts_against_the_kept_id() -> None:
     reid = CarpeId(ReidConfig())  # embed_others_every 5: others on frames where id + frame is a multiple of 5
     ids = np.array([1, 2, 3, 4])

@@ -115,6 +115,9 @@ class ReidState:
     # the last GATE_MEMORY IDs the drop gate let go, oldest first: the head alone takes one back only on a frame
     # that vouches for it (reid.gate_memory, `_propose`)
     gated: tuple[int, ...] = _field("ids", (), later=True)
+    # those of `gated` it let go while they were on probation, oldest first: not taken back by the statistics'
+    # clear winner either (reid.probation_gate_memory, `_statistical_choice`)
+    probation_gated: tuple[int, ...] = _field("ids", (), later=True)
 
     @property
     def blacklisted_ids(self) -> frozenset[int]:
@@ -497,7 +500,7 @@ class CarpeId:
             return self._reject(state, view, tracked), Identity(None, "none", "reject")
         if verdict.drop:
             if self.config.gate_memory and verdict.strikes >= self.config.drop_frames:  # the drop gate let it go
-                state = replace(state, gated=(*[t for t in state.gated if t != tracked], tracked)[-GATE_MEMORY:])
+                state = self._remember_gated(state, tracked)
             return self._drop(state), Identity(None, "none", "drop")
         state = replace(
             state,
@@ -509,6 +512,16 @@ class CarpeId:
         if verdict.doubt:  # held, not reported: the tracker may have handed the ID to someone else
             return state, Identity(None, "none", "doubt", holding=True)
         return state, Identity(tracked, "mot", "kept")
+
+    @staticmethod
+    def _remember_gated(state: ReidState, tracked: int) -> ReidState:
+        """gate_memory: the drop gate lets `tracked` go; it joins the newest end of `gated`, and of
+        `probation_gated` when it was on probation (else it leaves that memory: this time it had been trusted)."""
+        gated = (*[t for t in state.gated if t != tracked], tracked)[-GATE_MEMORY:]
+        on_probation = [t for t in state.probation_gated if t != tracked and t in gated]
+        if state.probation > 0:
+            on_probation.append(tracked)
+        return replace(state, gated=gated, probation_gated=tuple(on_probation))
 
     def _follow_face(self, state: ReidState, view: _FrameView, target: int) -> tuple[ReidState, Identity]:
         """The face names the target. If it contradicts the followed ID, what was learnt under that ID (its
@@ -712,7 +725,8 @@ class CarpeId:
             accepted = False  # not clearly better than the runner-up (1.0 = the paper)
         clear = math.isfinite(second) and best <= cfg.clear_winner_ratio * second
         if not accepted and cfg.clear_winner_gate > 0 and best < cfg.clear_winner_gate * state.lambda_d and clear:
-            accepted = True  # above lambda_d, but much nearer the model than everybody else (0 = the paper: never)
+            # above lambda_d, but much nearer the model than everybody else (0 = the paper: never)
+            accepted = best_id is not None and not self._failed_probation(state, view, best_id)
         if best_id is None or not accepted or view.head.below(best_id, cfg.head_accept):
             return None, False
         if (
@@ -722,6 +736,16 @@ class CarpeId:
         ):
             return None, False  # someone else in view, blacklisted or not, looks as much like the target to the head
         return best_id, self._head_sure(view, best_id)
+
+    def _failed_probation(self, state: ReidState, view: _FrameView, track_id: int) -> bool:
+        """probation_gate_memory: `track_id` is an ID the drop gate let go on probation (`probation_gated`), this
+        frame does not vouch for it (`_gated_now`), and lambda_d rests on its full memory (n_d = n_max). JPEG pets
+        3+11: a stranger adopted as the clear winner at 1.3-1.5 lambda_d, let go by the gate on probation and taken
+        back the same way at once, three times; TUD's young models (n_d about 20) put their target there."""
+        cfg = self.config
+        if not (cfg.probation_gate_memory and track_id in state.probation_gated and state.n_d >= cfg.n_max):
+            return False
+        return track_id in self._gated_now(state, view)
 
     def _cold_choice(self, view: _FrameView, blocked: frozenset[int] | set[int]) -> Proposal:
         """cold_reid, before the warm-up and before the head has a say: the nearest free track (ties: the lowest
