@@ -1176,7 +1176,9 @@ def report_matrix(args: argparse.Namespace, runs: list[CellRun], outcomes: list[
         print(f"  {name}, {', '.join(failed)}: {error}")
     print("\nsummary per cell: mean visible-correct %, wrong-person % of the frames reported")
     print(summary_table(summaries, markdown=True, label="cell"))
-    print("\nthe perception's bound per cell: mean % of visible frames with a track on the target (no decision can follow")
+    print(
+        "\nthe perception's bound per cell: mean % of visible frames with a track on the target (no decision can follow"
+    )
     print("the target in a frame without one), beside the mean visible-correct % followed")
     print(bound_table(summaries))
     worst = worst_cells(names, {run.cell.name: scored[run.cell.name] for run in runs if not run.cell.adapt})

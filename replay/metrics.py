@@ -204,7 +204,11 @@ def evaluate(
         if box is not None and not hit and others is not None:
             if any(iou(box, other) >= iou_threshold for other in others.get(t, ())):
                 counts["on_other"] += 1
-        if target is not None and tracks is not None and _tracked(target, tracks.get(t, ()), others_of(t), iou_threshold):
+        if (
+            target is not None
+            and tracks is not None
+            and _tracked(target, tracks.get(t, ()), others_of(t), iou_threshold)
+        ):
             counts["tracked"] += 1
         visible.append(target is not None)
         tp.append(hit)

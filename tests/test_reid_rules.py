@@ -482,9 +482,7 @@ def test_the_drop_gate_remembers_apart_the_ids_it_let_go_on_probation(probation,
     # 1, the kept ID, is let go by the drop gate (a third strike, as above); on probation it joins probation_gated,
     # trusted it leaves it (it was there from an earlier probation); 7, let go on probation before, stays
     reid = CarpeId(ReidConfig())
-    state = warm_state(
-        1, var=np.full(4, 0.01), strikes=2, probation=probation, gated=(7, 1), probation_gated=(1, 7)
-    )
+    state = warm_state(1, var=np.full(4, 0.01), strikes=2, probation=probation, gated=(7, 1), probation_gated=(1, 7))
     after, outcome = reid.step(state, *_crowd_frame(0.8, 3))
     assert (outcome.event, after.gated, after.probation_gated) == ("drop", (7, 1), remembered)
     back = ReidState.from_dict(after.to_dict())
