@@ -304,6 +304,10 @@ TABLE_ROWS: tuple[tuple[str, str, str], ...] = (
 )
 
 
+# rows shown only when a result knows them: the bound needs the tracks, which a decisions file or a run does not keep
+KNOWN_ONLY = frozenset({"tracked_visible_pct"})
+
+
 def format_cell(value: Any, fmt: str) -> str:
     if fmt == "len":
         return str(len(value))
@@ -314,7 +318,12 @@ def format_table(results: Mapping[str, EvalResult]) -> str:
     """A plain-text table, one column per named result (e.g. {"CARPE-ID": a, "MOT only": b})."""
     names = list(results)
     header = ["metric", *names]
-    rows = [[label, *(format_cell(getattr(results[n], field), fmt) for n in names)] for label, field, fmt in TABLE_ROWS]
+    shown = [
+        (label, field, fmt)
+        for label, field, fmt in TABLE_ROWS
+        if field not in KNOWN_ONLY or any(getattr(results[n], field) is not None for n in names)
+    ]
+    rows = [[label, *(format_cell(getattr(results[n], field), fmt) for n in names)] for label, field, fmt in shown]
     widths = [max(len(row[i]) for row in [header, *rows]) for i in range(len(header))]
 
     def line(cells: list[str]) -> str:

@@ -424,6 +424,12 @@ def test_tracked_visible_frames_by_hand():
     # (0, 0, 10, 10), which is on the target at IoU 1) changes nothing
     others = {0: [(5, 0, 15, 10)], 2: [(1, 0, 11, 10)]}
     assert evaluate(decisions, target, fps=1.0, num_frames=5, tracks=tracks, others=others).tracked_visible_pct == 25.0
+    # the report's row, only where some result knows it (a decisions file or a run keeps no tracks)
+    from replay.metrics import format_table
+
+    known, unknown = result, evaluate(decisions, target, fps=1.0, num_frames=5)
+    assert "a track on the target %" in format_table({"session": known, "file": unknown})
+    assert "a track on the target %" not in format_table({"file": unknown})
 
 
 def test_load_mot_others_excludes_the_target(tmp_path):
