@@ -503,6 +503,20 @@ def wrong_person_pct(result: EvalResult) -> float:
     return 100.0 * (result.wrong_on_other_person or 0) / result.reported_frames if result.reported_frames else 0.0
 
 
+def runs_on_others(result: EvalResult) -> str:
+    """The frames on another person in runs of consecutive frames, each with how it began: "391 reid" (adopted by
+    re-identification that frame, and not reported on him after it), "412-414 reid, kept" (kept after), "165 mot"."""
+    runs: list[list[tuple[int, str]]] = []
+    for frame, source in result.on_other_frames:
+        if runs and frame == runs[-1][-1][0] + 1:
+            runs[-1].append((frame, source))
+        else:
+            runs.append([(frame, source)])
+    return ", ".join(
+        f"{run[0][0]} {run[0][1]}" if len(run) == 1 else f"{run[0][0]}-{run[-1][0]} {run[0][1]}, kept" for run in runs
+    )
+
+
 def recovered_delays(result: EvalResult) -> list[float]:
     return [wait.frames / result.fps for wait in result.waits if wait.end is not None]
 
@@ -1185,6 +1199,16 @@ def report_matrix(args: argparse.Namespace, runs: list[CellRun], outcomes: list[
     if worst:
         print("\neach target's worst cell (cells with a bar)")
         print(worst_table(worst))
+    unsafe = [
+        f"  {run.cell.name}, {t.name} ({r.reported_frames} reported): {runs_on_others(r)}"
+        for run in runs
+        if not run.cell.adapt
+        for t, r in scored[run.cell.name]
+        if wrong_person_pct(r) >= 2
+    ]
+    if unsafe:
+        print("\nthe frames on another person of every target-cell at >= 2 % (the frame, and how each run began)")
+        print("\n".join(unsafe))
     found = matrix_checks([run.cell for run in runs], summaries, scored)
     print("\nchecks:")
     for verdict_text, what in found:

@@ -79,6 +79,9 @@ class EvalResult:
     # 100 * visible frames in which some track is on the target (see `evaluate`) / visible: about the most a
     # decision layer can follow from these tracks (only with `tracks`; None: not known)
     tracked_visible_pct: float | None = None
+    # the frames counted in wrong_on_other_person, each with the decision's source ("reid": adopted by
+    # re-identification that frame, "mot": a kept ID), in frame order
+    on_other_frames: tuple[tuple[int, str], ...] = ()
 
     def to_dict(self) -> dict[str, Any]:
         """JSON-ready: tuples become lists, waits become dicts."""
@@ -189,7 +192,8 @@ def evaluate(
     visible: list[bool] = []
     tp: list[bool] = []
     ids: list[int | None] = []
-    counts = dict(tp=0, tn=0, wrong_visible=0, wrong_absent=0, missed=0, on_other=0, tracked=0)
+    counts = dict(tp=0, tn=0, wrong_visible=0, wrong_absent=0, missed=0, tracked=0)
+    on_other: list[tuple[int, str]] = []
     for t in range(num_frames):
         record = by_frame.get(t)
         box = None if record is None else record["box"]
@@ -203,7 +207,7 @@ def evaluate(
             counts["tp" if hit else "wrong_visible"] += 1
         if box is not None and not hit and others is not None:
             if any(iou(box, other) >= iou_threshold for other in others.get(t, ())):
-                counts["on_other"] += 1
+                on_other.append((t, str(record["source"])))
         if (
             target is not None
             and tracks is not None
@@ -258,7 +262,7 @@ def evaluate(
         f1=_ratio(2 * tp_n, reported + visible_n),
         wrong_pct_of_reported=_ratio(wrong, reported, 100.0),
         wrong_pct_of_frames=_ratio(wrong, num_frames, 100.0),
-        wrong_on_other_person=None if others is None else counts["on_other"],
+        wrong_on_other_person=None if others is None else len(on_other),
         id_switches=id_switches,
         reidentifications=reidentifications,
         reid_delay_count=len(delays),
@@ -271,6 +275,7 @@ def evaluate(
         tracking_length_mean_s=sum(lengths) / len(lengths) if lengths else None,
         tracking_length_max_s=max(lengths) if lengths else None,
         tracked_visible_pct=None if tracks is None else _ratio(counts["tracked"], visible_n, 100.0),
+        on_other_frames=tuple(on_other),
     )
 
 

@@ -398,6 +398,7 @@ def test_wrong_frames_on_another_person_by_hand():
     result = evaluate(decisions, target, fps=1.0, num_frames=4, others=others)
     assert result.wrong == 3
     assert result.wrong_on_other_person == 2
+    assert result.on_other_frames == ((1, "reid"), (3, "mot"))  # which frames, and how each was decided
     assert evaluate(decisions, target, fps=1.0, num_frames=4).wrong_on_other_person is None
 
 
