@@ -117,6 +117,9 @@ VARIANTS: dict[str, list[str]] = {
     ],
     "  without the head's lead (a candidate merely ahead of a look-alike on the head is taken)": ["reid.head_lead=0"],
     "  without early re-identification (nobody before the warm-up but by a sure head)": ["reid.early_reid_updates=0"],
+    "  without the unreported first frame after a long absence (followed from the adoption)": [
+        "reid.long_away_frames=0"
+    ],
     "without confirm_frames=3": ["reid.confirm_frames=1"],
     "without update_gate": ["reid.update_gate=0"],
     "without drop_gate": ["reid.drop_gate=0"],

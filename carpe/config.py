@@ -426,6 +426,12 @@ class ReidConfig(_Checked):
     # agree where neither may speak alone yet. It waits confirm_frames, never confirmed at once, then probation
     # (0 = off: sessions recorded before it; nobody is re-identified before the warm-up but by a head that is sure).
     early_reid_updates: int = setting(6, "decision", COUNT)
+    # After the target has been away more than this many frames (ReidState.away), a re-identification confirmed
+    # at once is reported from its second frame: the adopted ID goes on probation unreported ("pending"), and is
+    # followed only if probation's first frame keeps it. A look-alike scoring sure on one frame long after the
+    # target left is undone before it is followed; a target back after so long waits one frame more (0 = off:
+    # sessions recorded before it). Frames, not seconds: at half the frame rate it is twice as long.
+    long_away_frames: int = setting(50, "decision", COUNT)
     # --- what gets embedded (the extractor is most of a frame's time) ---
     # While the target is kept in view with no candidate waiting, the others in view are embedded only every N
     # frames (track id + frame index divisible by N: their blacklist looks and the head's negatives come at that
@@ -713,6 +719,7 @@ LATER_ADDITIONS: dict[str, dict[str, Any]] = {
         "probation_head_frames": 0,
         "head_lead": 0.0,
         "early_reid_updates": 0,
+        "long_away_frames": 0,
     },
     "extractor": {"int8_recipe": "v3"},
     "record": {"embed_every_track": False},

@@ -181,6 +181,30 @@ def _adopted(reid: CarpeId, score: float = 0.9) -> ReidState:
     return state
 
 
+@pytest.mark.parametrize(
+    ("away", "frames", "held"),
+    [(51, 50, True), (50, 50, False), (500, 0, False)],  # away more than 50; exactly 50; the setting off
+)
+def test_after_a_long_absence_an_at_once_re_identification_is_reported_from_its_second_frame(
+    away, frames, held
+) -> None:
+    # 5 alone at head score 0.9, (0.9, sqrt(0.19), 0, 0): d = sqrt((0.81 + (0.4359 - 1)^2) / 4) = 0.5311 < lambda_d 2,
+    # and the head sure of it (alone): confirmed at once
+    reid = CarpeId(ReidConfig(long_away_frames=frames))
+    state = warm_state(None, away=away)
+    np.testing.assert_allclose(reid.distances(state, frame((5, 0.9, 0.0))[2]), [0.5311], atol=1e-4)
+    after, outcome = reid.step(state, *frame((5, 0.9, 0.0)))
+    assert after.tracked_id == 5 and after.probation == reid.config.probation_frames
+    if not held:
+        assert (outcome.target_id, outcome.event) == (5, "reid")
+        return
+    assert (outcome.target_id, outcome.event, after.pending_id) == (None, "pending", None)  # adopted, unreported
+    kept, outcome = reid.step(after, *frame((5, 0.9, 0.0)))  # probation's first frame keeps it: followed from here
+    assert (outcome.target_id, outcome.event, kept.probation) == (5, "kept", reid.config.probation_frames - 1)
+    rejected, outcome = reid.step(after, *frame((5, 0.3, 0.0)))  # or rejects it (0.3 < head_drop): never followed
+    assert (outcome.target_id, outcome.event, rejected.tracked_id) == (None, "reject", None)
+
+
 def test_a_re_identified_id_is_on_probation_and_nothing_is_learnt_from_it() -> None:
     reid = CarpeId(ReidConfig(confirm_frames=1, probation_frames=3))
     state = _adopted(reid)

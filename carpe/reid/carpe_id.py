@@ -659,10 +659,20 @@ class CarpeId:
         if adopted is not None:
             probation = cfg.probation_frames  # trusted only once the evidence has held (`_keep_verdict`)
             state = replace(state, tracked_id=adopted, tenure=state.tenure + 1, strikes=0, probation=probation)
+            if self._held_unreported(state, proposal):
+                return state, Identity(None, "none", "pending"), None
             return state, Identity(adopted, "reid", "reid"), proposal.distance
         if state.pending_id is not None and found.event != "reject":  # a rejection stays the frame's event
             found = Identity(None, found.source, "pending")
         return state, found, None
+
+    def _held_unreported(self, state: ReidState, proposal: Proposal) -> bool:
+        """long_away_frames: an adoption confirmed at once after the target has been away longer is not reported
+        on its first frame; probation's first frame decides. JPEG pets 17: after the target had left for good, gt 9
+        and gt 5 scored sure on single frames (the head 0.67-0.73, otherwise 0.02-0.45), 104-422 frames later, were
+        adopted at once and followed for that frame before probation rejected them on the next."""
+        frames = self.config.long_away_frames
+        return frames > 0 and proposal.instant and state.away > frames
 
     def _propose(
         self,
