@@ -946,7 +946,7 @@ def matrix_checks(
         (
             verdict(mean(delays), within_delay_bar),
             f"re-ID delay mean <= 0.5 s, pooled over the default-perception cells "
-            f"({', '.join(c.name for c in defaults) or 'none run'}): {cell(mean(delays), '.2f')}",
+            f"({', '.join(c.name for c in defaults) or 'none run'}): {cell(mean(delays), '.4f')} over {len(delays)} waits",
         )
     )
     return found
