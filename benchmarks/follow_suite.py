@@ -402,13 +402,10 @@ def _session(path: str) -> Session:
     return _SESSIONS[path]
 
 
-_TRACKS: dict[str, dict[int, list[Box]]] = {}  # per worker process: each session's track boxes, read once
-
-
+@lru_cache(maxsize=64)
 def _track_boxes(path: str) -> dict[int, list[Box]]:
-    if path not in _TRACKS:
-        _TRACKS[path] = _session(path).track_boxes()
-    return _TRACKS[path]
+    """A session's track boxes, read once per worker process (the perception's bound, `evaluate(tracks=)`)."""
+    return _session(path).track_boxes()
 
 
 @lru_cache(maxsize=64)
@@ -611,11 +608,12 @@ def scored_results(
 
 
 def summarise(scored: list[tuple[Target, EvalResult]], errors: list[str]) -> Summary:
-    def mean_of(keep: Callable[[Target], bool], field: str = "visible_correct_pct") -> float | None:
-        values = [getattr(r, field) for t, r in scored if keep(t)]
-        if field != "visible_correct_pct" and None in values:
-            return None  # not known for every target
-        return mean([value or 0.0 for value in values])
+    def mean_of(keep: Callable[[Target], bool]) -> float | None:
+        return mean([r.visible_correct_pct or 0.0 for t, r in scored if keep(t)])
+
+    def bound_of(keep: Callable[[Target], bool]) -> float | None:
+        values = [r.tracked_visible_pct for t, r in scored if keep(t)]
+        return None if None in values else mean(values)  # None: not known for every target
 
     results = [r for _, r in scored]
     reported = sum(r.reported_frames for r in results)
@@ -634,9 +632,9 @@ def summarise(scored: list[tuple[Target, EvalResult]], errors: list[str]) -> Sum
         unrecovered=sum(r.unrecovered_waits for r in results),
         f1_mean=mean([r.f1 or 0.0 for r in results]),
         errors=errors,
-        tracked_reentry=mean_of(lambda t: t.reentry, "tracked_visible_pct"),
-        tracked_tud=mean_of(lambda t: t.clip.key == "tud", "tracked_visible_pct"),
-        tracked_overall=mean_of(lambda t: True, "tracked_visible_pct"),
+        tracked_reentry=bound_of(lambda t: t.reentry),
+        tracked_tud=bound_of(lambda t: t.clip.key == "tud"),
+        tracked_overall=bound_of(lambda t: True),
     )
 
 

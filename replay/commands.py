@@ -9,7 +9,7 @@ import sys
 from collections.abc import Iterable, Mapping
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, NamedTuple
 
 import click
 
@@ -320,7 +320,7 @@ def target_ids_hint(gt_path: str, inputs: Iterable[str]) -> str:
 
     text = "--gt needs --target-ids: the gt ids of the target person (column 2 of the gt file, e.g. 1,19)"
     path = next(iter(inputs))
-    records, _, _ = read_scored(path, None, need_rate=False)
+    records = read_scored(path, None, need_rate=False).records
     first = next((record for record in records if record["box"] is not None), None)
     if first is None:
         return text
@@ -334,22 +334,31 @@ def target_ids_hint(gt_path: str, inputs: Iterable[str]) -> str:
     )
 
 
-def read_scored(path: str, fps: float | None, need_rate: bool = True) -> tuple[list[dict], float, dict | None]:
-    """(decision records, frame rate, the session's carpe.session metadata or None) of a decisions file or a
-    recorded session (.mcap)."""
+class Scored(NamedTuple):
+    """What `read_scored` reads: the decision records, the frame rate, the session's carpe.session metadata and the
+    opened session itself (both None for a decisions file)."""
+
+    records: list[dict]
+    rate: float
+    source: dict | None
+    session: Any = None
+
+
+def read_scored(path: str, fps: float | None, need_rate: bool = True) -> Scored:
+    """The decisions of a decisions file or of a recorded session (.mcap), with their frame rate."""
     from carpe.decisions_io import read_decisions
     from recorder.session import Session
 
     if path.lower().endswith(".mcap"):
         session = Session(path)
-        return session.decision_records(), fps or session.fps, dict(session.session)
+        return Scored(session.decision_records(), fps or session.fps, dict(session.session), session)
     try:
         records = read_decisions(path)
     except UnicodeDecodeError:
         raise InputError(f"{path}: not a decisions file (not text: a JSON object per line)") from None
     if not records:
-        return records, 0.0, None
-    return records, fps or (_fps_from_stamps(records) if need_rate else 0.0), None
+        return Scored(records, 0.0, None)
+    return Scored(records, fps or (_fps_from_stamps(records) if need_rate else 0.0), None)
 
 
 @click.command("eval")
@@ -368,7 +377,6 @@ def read_scored(path: str, fps: float | None, need_rate: bool = True) -> tuple[l
 @one_line_errors
 def eval_(decisions, gt_path, target_ids, gt_boxes, fps, force, as_json):
     """Score decision files or recorded sessions (.mcap) against ground truth, side by side."""
-    from recorder.session import Session
     from replay.metrics import evaluate, format_table
 
     if gt_path and not gt_boxes and not comma_integers(target_ids, "--target-ids"):
@@ -378,12 +386,12 @@ def eval_(decisions, gt_path, target_ids, gt_boxes, fps, force, as_json):
         raise UsageError("give --gt with --target-ids, or --gt-boxes")
     results = {}
     for path, name in zip(decisions, _names(decisions), strict=True):
-        records, rate, source = read_scored(path, fps)
+        records, rate, source, session = read_scored(path, fps)
         if not records:
             raise InputError(f"{path}: no decision in it: nothing to score")
         if not force:
             check_belongs(gt, records, source, path)
-        tracks = Session(path).track_boxes() if path.lower().endswith(".mcap") else None
+        tracks = None if session is None else session.track_boxes()  # a session knows the tracks it decided among
         results[name] = evaluate(records, gt.boxes, rate, len(records), others=gt.others, tracks=tracks)
     if as_json:
         click.echo(json.dumps({name: result.to_dict() for name, result in results.items()}, indent=2))

@@ -186,9 +186,6 @@ def evaluate(
     if beyond:
         raise InputError(f"evaluate: decisions for frames {sorted(beyond)[:5]} lie beyond num_frames={num_frames}")
 
-    def others_of(frame: int) -> Sequence[Sequence[float]]:
-        return () if others is None else others.get(frame, ())
-
     visible: list[bool] = []
     tp: list[bool] = []
     ids: list[int | None] = []
@@ -205,13 +202,13 @@ def evaluate(
             counts["missed"] += 1
         else:
             counts["tp" if hit else "wrong_visible"] += 1
-        if box is not None and not hit and others is not None:
-            if any(iou(box, other) >= iou_threshold for other in others.get(t, ())):
-                on_other.append((t, str(record["source"])))
+        everybody_else = () if others is None else others.get(t, ())
+        if box is not None and not hit and any(iou(box, other) >= iou_threshold for other in everybody_else):
+            on_other.append((t, str(record["source"])))
         if (
             target is not None
             and tracks is not None
-            and _tracked(target, tracks.get(t, ()), others_of(t), iou_threshold)
+            and _tracked(target, tracks.get(t, ()), everybody_else, iou_threshold)
         ):
             counts["tracked"] += 1
         visible.append(target is not None)

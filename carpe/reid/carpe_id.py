@@ -748,14 +748,15 @@ class CarpeId:
         return best_id, self._head_sure(view, best_id)
 
     def _failed_probation(self, state: ReidState, view: _FrameView, track_id: int) -> bool:
-        """probation_gate_memory: `track_id` is an ID the drop gate let go on probation (`probation_gated`), this
-        frame does not vouch for it (`_gated_now`), and lambda_d rests on its full memory (n_d = n_max). JPEG pets
-        3+11: a stranger adopted as the clear winner at 1.3-1.5 lambda_d, let go by the gate on probation and taken
-        back the same way at once, three times; TUD's young models (n_d about 20) put their target there."""
+        """probation_gate_memory: `track_id`, in view, is an ID the drop gate let go on probation (`probation_gated`,
+        a part of `gated`), this frame does not vouch for it (`_vouched`), and lambda_d rests on its full memory
+        (n_d = n_max). JPEG pets 3+11: a stranger adopted as the clear winner at 1.3-1.5 lambda_d, let go by the gate
+        on probation and taken back the same way at once, three times; TUD's young models (n_d about 20) put their
+        target there."""
         cfg = self.config
         if not (cfg.probation_gate_memory and track_id in state.probation_gated and state.n_d >= cfg.n_max):
             return False
-        return track_id in self._gated_now(state, view)
+        return not self._vouched(view, track_id)
 
     def _cold_choice(self, view: _FrameView, blocked: frozenset[int] | set[int]) -> Proposal:
         """cold_reid, before the warm-up and before the head has a say: the nearest free track (ties: the lowest
