@@ -120,6 +120,15 @@ VARIANTS: dict[str, list[str]] = {
     "  without the unreported first frame after a long absence (followed from the adoption)": [
         "reid.long_away_frames=0"
     ],
+    "  without the leader (a track first on both models for 10 frames, blacklisted or above lambda_d)": [
+        "reid.leader_frames=0"
+    ],
+    "  without rejected IDs staying blocked (the head may un-block an ID rejected on probation)": [
+        "reid.rejected_stay_blocked=false"
+    ],
+    "  without embedding the blacklisted while the target is missing (every 5th frame)": [
+        "reid.embed_blacklisted=false"
+    ],
     "without confirm_frames=3": ["reid.confirm_frames=1"],
     "without update_gate": ["reid.update_gate=0"],
     "without drop_gate": ["reid.drop_gate=0"],

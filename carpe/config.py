@@ -432,12 +432,31 @@ class ReidConfig(_Checked):
     # target left is undone before it is followed; a target back after so long waits one frame more (0 = off:
     # sessions recorded before it). Frames, not seconds: at half the frame rate it is twice as long.
     long_away_frames: int = setting(50, "decision", COUNT)
+    # While the target is missing, a track that both models put first for this many frames in a row is adopted,
+    # blacklisted or not, and above lambda_d up to clear_winner_gate times it: the statistics' nearest of everyone in
+    # view (one other at least), nearer than leader_ratio times the runner-up, and the head's first choice by
+    # leader_margin above head_accept. Evidence held over time where no single frame is clear enough: the target
+    # under an ID that a tracker swap or a wrong rejection blacklisted, or with a look the statistical model has
+    # not learnt (it learns nothing on probation). It goes on probation as any re-identification (0 = off: sessions
+    # recorded before it). Chosen once, not swept; the README gives the suite with other values.
+    leader_frames: int = setting(10, "decision", COUNT)
+    leader_ratio: float = setting(0.9, "decision", Number(0.0, 1.0, low_open=True))
+    leader_margin: float = setting(0.2, "decision", NON_NEGATIVE)
+    # An ID rejected on probation is never un-blocked by the head (head_unblocks): it was tried and failed, and
+    # the head's sure frames are what adopted it. Only leading both models for leader_frames frames takes it back
+    # (False: sessions recorded before it).
+    rejected_stay_blocked: bool = setting(True, "decision", FLAG)
     # --- what gets embedded (the extractor is most of a frame's time) ---
     # While the target is kept in view with no candidate waiting, the others in view are embedded only every N
     # frames (track id + frame index divisible by N: their blacklist looks and the head's negatives come at that
     # rate); whenever the target is missing or re-identification is under way, every track is. 0 = every track
     # every frame (the paper). Sessions record which tracks were embedded.
     embed_others_every: int = setting(5, "decision", COUNT)
+    # While the target is missing, the blacklisted tracks are embedded every frame too: any of them may be the
+    # target (a tracker swap hands a distractor's ID to it), and a candidate is compared with everyone in view
+    # (False: every embed_others_every frames, which is when one could show it no longer holds its distractor:
+    # sessions recorded before it).
+    embed_blacklisted: bool = setting(True, "decision", FLAG)
     # Each embedding rounded to int8 codes times a power of two before anything decides on it
     # (carpe/perception/compact.py): what a recording stores exactly, in a quarter of float32's bytes. Rounding is
     # idempotent, so a replay of a session recorded without it rounds the recorded vectors and decides as a live
@@ -720,6 +739,9 @@ LATER_ADDITIONS: dict[str, dict[str, Any]] = {
         "head_lead": 0.0,
         "early_reid_updates": 0,
         "long_away_frames": 0,
+        "leader_frames": 0,
+        "rejected_stay_blocked": False,
+        "embed_blacklisted": False,
     },
     "extractor": {"int8_recipe": "v3"},
     "record": {"embed_every_track": False},

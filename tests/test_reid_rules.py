@@ -134,17 +134,25 @@ def test_no_function_of_the_decision_layer_is_longer_than_60_lines() -> None:
 
 
 def test_a_waiting_candidate_is_compared_with_everyone_in_view() -> None:
-    reid = CarpeId(ReidConfig(embed_others_every=5))
+    reid = CarpeId(ReidConfig(embed_others_every=5, embed_blacklisted=False))
     # 2 is blacklisted; with no candidate waiting it is embedded 1 frame in 5 ((id + frame) % 5 == 0: frame 3)
     state = warm_state(None, blacklist=((2, 0),), blacklist_looks=(scored(0.9),))
     ids = np.array([2, 5], dtype=np.int64)
     assert reid.needs(state, ids, 0).tolist() == [False, True] and reid.needs(state, ids, 3).tolist() == [True, True]
     waiting = replace(state, pending_id=5, pending_count=1)
     assert reid.needs(waiting, ids, 0).tolist() == [True, True]  # everyone, while 5 waits
-    assert CarpeId(ReidConfig(embed_others_every=5, compare_everyone=False)).needs(waiting, ids, 0).tolist() == [
-        False,
-        True,
-    ]
+    old = ReidConfig(embed_others_every=5, compare_everyone=False, embed_blacklisted=False)
+    assert CarpeId(old).needs(waiting, ids, 0).tolist() == [False, True]
+
+
+def test_while_the_target_is_missing_the_blacklisted_are_embedded_every_frame() -> None:
+    reid = CarpeId(ReidConfig(embed_others_every=5))
+    state = warm_state(None, blacklist=((2, 0),), blacklist_looks=(scored(0.9),))
+    ids = np.array([2, 5], dtype=np.int64)
+    assert reid.needs(state, ids, 0).tolist() == [True, True]  # nobody followed: 2 may be the target
+    assert reid.needs(replace(state, tracked_id=9), ids, 0).tolist() == [True, True]  # followed, not in view
+    kept = replace(state, tracked_id=5)
+    assert reid.needs(kept, ids, 1).tolist() == [False, True]  # kept in view: the others 1 frame in 5
 
 
 @pytest.mark.parametrize(("lead", "pending"), [(0.05, None), (0.0, 5)])
@@ -560,3 +568,86 @@ def test_the_update_gate_is_armed_after_the_warm_up(updates, warm_gate, learnt) 
     after, outcome = reid.step(state, *_crowd_frame(0.8, 0))
     assert outcome.target_id == 1 and outcome.distance == pytest.approx(4.4721, abs=1e-4)
     assert after.updates == updates + (1 if learnt else 0)
+
+
+# A leader above lambda_d at sigma 0.1 around mu = e2 (d(x) = sqrt(sum(((x - e2) / 0.1)^2) / 4)): LEADER =
+# (0.7, sqrt(0.51), 0, 0), the head's 0.7, d = sqrt((7^2 + 2.8586^2) / 4) = sqrt(57.1714 / 4) = 3.7806: above
+# lambda_d 2, below clear_winner_gate * lambda_d = 4; beside FAR (d 7.0711, the head's 0.1): nearer than
+# 0.9 * 7.0711 and 0.6 ahead on the head.
+LEADER = np.array([0.7, np.sqrt(0.51), 0.0, 0.0])
+
+
+def _leader_frame(rival: float = 0.1) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Track 5 at LEADER beside track 2 at FAR, whose head score is `rival` (its first coordinate)."""
+    far = np.array([rival, 0.0, np.sqrt(1.0 - rival**2), 0.0])
+    return np.array([2, 5], dtype=np.int64), np.array([[100.0, 0, 110, 30], [0.0, 0, 10, 30]]), np.stack([far, LEADER])
+
+
+def test_a_track_leading_both_models_for_leader_frames_frames_is_adopted_blacklisted_and_above_lambda() -> None:
+    reid = CarpeId(ReidConfig(compact_embeddings=False))
+    # 5 is blacklisted with the look it shows (blocked: cosine 1 >= blacklist_min_cos) and above lambda_d, so
+    # the head cannot un-block it: no other rule may take it
+    state = warm_state(None, var=np.full(4, 0.01), blacklist=((5, 0),), blacklist_looks=(LEADER,))
+    view = reid._view(state, *_leader_frame())
+    assert view.dists.tolist() == pytest.approx([7.0711, 3.7806], abs=1e-4) and reid._leader(state, view) == 5
+    counts = []
+    for _ in range(9):
+        state, outcome = reid.step(state, *_leader_frame())
+        assert outcome.target_id is None
+        counts.append(state.leader_count)
+    assert counts == list(range(1, 10)) and state.leader_id == 5
+    state, outcome = reid.step(state, *_leader_frame())
+    assert (outcome.target_id, outcome.source, outcome.event) == (5, "reid", "reid")
+    assert state.tracked_id == 5 and state.probation == 10 and state.blacklisted_ids == frozenset()
+    assert (state.leader_id, state.leader_count) == (None, 0)
+    # off (sessions recorded before it): never
+    old = CarpeId(ReidConfig(compact_embeddings=False, leader_frames=0))
+    state = warm_state(None, var=np.full(4, 0.01), blacklist=((5, 0),), blacklist_looks=(LEADER,))
+    for _ in range(12):
+        state, outcome = old.step(state, *_leader_frame())
+        assert outcome.target_id is None and state.leader_count == 0
+
+
+@pytest.mark.parametrize(("rival", "leads"), [(0.45, True), (0.55, False)])
+def test_the_leader_must_lead_the_head_by_leader_margin(rival, leads) -> None:
+    # 0.7 - 0.45 = 0.25 >= 0.2; 0.7 - 0.55 = 0.15 < 0.2: the count starts again
+    reid = CarpeId(ReidConfig(compact_embeddings=False))
+    state = warm_state(None, var=np.full(4, 0.01), leader_id=5, leader_count=4)
+    view = reid._view(state, *_leader_frame(rival))
+    state, adopted = reid._count_leader(state, view)
+    assert adopted is None and (state.leader_id, state.leader_count) == ((5, 5) if leads else (None, 0))
+
+
+def test_a_leader_another_enrolled_face_is_on_is_none_and_the_count_ends_when_the_target_is_back() -> None:
+    reid = CarpeId(ReidConfig(compact_embeddings=False))
+    state = warm_state(None, var=np.full(4, 0.01), leader_id=5, leader_count=9)
+    view = reid._view(state, *_leader_frame())
+    assert reid._count_leader(state, view, faced=(5,)) == (replace(state, leader_id=None, leader_count=0), None)
+    kept = replace(state, tracked_id=5)  # the target back under its ID (one drop-gate strike): the count ends
+    after, outcome = reid.step(kept, *_leader_frame())
+    assert (outcome.target_id, outcome.event, after.strikes) == (5, "kept", 1)
+    assert (after.leader_id, after.leader_count) == (None, 0)
+
+
+def test_an_id_rejected_on_probation_stays_blocked_to_the_head() -> None:
+    # as in test_a_blacklisted_id_the_head_unblocks_waits_confirm_frames, but 2 was rejected on probation: the
+    # head's sure frames (d 0.53 < lambda_d, 0.9 alone) do not un-block it; alone in view, it leads nobody either
+    reid = CarpeId(ReidConfig(probation_frames=0))
+    state = warm_state(None, blacklist=((2, 0),), blacklist_looks=(scored(0.9),), rejected=(2,))
+    for _ in range(12):
+        state, outcome = reid.step(state, *frame((2, 0.9, 0.0)))
+        assert outcome.target_id is None and outcome.event != "pending"
+    old = CarpeId(ReidConfig(probation_frames=0, rejected_stay_blocked=False))
+    state = warm_state(None, blacklist=((2, 0),), blacklist_looks=(scored(0.9),), rejected=(2,))
+    assert old.step(state, *frame((2, 0.9, 0.0)))[1].event == "pending"  # un-blocked: it waits confirm_frames
+
+
+def test_a_rejection_is_remembered_while_the_id_is_on_the_blacklist() -> None:
+    reid = CarpeId(ReidConfig(probation_frames=10))
+    state = _adopted(CarpeId(ReidConfig(confirm_frames=1, probation_frames=10)), 0.7)
+    after, outcome = reid.step(state, *frame((5, 0.7, 0.0), (8, 0.8, 100.0)))  # 8 outscores 5 on probation
+    assert outcome.event == "reject" and after.rejected == (5,) and after.blacklisted_ids == frozenset({5})
+    assert CarpeId._unblacklist(after, 5).rejected == ()  # off the blacklist (a face, the leader): forgotten
+    assert ReidState.from_dict(after.to_dict()) == after and ReidState.from_dict(after.to_dict()).rejected == (5,)
+    old = CarpeId(ReidConfig(probation_frames=10, rejected_stay_blocked=False))
+    assert old.step(state, *frame((5, 0.7, 0.0), (8, 0.8, 100.0)))[0].rejected == ()

@@ -118,6 +118,13 @@ class ReidState:
     # those of `gated` it let go while they were on probation, oldest first: not taken back by the statistics'
     # clear winner either (reid.probation_gate_memory, `_statistical_choice`)
     probation_gated: tuple[int, ...] = _field("ids", (), later=True)
+    # the track both models have put first in every frame since the target went missing, and for how many frames
+    # in a row (reid.leader_frames, `_count_leader`)
+    leader_id: int | None = _field("optional_int", None, later=True)
+    leader_count: int = _field("int", 0, later=True)
+    # the blacklisted IDs that were rejected on probation, by id: the head never un-blocks them
+    # (reid.rejected_stay_blocked, `_blocked_candidates`); always a part of the blacklist
+    rejected: tuple[int, ...] = _field("ids", (), later=True)
 
     @property
     def blacklisted_ids(self) -> frozenset[int]:
@@ -193,10 +200,12 @@ def _entries(state: ReidState) -> _Entries:
 
 
 def _with_entries(state: ReidState, entries: _Entries) -> ReidState:
-    """`state` with this blacklist, by id (the order every snapshot and replay keeps)."""
+    """`state` with this blacklist, by id (the order every snapshot and replay keeps); `rejected` keeps the IDs
+    still on it."""
     ordered = sorted(entries.items())
     return replace(
         state,
+        rejected=tuple(track_id for track_id in state.rejected if track_id in entries),
         blacklist=tuple((track_id, tenure) for track_id, (tenure, _, _) in ordered),
         blacklist_looks=tuple(look for _, (_, look, _) in ordered),
         blacklist_unseen=tuple(unseen for _, (_, _, unseen) in ordered),
@@ -382,10 +391,11 @@ class CarpeId:
         compared with everyone in view before it is adopted); with vouch_others, every track while the drop gate
         counts against the kept ID (strikes > 0), so that a frame may vouch for it (`_vouched`). While the target
         is kept in view with no candidate waiting and nothing against it: the
-        target, the track a recognised target face is on, and each other track every N frames. Otherwise every
-        candidate (each track not blacklisted) every frame, and the blacklisted ones every N frames, which is
-        when a blacklisted ID can show that it no longer holds its distractor. "MOT only" (enabled = False)
-        never re-identifies: it needs the kept track alone."""
+        target, the track a recognised target face is on, and each other track every N frames. While the target is
+        missing, every track (with embed_blacklisted; without it, the blacklisted ones every N frames, which is
+        when a blacklisted ID can show that it no longer holds its distractor). Otherwise every candidate (each
+        track not blacklisted) every frame. "MOT only" (enabled = False) never re-identifies: it needs the kept
+        track alone."""
         every = self.config.embed_others_every
         tracked = state.tracked_id
         if not self.config.enabled:
@@ -397,6 +407,8 @@ class CarpeId:
         kept_in_view = bool(np.any(ids == tracked))
         if state.strikes > 0 and self.config.vouch_others > 0 and kept_in_view:
             return np.ones(len(ids), dtype=bool)  # the drop gate counts against the kept ID: everyone may vouch
+        if self.config.embed_blacklisted and (tracked is None or not kept_in_view):
+            return np.ones(len(ids), dtype=bool)  # the target is missing: everyone may be it, blacklisted or not
         mask = (ids + frame_index) % every == 0
         if tracked is None or state.pending_id is not None or not kept_in_view:
             mask |= ~np.isin(ids, list(state.blacklisted_ids))
@@ -432,8 +444,14 @@ class CarpeId:
         blocked = blocking.blocked
         min_dist: float | None = None
         if found.target is None and not found.holding:
-            excluded = blocked | set(faces.other_tracks)
-            state, found, min_dist = self._reacquire(state, view, excluded, found, blocking.unblocked)
+            state, leader = self._count_leader(state, view, faces.other_tracks)
+            if leader is not None:
+                state, found, min_dist = self._adopt_leader(state, view, leader)
+            else:
+                excluded = blocked | set(faces.other_tracks)
+                state, found, min_dist = self._reacquire(state, view, excluded, found, blocking.unblocked)
+        elif state.leader_id is not None:  # the target is back: the count starts again at its next absence
+            state = replace(state, leader_id=None, leader_count=0)
         distance = None
         if found.target is not None and state.mu is not None:
             distance = float(view.dists[view.row[found.target]])
@@ -618,16 +636,21 @@ class CarpeId:
         """The blacklisted IDs that may not be re-identified this frame (after rules 1-2, which may have changed
         the blacklist): those still showing their distractor's look (`_blocked`), except, with head_unblocks,
         one both models call the target (below lambda_d, the head sure): a tracker that hands a distractor's ID
-        to the target between look-alikes can fool the look check. Those are returned apart (`unblocked`)."""
+        to the target between look-alikes can fool the look check. Those are returned apart (`unblocked`). With
+        rejected_stay_blocked, an ID rejected on probation is not un-blocked so: the head's sure frames adopted
+        it, and JPEG pets 17's look-alike was taken back that way 48 frames after his rejection."""
         cfg = self.config
         blocked = self._blocked(state, view.ids, view.units)
         if not (blocked and view.head.has_say and cfg.head_unblocks and self._warm(state)):
             return Blocking(blocked)
         assert state.lambda_d is not None
+        rejected = frozenset(state.rejected) if cfg.rejected_stay_blocked else frozenset()
         still = frozenset(
             t
             for t in blocked
-            if t not in view.row or not (view.dists[view.row[t]] < state.lambda_d and self._head_sure(view, t))
+            if t not in view.row
+            or t in rejected
+            or not (view.dists[view.row[t]] < state.lambda_d and self._head_sure(view, t))
         )
         return Blocking(still, blocked - still)
 
@@ -665,6 +688,49 @@ class CarpeId:
         if state.pending_id is not None and found.event != "reject":  # a rejection stays the frame's event
             found = Identity(None, found.source, "pending")
         return state, found, None
+
+    def _count_leader(
+        self, state: ReidState, view: _FrameView, faced: frozenset[int] | set[int] | tuple[int, ...] = ()
+    ) -> tuple[ReidState, int | None]:
+        """leader_frames: the frames in a row the same track has led both models while the target is missing
+        (`_leader`; a track another enrolled face is on never leads). Returns the state with the count, and the
+        leader once it has led leader_frames frames (else None)."""
+        cfg = self.config
+        leader = self._leader(state, view) if cfg.enabled and cfg.leader_frames > 0 else None
+        if leader is not None and leader in faced:
+            leader = None
+        count = state.leader_count + 1 if leader is not None and leader == state.leader_id else int(leader is not None)
+        state = replace(state, leader_id=leader, leader_count=count)
+        return state, leader if leader is not None and count >= cfg.leader_frames else None
+
+    def _leader(self, state: ReidState, view: _FrameView) -> int | None:
+        """This frame's leader of both models, blacklisted or not (after the warm-up, with the head's say): the
+        statistics' nearest of everyone in view (one other at least), below clear_winner_gate * lambda_d and nearer
+        than leader_ratio times the runner-up, and the head's first choice, >= head_accept and leader_margin above
+        everybody else."""
+        cfg = self.config
+        if not (self._warm(state) and view.head.has_say and len(view.ids) > 1):
+            return None
+        assert state.lambda_d is not None
+        best_id, best, second = _nearest(view, frozenset())
+        if best_id is None or not best < cfg.clear_winner_gate * state.lambda_d or best > cfg.leader_ratio * second:
+            return None
+        return best_id if view.head.sure(best_id, cfg.head_accept, cfg.leader_margin) else None
+
+    def _adopt_leader(self, state: ReidState, view: _FrameView, leader: int) -> tuple[ReidState, Identity, float]:
+        """The leader of leader_frames frames is re-identified: off the blacklist (and the rejected), on probation."""
+        state = replace(
+            self._unblacklist(state, leader),
+            tracked_id=leader,
+            tenure=state.tenure + 1,
+            strikes=0,
+            probation=self.config.probation_frames,
+            pending_id=None,
+            pending_count=0,
+            leader_id=None,
+            leader_count=0,
+        )
+        return state, Identity(leader, "reid", "reid"), float(view.dists[view.row[leader]])
 
     def _held_unreported(self, state: ReidState, proposal: Proposal) -> bool:
         """long_away_frames: an adoption confirmed at once after the target has been away longer is not reported
@@ -1039,8 +1105,12 @@ class CarpeId:
 
     def _reject(self, state: ReidState, view: _FrameView, tracked: int) -> ReidState:
         """A re-identified ID failed its probation: let go, and blacklisted with the look it shows now, so that
-        only the head's un-blocking (both models sure of it) can take it again."""
-        return _let_go(self._new_tenure(state, view.vectors[view.row[tracked]]))
+        only the head's un-blocking (both models sure of it) can take it again, or, with rejected_stay_blocked,
+        only leading both models for leader_frames frames (`_count_leader`)."""
+        state = self._new_tenure(state, view.vectors[view.row[tracked]])
+        if self.config.rejected_stay_blocked:
+            state = replace(state, rejected=tuple(sorted({*state.rejected, tracked})))
+        return _let_go(state)
 
     def _drop(self, state: ReidState) -> ReidState:
         """The kept ID no longer looks like the target: let it go and re-identify.
