@@ -35,14 +35,16 @@ def test_the_kept_target_alone_and_each_other_every_n_frames() -> None:
     assert _mask(kept, 1, embed_others_every=1) == IDS.tolist()
 
 
-def test_every_candidate_while_the_target_is_missing_and_the_blacklisted_every_n_frames() -> None:
+def test_everyone_while_the_target_is_missing_and_before_embed_blacklisted_the_blacklisted_every_n_frames() -> None:
     nobody = ReidState()
     assert _mask(nobody, 1) == IDS.tolist()  # nobody followed, nobody blacklisted: all are candidates
     blacklisted = ReidState(blacklist=((3, 0), (7, 0)), blacklist_looks=(np.ones(2), np.ones(2)))
-    assert _mask(blacklisted, 1) == [2, 5, 10]  # 3 + 1 and 7 + 1 are not due
-    assert _mask(blacklisted, 3) == [2, 5, 7, 10]  # 7 + 3 is due
+    assert _mask(blacklisted, 1) == IDS.tolist()  # missing: the blacklisted too, every frame (one may be the target)
+    assert _mask(blacklisted, 1, embed_blacklisted=False) == [2, 5, 10]  # older sessions: 3 + 1, 7 + 1 not due
+    assert _mask(blacklisted, 3, embed_blacklisted=False) == [2, 5, 7, 10]  # 7 + 3 is due
     lost = ReidState(tracked_id=4, blacklist=((3, 0),), blacklist_looks=(np.ones(2),))
-    assert _mask(lost, 1) == [2, 5, 7, 10]  # the kept ID is not in view
+    assert _mask(lost, 1, embed_blacklisted=False) == [2, 5, 7, 10]  # the kept ID is not in view
+    assert _mask(lost, 1) == IDS.tolist()
     waiting = ReidState(tracked_id=5, pending_id=3, pending_count=1, blacklist=((3, 0),), blacklist_looks=(np.ones(2),))
     assert _mask(waiting, 1) == IDS.tolist()  # a candidate waits: re-identification is under way; 3 is it
     assert _mask(ReidState(tracked_id=5), 1, embed_others_every=0) == IDS.tolist()  # the paper
