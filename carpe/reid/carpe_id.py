@@ -7,7 +7,8 @@ snapshotted, logged, restored and compared; replaying the same inputs gives the 
 Precedence of identity evidence, highest first (see README, "Face and appearance disagree"):
   1. a recognised target face inside a person box (eqs. 5-8 of Kuroiwa et al.),
   2. the stored MOT ID of the target (Algorithm 1, lines 9-11),
-  3. CARPE-ID re-identification: the non-blacklisted track nearest to the target model, below lambda_d.
+  3. CARPE-ID re-identification: the non-blacklisted track nearest to the target model, below lambda_d;
+     or, blacklisted or not, the track both models have put first for reid.leader_frames frames in a row.
 
 The learned head (`carpe.reid.head`, `ReidState.head`) has a say in 2 and 3: it lets go of a kept ID it
 scores low, vetoes candidates it scores low, confirms at once what both models are sure of, and alone
@@ -433,8 +434,9 @@ class CarpeId:
     ) -> tuple[ReidState, ReidOutcome]:
         """One frame of Algorithm 1. `ids` ascending (Tracks order); `vectors[i]` belongs to `ids[i]`.
 
-        The rules, in order: who is the target by face or by the kept ID (`_identify`), else whom
-        re-identification adopts (`_reacquire`), then what this frame teaches (`_learn_from`)."""
+        The rules, in order: who is the target by face or by the kept ID (`_identify`), else the track that has
+        led both models for leader_frames frames (`_count_leader`), else whom re-identification adopts
+        (`_reacquire`), then what this frame teaches (`_learn_from`)."""
         if self.config.compact_embeddings:  # idempotent: rows the pipeline rounded stay as they are
             vectors = compact.round_rows(vectors)
         view = self._view(state, ids, boxes, vectors)
@@ -699,6 +701,8 @@ class CarpeId:
         leader = self._leader(state, view) if cfg.enabled and cfg.leader_frames > 0 else None
         if leader is not None and leader in faced:
             leader = None
+        if leader is None and state.leader_id is None:  # the usual frame: nobody leads, nobody did
+            return state, None
         count = state.leader_count + 1 if leader is not None and leader == state.leader_id else int(leader is not None)
         state = replace(state, leader_id=leader, leader_count=count)
         return state, leader if leader is not None and count >= cfg.leader_frames else None
