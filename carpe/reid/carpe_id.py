@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+from collections.abc import Collection
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -682,8 +683,7 @@ class CarpeId:
         proposal = self._cold_choice(view, blocked) if cold else self._propose(state, view, blocked, warm, unblocked)
         state, adopted = self._confirm(state, view, blocked, proposal)
         if adopted is not None:
-            probation = cfg.probation_frames  # trusted only once the evidence has held (`_keep_verdict`)
-            state = replace(state, tracked_id=adopted, tenure=state.tenure + 1, strikes=0, probation=probation)
+            state = self._adopt(state, adopted)
             if self._held_unreported(state, proposal):
                 return state, Identity(None, "none", "pending"), None
             return state, Identity(adopted, "reid", "reid"), proposal.distance
@@ -691,8 +691,15 @@ class CarpeId:
             found = Identity(None, found.source, "pending")
         return state, found, None
 
+    def _adopt(self, state: ReidState, track_id: int) -> ReidState:
+        """`track_id` re-identified: a new tenure, on probation (trusted only once the evidence has held,
+        `_keep_verdict`)."""
+        return replace(
+            state, tracked_id=track_id, tenure=state.tenure + 1, strikes=0, probation=self.config.probation_frames
+        )
+
     def _count_leader(
-        self, state: ReidState, view: _FrameView, faced: frozenset[int] | set[int] | tuple[int, ...] = ()
+        self, state: ReidState, view: _FrameView, faced: Collection[int] = ()
     ) -> tuple[ReidState, int | None]:
         """leader_frames: the frames in a row the same track has led both models while the target is missing
         (`_leader`; a track another enrolled face is on never leads). Returns the state with the count, and the
@@ -724,11 +731,7 @@ class CarpeId:
     def _adopt_leader(self, state: ReidState, view: _FrameView, leader: int) -> tuple[ReidState, Identity, float]:
         """The leader of leader_frames frames is re-identified: off the blacklist (and the rejected), on probation."""
         state = replace(
-            self._unblacklist(state, leader),
-            tracked_id=leader,
-            tenure=state.tenure + 1,
-            strikes=0,
-            probation=self.config.probation_frames,
+            self._adopt(self._unblacklist(state, leader), leader),
             pending_id=None,
             pending_count=0,
             leader_id=None,
