@@ -129,6 +129,9 @@ VARIANTS: dict[str, list[str]] = {
     "  without embedding the blacklisted while the target is missing (every 5th frame)": [
         "reid.embed_blacklisted=false"
     ],
+    "  without known others (a track the head scored low for 30 frames untouched may be re-identified)": [
+        "reid.known_other_frames=0"
+    ],
     "without confirm_frames=3": ["reid.confirm_frames=1"],
     "without update_gate": ["reid.update_gate=0"],
     "without drop_gate": ["reid.drop_gate=0"],

@@ -446,6 +446,12 @@ class ReidConfig(_Checked):
     # the head's sure frames are what adopted it. Only leading both models for leader_frames frames takes it back
     # (False: sessions recorded before it).
     rejected_stay_blocked: bool = setting(True, "decision", FLAG)
+    # A track the head has scored below head_accept in this many frames in a row, in view all along and touching
+    # nobody's box (so that the tracker cannot have handed its ID to someone else), is known to be someone else for
+    # as long as it stays in view untouched: re-identification passes it over, and only leading both models for
+    # leader_frames frames adopts it. A look-alike the head has watched for seconds is not taken on the frames it
+    # comes to resemble the target (0 = off: sessions recorded before it).
+    known_other_frames: int = setting(30, "decision", COUNT)
     # --- what gets embedded (the extractor is most of a frame's time) ---
     # While the target is kept in view with no candidate waiting, the others in view are embedded only every N
     # frames (track id + frame index divisible by N: their blacklist looks and the head's negatives come at that
@@ -741,6 +747,7 @@ LATER_ADDITIONS: dict[str, dict[str, Any]] = {
         "long_away_frames": 0,
         "leader_frames": 0,
         "rejected_stay_blocked": False,
+        "known_other_frames": 0,
         "embed_blacklisted": False,
     },
     "extractor": {"int8_recipe": "v3"},

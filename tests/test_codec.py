@@ -106,6 +106,8 @@ def test_state_restores_exactly_with_blacklist_and_looks():
         strikes=1,
         probation=4,
         gated=(8, 2),
+        record_ids=(5, 12),
+        record_frames=(30, 7),
     )
     message = _wire(codec.state_to_pb(state, True, 40, 4000, "event"))
     assert len(message.mu) == 24 and message.reason == "event"
@@ -113,6 +115,7 @@ def test_state_restores_exactly_with_blacklist_and_looks():
     assert back == state and selected
     assert back.mu.tobytes() == state.mu.tobytes() and back.var[2] == 1e-300
     assert back.gated == (8, 2) and back.to_dict()["gated"] == [8, 2]  # in the order the drop gate let them go
+    assert (back.record_ids, back.record_frames) == ((5, 12), (30, 7))
     assert ReidState.from_dict(state.to_dict()) == state
     fresh, selected = codec.state_from_pb(_wire(codec.state_to_pb(ReidState(), False, 0, 0, "start")))
     assert fresh == ReidState() and fresh.lambda_d is None and fresh.mu is None and not selected

@@ -651,3 +651,70 @@ def test_a_rejection_is_remembered_while_the_id_is_on_the_blacklist() -> None:
     assert ReidState.from_dict(after.to_dict()) == after and ReidState.from_dict(after.to_dict()).rejected == (5,)
     old = CarpeId(ReidConfig(probation_frames=10, rejected_stay_blocked=False))
     assert old.step(state, *frame((5, 0.7, 0.0), (8, 0.8, 100.0)))[0].rejected == ()
+
+
+def _watched(reid: CarpeId, frames: int, score: float = 0.3) -> ReidState:
+    """Track 5 alone at `score` for `frames` frames while the target is missing (d 0.0239 < lambda_d, but the
+    head below head_accept: nobody is taken)."""
+    state = warm_state(None)
+    for _ in range(frames):
+        state, outcome = reid.step(state, *frame((5, score, 0.0)))
+        assert outcome.target_id is None and outcome.event == ""
+    return state
+
+
+def test_a_track_the_head_has_scored_low_for_known_other_frames_untouched_is_not_re_identified() -> None:
+    reid = CarpeId(ReidConfig(known_other_frames=30))
+    state = _watched(reid, 29)
+    assert (state.record_ids, state.record_frames) == ((5,), (29,))
+    assert reid._known_others(state) == frozenset()
+    state = _watched(reid, 30)
+    assert (state.record_ids, state.record_frames) == ((5,), (30,)) and reid._known_others(state) == {5}
+    # at 0.9 alone (d 0.5311 < lambda_d, the head sure) 5 would be adopted at once; known, it is passed over, and
+    # its count stays at the limit whatever the head says now
+    for _ in range(12):
+        state, outcome = reid.step(state, *frame((5, 0.9, 0.0)))
+        assert outcome.target_id is None and outcome.event == "" and state.record_frames == (30,)
+    # one frame short of the limit, or with the setting off (sessions recorded before it): adopted at once
+    for short in (CarpeId(ReidConfig(known_other_frames=30)), CarpeId(ReidConfig(known_other_frames=0))):
+        watched = _watched(short, 29)
+        after, outcome = short.step(watched, *frame((5, 0.9, 0.0)))
+        assert (outcome.target_id, outcome.event) == (5, "reid")
+    assert _watched(CarpeId(ReidConfig(known_other_frames=0)), 30).record_ids == ()
+
+
+def test_a_track_s_record_ends_when_its_box_touches_another_or_it_leaves_the_view_or_the_head_accepts_it() -> None:
+    reid = CarpeId(ReidConfig(known_other_frames=30))
+    known = _watched(reid, 30)
+    # 8's box (x 9.5-19.5) overlaps 5's (0-10) by 0.5 x 30: the tracker could swap them, both records end
+    touched, _ = reid.step(known, *frame((5, 0.3, 0.0), (8, 0.1, 9.5)))
+    assert touched.record_ids == ()
+    # 8 just beside it (x 10-20, no area in common): 5 stays known, 8 begins a record
+    beside, _ = reid.step(known, *frame((5, 0.3, 0.0), (8, 0.1, 10.0)))
+    assert (beside.record_ids, beside.record_frames) == ((5, 8), (30, 1))
+    # a frame out of view (or not embedded): the ID may come back on someone else
+    gone, _ = reid.step(known, *frame((8, 0.1, 100.0)))
+    assert (gone.record_ids, gone.record_frames) == ((8,), (1,))
+    # before the limit, a frame the head scores >= head_accept starts the count again (no entry)
+    young = _watched(reid, 20)
+    accepted, outcome = reid.step(young, *frame((2, 0.1, 100.0), (5, 0.5, 0.0)))
+    assert accepted.record_ids == (2,) and outcome.target_id is None
+    # the kept ID keeps no record, followed (0.6) or held in doubt (0.3 < head_accept), and a new pick forgets all
+    assert CarpeId.select(known, 5).record_ids == ()
+    for score, followed in ((0.6, 5), (0.3, None)):
+        kept = replace(known, tracked_id=5, record_ids=(), record_frames=())
+        kept, outcome = reid.step(kept, *frame((5, score, 0.0)))
+        assert outcome.target_id == followed and kept.record_ids == ()
+
+
+def test_the_leader_may_adopt_a_track_known_to_be_someone_else() -> None:
+    # as test_a_track_leading_both_models_for_leader_frames_frames_is_adopted_blacklisted_and_above_lambda, with 5
+    # known to be someone else instead of blacklisted: only the leader takes it, on its 10th frame
+    reid = CarpeId(ReidConfig(compact_embeddings=False, known_other_frames=30))
+    state = warm_state(None, var=np.full(4, 0.01), record_ids=(5,), record_frames=(30,))
+    for count in range(1, 10):
+        state, outcome = reid.step(state, *_leader_frame())
+        assert outcome.target_id is None and state.leader_count == count and reid._known_others(state) == {5}
+    state, outcome = reid.step(state, *_leader_frame())
+    assert (outcome.target_id, outcome.event, state.probation) == (5, "reid", 10)
+    assert ReidState.from_dict(state.to_dict()) == state

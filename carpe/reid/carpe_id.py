@@ -27,7 +27,7 @@ from typing import Any
 
 import numpy as np
 
-from carpe.boxes import box_iou
+from carpe.boxes import box_iou, iou_matrix
 from carpe.config import ReidConfig
 from carpe.errors import InputError
 from carpe.reid import compact, maths
@@ -127,6 +127,12 @@ class ReidState:
     # the blacklisted IDs that were rejected on probation, by id: the head never un-blocks them
     # (reid.rejected_stay_blocked, `_blocked_candidates`); always a part of the blacklist
     rejected: tuple[int, ...] = _field("ids", (), later=True)
+    # each track's record while it stays in view touching nobody's box (so that the tracker cannot have handed its
+    # ID to someone else): the frames in a row the head has scored it below head_accept, by id (record_ids
+    # ascending, record_frames aligned; a track with no such frame has no entry). At reid.known_other_frames the
+    # count stops: the track is known to be someone else (`_known_others`, `_keep_records`)
+    record_ids: tuple[int, ...] = _field("ids", (), later=True)
+    record_frames: tuple[int, ...] = _field("ids", (), later=True)
 
     @property
     def blacklisted_ids(self) -> frozenset[int]:
@@ -353,7 +359,15 @@ class CarpeId:
     def select(state: ReidState, track_id: int) -> ReidState:
         """The user picks a MOT ID to follow (Algorithm 1's input `tracking_id`)."""
         return replace(
-            state, tracked_id=int(track_id), pending_id=None, pending_count=0, strikes=0, head_strikes=0, probation=0
+            state,
+            tracked_id=int(track_id),
+            pending_id=None,
+            pending_count=0,
+            strikes=0,
+            head_strikes=0,
+            probation=0,
+            record_ids=(),  # the records were kept against the target picked before
+            record_frames=(),
         )
 
     @staticmethod
@@ -451,7 +465,7 @@ class CarpeId:
             if leader is not None:
                 state, found, min_dist = self._adopt_leader(state, view, leader)
             else:
-                excluded = blocked | set(faces.other_tracks)
+                excluded = blocked | set(faces.other_tracks) | self._known_others(state)
                 state, found, min_dist = self._reacquire(state, view, excluded, found, blocking.unblocked)
         elif state.leader_id is not None:  # the target is back: the count starts again at its next absence
             state = replace(state, leader_id=None, leader_count=0)
@@ -471,6 +485,8 @@ class CarpeId:
         if found.target is not None:
             state = self._learn_from(state, view, found, distance, threshold_used, min_dist)
         state = replace(state, away=0 if found.target is not None else state.away + 1)
+        if self.config.known_other_frames > 0:
+            state = self._keep_records(state, view, found.target)
         if self.config.blacklist_forget_frames > 0 and state.blacklist:
             state = self._forget_gone(state, view.ids)
         return state, ReidOutcome(found.target, found.source, distance, threshold_used, candidates, found.event)
@@ -727,6 +743,37 @@ class CarpeId:
         if best_id is None or not best < cfg.clear_winner_gate * state.lambda_d or best > cfg.leader_ratio * second:
             return None
         return best_id if view.head.sure(best_id, cfg.head_accept, cfg.leader_margin) else None
+
+    def _known_others(self, state: ReidState) -> frozenset[int]:
+        """known_other_frames: the tracks known to be someone else (`_keep_records`): re-identification passes them
+        over; only the leader (both models, leader_frames frames) may adopt one."""
+        frames = self.config.known_other_frames
+        if frames <= 0 or not state.record_ids:
+            return frozenset()
+        return frozenset(t for t, n in zip(state.record_ids, state.record_frames, strict=True) if n >= frames)
+
+    def _keep_records(self, state: ReidState, view: _FrameView, target: int | None) -> ReidState:
+        """Each track's record after this frame (`ReidState.record_ids`): a track of this frame's view, neither the
+        target nor the kept ID held in doubt, touching no other box, counts one more frame in a row if the head scores it below head_accept
+        (else none); at known_other_frames the count stops and stays, whatever the head says later. A track that
+        leaves the view (or is not embedded) or touches another box loses its record: from then on its ID may hold
+        another person. retail-0288 pets 17: after the target had left for good, gt 9, alone on one track touching
+        nobody, was scored 0.0-0.46 for 51 frames, then 0.56-0.69, and was adopted and followed."""
+        limit = self.config.known_other_frames
+        before = dict(zip(state.record_ids, state.record_frames, strict=True))
+        records: list[tuple[int, int]] = []
+        touching = _touching(view.boxes)
+        for index, track_id in enumerate(view.ids):
+            if track_id in (target, state.tracked_id) or touching[index]:
+                continue
+            count = before.get(track_id, 0)
+            if count < limit:
+                count = count + 1 if view.head.below(track_id, self.config.head_accept) else 0
+            if count > 0:
+                records.append((track_id, count))
+        if not records and not state.record_ids:  # the usual frame: no record kept, none begun
+            return state
+        return replace(state, record_ids=tuple(t for t, _ in records), record_frames=tuple(n for _, n in records))
 
     def _adopt_leader(self, state: ReidState, view: _FrameView, leader: int) -> tuple[ReidState, Identity, float]:
         """The leader of leader_frames frames is re-identified: off the blacklist (and the rejected), on probation."""
@@ -1162,6 +1209,13 @@ def _nearest(view: _FrameView, blocked: frozenset[int] | set[int]) -> tuple[int 
             best_id, best = track_id, float(view.dists[index])
     others = (float(d) for t, d in zip(view.ids, view.dists, strict=True) if t != best_id)
     return best_id, best, min(others, default=math.inf)
+
+
+def _touching(boxes: np.ndarray) -> np.ndarray:
+    """Which of `boxes` (x1 y1 x2 y2) overlap another of them by any area: the tracker could swap their IDs."""
+    overlap = iou_matrix(boxes, boxes) > 0.0
+    np.fill_diagonal(overlap, False)
+    return overlap.any(axis=1)
 
 
 def _let_go(state: ReidState) -> ReidState:

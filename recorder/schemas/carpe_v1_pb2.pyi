@@ -149,7 +149,7 @@ class BlacklistEntry(_message.Message):
     def __init__(self, track_id: _Optional[int] = ..., tenure: _Optional[int] = ..., look: _Optional[bytes] = ..., look_compact: _Optional[_Union[CompactRows, _Mapping]] = ..., unseen: _Optional[int] = ...) -> None: ...
 
 class ReidState(_message.Message):
-    __slots__ = ("frame", "stamp_ns", "reason", "selected", "tracked_id", "mu", "var", "mu_d", "var_d", "lambda_d", "n_f", "n_d", "updates", "tenure", "blacklist", "pending_id", "pending_count", "strikes", "head", "head_strikes", "away", "doubt", "probation", "gated", "probation_gated", "leader_id", "leader_count", "rejected")
+    __slots__ = ("frame", "stamp_ns", "reason", "selected", "tracked_id", "mu", "var", "mu_d", "var_d", "lambda_d", "n_f", "n_d", "updates", "tenure", "blacklist", "pending_id", "pending_count", "strikes", "head", "head_strikes", "away", "doubt", "probation", "gated", "probation_gated", "leader_id", "leader_count", "rejected", "record_ids", "record_frames")
     FRAME_FIELD_NUMBER: _ClassVar[int]
     STAMP_NS_FIELD_NUMBER: _ClassVar[int]
     REASON_FIELD_NUMBER: _ClassVar[int]
@@ -178,6 +178,8 @@ class ReidState(_message.Message):
     LEADER_ID_FIELD_NUMBER: _ClassVar[int]
     LEADER_COUNT_FIELD_NUMBER: _ClassVar[int]
     REJECTED_FIELD_NUMBER: _ClassVar[int]
+    RECORD_IDS_FIELD_NUMBER: _ClassVar[int]
+    RECORD_FRAMES_FIELD_NUMBER: _ClassVar[int]
     frame: int
     stamp_ns: int
     reason: str
@@ -206,7 +208,9 @@ class ReidState(_message.Message):
     leader_id: int
     leader_count: int
     rejected: _containers.RepeatedScalarFieldContainer[int]
-    def __init__(self, frame: _Optional[int] = ..., stamp_ns: _Optional[int] = ..., reason: _Optional[str] = ..., selected: _Optional[bool] = ..., tracked_id: _Optional[int] = ..., mu: _Optional[bytes] = ..., var: _Optional[bytes] = ..., mu_d: _Optional[float] = ..., var_d: _Optional[float] = ..., lambda_d: _Optional[float] = ..., n_f: _Optional[int] = ..., n_d: _Optional[int] = ..., updates: _Optional[int] = ..., tenure: _Optional[int] = ..., blacklist: _Optional[_Iterable[_Union[BlacklistEntry, _Mapping]]] = ..., pending_id: _Optional[int] = ..., pending_count: _Optional[int] = ..., strikes: _Optional[int] = ..., head: _Optional[_Union[LearnedHead, _Mapping]] = ..., head_strikes: _Optional[int] = ..., away: _Optional[int] = ..., doubt: _Optional[int] = ..., probation: _Optional[int] = ..., gated: _Optional[_Iterable[int]] = ..., probation_gated: _Optional[_Iterable[int]] = ..., leader_id: _Optional[int] = ..., leader_count: _Optional[int] = ..., rejected: _Optional[_Iterable[int]] = ...) -> None: ...
+    record_ids: _containers.RepeatedScalarFieldContainer[int]
+    record_frames: _containers.RepeatedScalarFieldContainer[int]
+    def __init__(self, frame: _Optional[int] = ..., stamp_ns: _Optional[int] = ..., reason: _Optional[str] = ..., selected: _Optional[bool] = ..., tracked_id: _Optional[int] = ..., mu: _Optional[bytes] = ..., var: _Optional[bytes] = ..., mu_d: _Optional[float] = ..., var_d: _Optional[float] = ..., lambda_d: _Optional[float] = ..., n_f: _Optional[int] = ..., n_d: _Optional[int] = ..., updates: _Optional[int] = ..., tenure: _Optional[int] = ..., blacklist: _Optional[_Iterable[_Union[BlacklistEntry, _Mapping]]] = ..., pending_id: _Optional[int] = ..., pending_count: _Optional[int] = ..., strikes: _Optional[int] = ..., head: _Optional[_Union[LearnedHead, _Mapping]] = ..., head_strikes: _Optional[int] = ..., away: _Optional[int] = ..., doubt: _Optional[int] = ..., probation: _Optional[int] = ..., gated: _Optional[_Iterable[int]] = ..., probation_gated: _Optional[_Iterable[int]] = ..., leader_id: _Optional[int] = ..., leader_count: _Optional[int] = ..., rejected: _Optional[_Iterable[int]] = ..., record_ids: _Optional[_Iterable[int]] = ..., record_frames: _Optional[_Iterable[int]] = ...) -> None: ...
 
 class LearnedHead(_message.Message):
     __slots__ = ("dim", "pos_short", "neg_short", "pos_long", "neg_long", "pos_seen", "neg_seen", "weights", "pos_short_compact", "neg_short_compact", "pos_long_compact", "neg_long_compact")
