@@ -7,8 +7,9 @@ snapshotted, logged, restored and compared; replaying the same inputs gives the 
 Precedence of identity evidence, highest first (see README, "Face and appearance disagree"):
   1. a recognised target face inside a person box (eqs. 5-8 of Kuroiwa et al.),
   2. the stored MOT ID of the target (Algorithm 1, lines 9-11),
-  3. CARPE-ID re-identification: the non-blacklisted track nearest to the target model, below lambda_d;
-     or, blacklisted or not, the track both models have put first for reid.leader_frames frames in a row.
+  3. CARPE-ID re-identification: the non-blacklisted track nearest to the target model, below lambda_d,
+     passing over the tracks known to be someone else (reid.known_other_frames); or, blacklisted or known
+     or not, the track both models have put first for reid.leader_frames frames in a row.
 
 The learned head (`carpe.reid.head`, `ReidState.head`) has a say in 2 and 3: it lets go of a kept ID it
 scores low, vetoes candidates it scores low, confirms at once what both models are sure of, and alone
@@ -451,7 +452,8 @@ class CarpeId:
 
         The rules, in order: who is the target by face or by the kept ID (`_identify`), else the track that has
         led both models for leader_frames frames (`_count_leader`), else whom re-identification adopts
-        (`_reacquire`), then what this frame teaches (`_learn_from`)."""
+        (`_reacquire`, passing over the known others), then what this frame teaches (`_learn_from`) and each
+        track's record (`_keep_records`)."""
         if self.config.compact_embeddings:  # idempotent: rows the pipeline rounded stay as they are
             vectors = compact.round_rows(vectors)
         view = self._view(state, ids, boxes, vectors)
@@ -754,11 +756,12 @@ class CarpeId:
 
     def _keep_records(self, state: ReidState, view: _FrameView, target: int | None) -> ReidState:
         """Each track's record after this frame (`ReidState.record_ids`): a track of this frame's view, neither the
-        target nor the kept ID held in doubt, touching no other box, counts one more frame in a row if the head scores it below head_accept
-        (else none); at known_other_frames the count stops and stays, whatever the head says later. A track that
-        leaves the view (or is not embedded) or touches another box loses its record: from then on its ID may hold
-        another person. retail-0288 pets 17: after the target had left for good, gt 9, alone on one track touching
-        nobody, was scored 0.0-0.46 for 51 frames, then 0.56-0.69, and was adopted and followed."""
+        target nor the kept ID held in doubt, touching no other box, counts one more frame in a row if the head
+        scores it below head_accept (else it has none); at known_other_frames the count stops and stays, whatever
+        the head says later. A track that leaves the view (or is not embedded) or touches another box loses its
+        record: from then on its ID may hold another person. retail-0288 pets 17: after the target had left for
+        good, gt 9, alone on one track touching nobody, was scored 0.0-0.46 for 51 frames, then 0.56-0.69, and
+        was adopted and followed."""
         limit = self.config.known_other_frames
         before = dict(zip(state.record_ids, state.record_frames, strict=True))
         records: list[tuple[int, int]] = []
