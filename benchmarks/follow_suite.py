@@ -132,6 +132,9 @@ VARIANTS: dict[str, list[str]] = {
     "  without known others (a track the head scored low for 30 frames untouched may be re-identified)": [
         "reid.known_other_frames=0"
     ],
+    "  without the head's band on probation (any higher score of another track rejects the ID)": [
+        "reid.probation_head_band=0"
+    ],
     "without confirm_frames=3": ["reid.confirm_frames=1"],
     "without update_gate": ["reid.update_gate=0"],
     "without drop_gate": ["reid.drop_gate=0"],

@@ -371,7 +371,7 @@ class ReidConfig(_Checked):
     head_unblocks: bool = setting(True, "decision", FLAG)
     # Probation: for this many frames after a re-identification the adopted ID is reported but not trusted: neither
     # model learns from it and nobody is blacklisted beside it, and the moment the head (with a say) scores someone
-    # else in view higher, or scores it below head_drop, it is rejected: let go and blacklisted with the look it
+    # else in view clearly higher (probation_head_band), or scores it below head_drop, it is rejected: let go and blacklisted with the look it
     # shows. A wrong adoption is undone before the models learn the stranger, instead of being learnt for good
     # (0 = off: sessions recorded before it).
     probation_frames: int = setting(10, "decision", COUNT)
@@ -380,6 +380,11 @@ class ReidConfig(_Checked):
     # a rival both models find at least as likely, and the ID is rejected (0 = off: sessions recorded before it).
     probation_rival_ratio: float = setting(0.9, "decision", UNIT)
     probation_rival_band: float = setting(0.1, "decision", NON_NEGATIVE)
+    # The head's rival on probation must score at least this much above the ID to reject it: adopting asked the ID
+    # to lead everyone by head_lead (0.05), rejecting asks the rival to lead it by more (hysteresis), so that two
+    # people the head scores alike do not throw the ID out in turn (0 = any higher score: sessions recorded before
+    # it). market1501 pets 5+9: the target, re-identified, was rejected for a look-alike the head scored 0.04 higher.
+    probation_head_band: float = setting(0.2, "decision", NON_NEGATIVE)
     # A blacklisted ID that the head un-blocks (head_unblocks) is a known distractor: it must win confirm_frames
     # frames in a row, never be confirmed at once (False: sessions recorded before it).
     unblocked_waits: bool = setting(True, "decision", FLAG)
@@ -748,6 +753,7 @@ LATER_ADDITIONS: dict[str, dict[str, Any]] = {
         "leader_frames": 0,
         "rejected_stay_blocked": False,
         "known_other_frames": 0,
+        "probation_head_band": 0.0,
         "embed_blacklisted": False,
     },
     "extractor": {"int8_recipe": "v3"},

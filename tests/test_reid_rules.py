@@ -239,10 +239,10 @@ def test_a_re_identified_id_is_on_probation_and_nothing_is_learnt_from_it() -> N
 def test_on_probation_an_id_someone_else_outscores_is_rejected_and_blacklisted() -> None:
     reid = CarpeId(ReidConfig(confirm_frames=1, probation_frames=10))
     state = _adopted(reid, 0.7)
-    # 8 walks in at 0.8: the head ranks it above the adopted 5 (0.7), so the evidence for 5 did not hold
-    # (with the default confirm_frames 3, 8 is not adopted in the same frame: it only starts to wait, leading the
-    # rejected 5 by more than head_lead)
-    ids, boxes, vectors = frame((5, 0.7, 0.0), (8, 0.8, 100.0))
+    # 8 walks in at 0.95: the head ranks it 0.25 >= probation_head_band (0.2) above the adopted 5 (0.7), so the
+    # evidence for 5 did not hold (with the default confirm_frames 3, 8 is not adopted in the same frame: it only
+    # starts to wait, leading the rejected 5 by more than head_lead)
+    ids, boxes, vectors = frame((5, 0.7, 0.0), (8, 0.95, 100.0))
     after, outcome = CarpeId(ReidConfig(probation_frames=10)).step(state, ids, boxes, vectors)
     assert outcome.target_id is None and outcome.event == "reject"
     assert after.tracked_id is None and after.probation == 0 and after.pending_id == 8
@@ -252,6 +252,18 @@ def test_on_probation_an_id_someone_else_outscores_is_rejected_and_blacklisted()
     trusted = replace(state, probation=0)
     _, outcome = reid.step(trusted, ids, boxes, vectors)
     assert outcome.target_id == 5 and outcome.event == "kept"
+
+
+@pytest.mark.parametrize(
+    ("rival", "band", "event"), [(0.85, 0.2, "kept"), (0.95, 0.2, "reject"), (0.75, 0.0, "reject")]
+)
+def test_on_probation_the_head_s_rival_must_lead_the_id_by_probation_head_band(rival, band, event) -> None:
+    # 5 adopted at 0.7; 8 at 0.85 leads it by 0.15 < 0.2: no evidence against 5 (two people the head scores alike);
+    # at 0.95 by 0.25: rejected; with the band 0 (sessions recorded before it) any higher score rejects
+    state = _adopted(CarpeId(ReidConfig(confirm_frames=1, probation_frames=10)), 0.7)
+    reid = CarpeId(ReidConfig(probation_frames=10, probation_head_band=band))
+    _, outcome = reid.step(state, *frame((5, 0.7, 0.0), (8, rival, 100.0)))
+    assert outcome.event == event and outcome.target_id == (5 if event == "kept" else None)
 
 
 @pytest.mark.parametrize(("score", "event"), [(0.44, "reject"), (0.47, "doubt"), (0.55, "kept")])
@@ -645,12 +657,12 @@ def test_an_id_rejected_on_probation_stays_blocked_to_the_head() -> None:
 def test_a_rejection_is_remembered_while_the_id_is_on_the_blacklist() -> None:
     reid = CarpeId(ReidConfig(probation_frames=10))
     state = _adopted(CarpeId(ReidConfig(confirm_frames=1, probation_frames=10)), 0.7)
-    after, outcome = reid.step(state, *frame((5, 0.7, 0.0), (8, 0.8, 100.0)))  # 8 outscores 5 on probation
+    after, outcome = reid.step(state, *frame((5, 0.7, 0.0), (8, 0.95, 100.0)))  # 8 outscores 5 on probation
     assert outcome.event == "reject" and after.rejected == (5,) and after.blacklisted_ids == frozenset({5})
     assert CarpeId._unblacklist(after, 5).rejected == ()  # off the blacklist (a face, the leader): forgotten
     assert ReidState.from_dict(after.to_dict()) == after and ReidState.from_dict(after.to_dict()).rejected == (5,)
     old = CarpeId(ReidConfig(probation_frames=10, rejected_stay_blocked=False))
-    assert old.step(state, *frame((5, 0.7, 0.0), (8, 0.8, 100.0)))[0].rejected == ()
+    assert old.step(state, *frame((5, 0.7, 0.0), (8, 0.95, 100.0)))[0].rejected == ()
 
 
 def _watched(reid: CarpeId, frames: int, score: float = 0.3) -> ReidState:

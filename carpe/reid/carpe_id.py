@@ -626,11 +626,11 @@ class CarpeId:
 
     def _probation_rival(self, view: _FrameView, tracked: int) -> bool:
         """Someone else in this frame's view is at least as likely the target as the ID on probation: the head
-        (with a say) scores them higher, or the statistics put them nearer, below probation_rival_ratio times
-        the ID's own distance, while the head scores them no more than probation_rival_band below it (either
-        model prefers them, and the other does not clearly disagree)."""
+        (with a say) scores them probation_head_band or more above it, or the statistics put them nearer, below
+        probation_rival_ratio times the ID's own distance, while the head scores them no more than
+        probation_rival_band below it (either model prefers them, and the other does not clearly disagree)."""
         cfg = self.config
-        if view.head.has_say and not view.head.leads(tracked, -math.inf, view.ids):
+        if view.head.has_say and not view.head.leads(tracked, -math.inf, view.ids, -cfg.probation_head_band):
             return True
         if cfg.probation_rival_ratio <= 0:
             return False
