@@ -371,9 +371,9 @@ class ReidConfig(_Checked):
     head_unblocks: bool = setting(True, "decision", FLAG)
     # Probation: for this many frames after a re-identification the adopted ID is reported but not trusted: neither
     # model learns from it and nobody is blacklisted beside it, and the moment the head (with a say) scores someone
-    # else in view clearly higher (probation_head_band), or scores it below head_drop, it is rejected: let go and blacklisted with the look it
-    # shows. A wrong adoption is undone before the models learn the stranger, instead of being learnt for good
-    # (0 = off: sessions recorded before it).
+    # else in view clearly higher (probation_head_band), or scores it below head_drop, it is rejected: let go and
+    # blacklisted with the look it shows. A wrong adoption is undone before the models learn the stranger, instead
+    # of being learnt for good (0 = off: sessions recorded before it).
     probation_frames: int = setting(10, "decision", COUNT)
     # On probation the statistics have a say too: a track of this frame's view whose eq. (1) distance is below
     # probation_rival_ratio times the ID's own, and that the head scores at most probation_rival_band below it, is

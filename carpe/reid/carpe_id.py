@@ -586,7 +586,8 @@ class CarpeId:
           such frames in a row. Reporting asks what adopting asks; letting go (head_drop, lower) asks more:
           hysteresis.
         And on probation (the first probation_frames frames after a re-identification, in which nothing is
-        learnt from it) an ID that someone else in view outscores on the head, or that the head scores below
+        learnt from it) an ID that someone else in view outscores on the head by probation_head_band, or that
+        the statistics' rival beats (`_probation_rival`), or that the head scores below
         head_drop, is rejected: the evidence that adopted it did not hold, and it is taken for someone else
         (`_reject`). A stranger adopted on a lucky frame is found out before the models learn him. After the first
         probation_head_frames frames the head's low score must last head_drop_frames frames, as for a kept ID:
