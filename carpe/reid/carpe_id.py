@@ -763,6 +763,8 @@ class CarpeId:
         record: from then on its ID may hold another person. retail-0288 pets 17: after the target had left for
         good, gt 9, alone on one track touching nobody, was scored 0.0-0.46 for 51 frames, then 0.56-0.69, and
         was adopted and followed."""
+        if not (state.record_ids or view.head.has_say):  # nothing kept, and no score to begin one with
+            return state
         limit = self.config.known_other_frames
         before = dict(zip(state.record_ids, state.record_frames, strict=True))
         records: list[tuple[int, int]] = []
