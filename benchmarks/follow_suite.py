@@ -536,6 +536,20 @@ def recovered_delays(result: EvalResult) -> list[float]:
     return [wait.frames / result.fps for wait in result.waits if wait.end is not None]
 
 
+def tracked_delays(result: EvalResult) -> list[float] | None:
+    """The recovered waits' re-identifier's shares (`Wait.untracked`), None when the tracks were not known."""
+    recovered = [wait for wait in result.waits if wait.end is not None]
+    if any(wait.untracked is None for wait in recovered):
+        return None
+    return [(wait.frames - (wait.untracked or 0)) / result.fps for wait in recovered]
+
+
+def pooled_tracked_delay(results: Iterable[EvalResult]) -> float | None:
+    """The mean of every recovered wait's re-identifier's share (`tracked_delays`), None where one is not known."""
+    shares = [tracked_delays(r) for r in results]
+    return None if None in shares else mean([d for share in shares for d in share or ()])
+
+
 def mean(values: Sequence[float]) -> float | None:
     return sum(values) / len(values) if values else None
 
@@ -612,6 +626,9 @@ class Summary:
     tracked_reentry: float | None = None
     tracked_tud: float | None = None
     tracked_overall: float | None = None
+    # the pooled re-ID delay counted from the first frame a track was on the target (`Wait.untracked`): the
+    # re-identifier's share of delay_mean
+    delay_tracked_mean: float | None = None
 
 
 def scored_results(
@@ -650,6 +667,7 @@ def summarise(scored: list[tuple[Target, EvalResult]], errors: list[str]) -> Sum
         tracked_reentry=bound_of(lambda t: t.reentry),
         tracked_tud=bound_of(lambda t: t.clip.key == "tud"),
         tracked_overall=bound_of(lambda t: True),
+        delay_tracked_mean=pooled_tracked_delay(results),
     )
 
 
@@ -676,10 +694,13 @@ def summary_table(summaries: dict[str, Summary], markdown: bool, label: str = "v
 def bound_table(summaries: dict[str, Summary]) -> str:
     """Per cell: the perception's bound (`Summary.tracked_*`) and what was followed, PETS pairs, TUD and all."""
     headers = ["cell", "PETS pairs on a track", "followed", "TUD on a track", "followed", "all on a track", "followed"]
+    headers += ["delay mean s", "from a track on it s"]
     rows = [
         [
             name,
             *(cell(v) for v in (s.tracked_reentry, s.reentry, s.tracked_tud, s.tud, s.tracked_overall, s.overall)),
+            cell(s.delay_mean, ".2f"),
+            cell(s.delay_tracked_mean, ".2f"),
         ]
         for name, s in summaries.items()
     ]
@@ -955,11 +976,13 @@ def matrix_checks(
             s = summaries[c.name]
             found.append((verdict(s.overall, lambda v: v >= 75), f"{c.name}: all mean >= 75: {cell(s.overall)}"))
     delays = [d for c in defaults for _, r in scored[c.name] for d in recovered_delays(r)]
+    share = pooled_tracked_delay(r for c in defaults for _, r in scored[c.name])
     found.append(
         (
             verdict(mean(delays), within_delay_bar),
             f"re-ID delay mean <= 0.5 s, pooled over the default-perception cells "
-            f"({', '.join(c.name for c in defaults) or 'none run'}): {cell(mean(delays), '.4f')} over {len(delays)} waits",
+            f"({', '.join(c.name for c in defaults) or 'none run'}): {cell(mean(delays), '.4f')} over {len(delays)} waits"
+            f" (from a track on the target: {cell(share, '.4f')})",
         )
     )
     return found
@@ -1209,7 +1232,8 @@ def report_matrix(args: argparse.Namespace, runs: list[CellRun], outcomes: list[
     print(
         "\nthe perception's bound per cell: mean % of visible frames with a track on the target (no decision can follow"
     )
-    print("the target in a frame without one), beside the mean visible-correct % followed")
+    print("the target in a frame without one), beside the mean visible-correct % followed; and the pooled re-ID delay,")
+    print("from each wait's start and from its first frame with a track on the target (the re-identifier's share)")
     print(bound_table(summaries))
     worst = worst_cells(names, {run.cell.name: scored[run.cell.name] for run in runs if not run.cell.adapt})
     if worst:

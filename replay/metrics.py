@@ -14,7 +14,7 @@ See `evaluate` for the sequence-level figures (switches, re-ID delay, tracking l
 from __future__ import annotations
 
 from collections.abc import Mapping, Sequence
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from typing import Any, Literal
 
 from carpe.boxes import iou
@@ -31,7 +31,9 @@ class Wait:
     kind "reappear": the gt target became visible after being absent; "lost": it was followed (TP) in
     the previous frame and is visible but not followed in `start`. `end` is the first TP frame, or None
     when it was never recovered: `reason` then says whether the target left the view ("left_view") or
-    the sequence ended ("end"), and `frames` is how long it stayed open.
+    the sequence ended ("end"), and `frames` is how long it stayed open. `untracked` (only when the tracks are
+    known): of those frames, the first ones in which no track was on the target (all of them if none was), the
+    perception's share of the wait; the rest, `frames - untracked`, is the re-identifier's.
     """
 
     kind: Literal["reappear", "lost"]
@@ -39,6 +41,7 @@ class Wait:
     end: int | None
     frames: int
     reason: Literal["recovered", "left_view", "end"]
+    untracked: int | None = None
 
 
 @dataclass(frozen=True)
@@ -76,6 +79,9 @@ class EvalResult:
     tracking_lengths_s: tuple[float, ...]  # runs of one reported non-null target_id, in order
     tracking_length_mean_s: float | None
     tracking_length_max_s: float | None
+    # the mean over recovered waits of their re-identifier's share, (frames - untracked) / fps: the delay counted
+    # from the first frame a track was on the target (only with `tracks`; None: not known or nothing recovered)
+    reid_delay_tracked_mean_s: float | None = None
     # 100 * visible frames in which some track is on the target (see `evaluate`) / visible: about the most a
     # decision layer can follow from these tracks (only with `tracks`; None: not known)
     tracked_visible_pct: float | None = None
@@ -100,14 +106,31 @@ def _record(decision: Mapping[str, Any] | Decision) -> Mapping[str, Any]:
     return decision.to_json_dict() if isinstance(decision, Decision) else decision
 
 
-def _waits(visible: list[bool], tp: list[bool]) -> list[Wait]:
+def _waits(visible: list[bool], tp: list[bool], on_track: list[bool] | None = None) -> list[Wait]:
     """The re-ID waits of a sequence (see Wait). At most one is open at a time.
 
     A wait that is open when the target leaves the view is closed as unrecovered ("left_view"):
     counting the time the target is out of sight as re-identification delay would charge the
     re-identifier for frames in which nobody could find the target. Its reappearance opens a new
     wait. Frame 0 never opens a wait: acquiring the target at the start is not a re-identification.
+    `on_track` (per frame: a track is on the target) gives each wait its `untracked` frames.
     """
+    waits = _open_and_close(visible, tp)
+    if on_track is None:
+        return waits
+    return [replace(w, untracked=_untracked(w, on_track)) for w in waits]
+
+
+def _untracked(wait: Wait, on_track: list[bool]) -> int:
+    """The frames of `wait`, from its start, before the first one with a track on the target."""
+    for offset in range(wait.frames):
+        if on_track[wait.start + offset]:
+            return offset
+    return wait.frames
+
+
+def _open_and_close(visible: list[bool], tp: list[bool]) -> list[Wait]:
+    """`_waits` without their `untracked` frames."""
     waits: list[Wait] = []
     open_wait: tuple[Literal["reappear", "lost"], int] | None = None
     for t in range(len(visible)):
@@ -169,7 +192,9 @@ def evaluate(
     * tracked_visible_pct (only with `tracks`, {frame: boxes of every track}): the visible frames in which a
       track is on the target (IoU >= iou_threshold, and, with `others`, no other person's box overlapping it
       more), the perception's bound on visible_correct_pct: a frame without such a track cannot be followed,
-      whatever the re-identifier decides.
+      whatever the re-identifier decides. With it, each wait's `untracked` frames (see Wait) and
+      reid_delay_tracked_mean_s, the re-ID delay counted from the first frame a track is on the target: a
+      wait in which the tracker had nobody on the target is the perception's, not the re-identifier's.
     """
     if not fps > 0:
         raise UsageError(f"evaluate: fps must be positive, got {fps}")
@@ -191,6 +216,7 @@ def evaluate(
     ids: list[int | None] = []
     counts = dict(tp=0, tn=0, wrong_visible=0, wrong_absent=0, missed=0, tracked=0)
     on_other: list[tuple[int, str]] = []
+    on_track: list[bool] = []  # per frame: some track is on the target (known only with `tracks`)
     for t in range(num_frames):
         record = by_frame.get(t)
         box = None if record is None else record["box"]
@@ -211,6 +237,9 @@ def evaluate(
             and _tracked(target, tracks.get(t, ()), everybody_else, iou_threshold)
         ):
             counts["tracked"] += 1
+            on_track.append(True)
+        else:
+            on_track.append(False)
         visible.append(target is not None)
         tp.append(hit)
         ids.append(None if record is None else record["target_id"])
@@ -219,8 +248,9 @@ def evaluate(
     id_switches = sum(1 for a, b in zip(reported_ids, reported_ids[1:], strict=False) if a != b)
     reidentifications = sum(1 for record in by_frame.values() if record["source"] == "reid")
 
-    waits = _waits(visible, tp)
+    waits = _waits(visible, tp, on_track if tracks is not None else None)
     delays = [w.frames / fps for w in waits if w.end is not None]
+    tracked_delays = [(w.frames - w.untracked) / fps for w in waits if w.end is not None and w.untracked is not None]
     unrecovered = tuple(w.frames / fps for w in waits if w.end is None)
 
     runs: list[int] = []
@@ -271,6 +301,7 @@ def evaluate(
         tracking_lengths_s=lengths,
         tracking_length_mean_s=sum(lengths) / len(lengths) if lengths else None,
         tracking_length_max_s=max(lengths) if lengths else None,
+        reid_delay_tracked_mean_s=sum(tracked_delays) / len(tracked_delays) if tracked_delays else None,
         tracked_visible_pct=None if tracks is None else _ratio(counts["tracked"], visible_n, 100.0),
         on_other_frames=tuple(on_other),
     )
@@ -299,6 +330,7 @@ TABLE_ROWS: tuple[tuple[str, str, str], ...] = (
     ("re-ID delay count", "reid_delay_count", "d"),
     ("re-ID delay mean s", "reid_delay_mean_s", ".2f"),
     ("re-ID delay max s", "reid_delay_max_s", ".2f"),
+    ("  from a track on the target, mean s", "reid_delay_tracked_mean_s", ".2f"),
     ("waits never recovered", "unrecovered_waits", "d"),
     ("tracking runs", "tracking_lengths_s", "len"),
     ("tracking length mean s", "tracking_length_mean_s", ".2f"),
@@ -307,7 +339,7 @@ TABLE_ROWS: tuple[tuple[str, str, str], ...] = (
 
 
 # rows shown only when a result knows them: the bound needs the tracks, which a decisions file or a run does not keep
-KNOWN_ONLY = frozenset({"tracked_visible_pct"})
+KNOWN_ONLY = frozenset({"tracked_visible_pct", "reid_delay_tracked_mean_s"})
 
 
 def format_cell(value: Any, fmt: str) -> str:

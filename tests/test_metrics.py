@@ -198,6 +198,7 @@ def test_to_dict_is_json_and_table_lists_every_result():
         "end": 4,
         "frames": 2,
         "reason": "recovered",
+        "untracked": None,  # the tracks are not known
     }
     table = format_table({"CARPE-ID": carpe, "MOT only": mot})
     lines = table.splitlines()
@@ -431,6 +432,29 @@ def test_tracked_visible_frames_by_hand():
     known, unknown = result, evaluate(decisions, target, fps=1.0, num_frames=5)
     assert "a track on the target %" in format_table({"session": known, "file": unknown})
     assert "a track on the target %" not in format_table({"file": unknown})
+
+
+def test_wait_split_at_the_first_frame_a_track_is_on_the_target_by_hand():
+    """The re-ID delay's two shares: the target, visible in all 8 frames, is followed in 0 and 4-5. The wait of
+    frames 1-3 (3 frames, recovered at 4) has no track on the target in 1 and 2: 2 frames are the tracker's, 1 the
+    re-identifier's, so 3.0 s of delay and 1.0 s from a track on it (fps 1). The wait open from 6 to the end has a
+    track on the target from 7: 1 untracked frame, and no delay (never recovered)."""
+    target = {f: T for f in range(8)}
+    decisions = [rec(f, 1, T) if f in (0, 4, 5) else rec(f) for f in range(8)]
+    tracks = {3: [T], 4: [T], 5: [T], 7: [T], 6: [(0.0, 0.0, 10.0, 3.0)]}  # frame 6: IoU 0.3, not on it
+    result = evaluate(decisions, target, fps=1.0, num_frames=8, tracks=tracks)
+    assert result.waits == (Wait("lost", 1, 4, 3, "recovered", 2), Wait("lost", 6, None, 2, "end", 1))
+    assert result.reid_delay_mean_s == 3.0
+    assert result.reid_delay_tracked_mean_s == 1.0
+    # without the tracks neither share is known
+    unknown = evaluate(decisions, target, fps=1.0, num_frames=8)
+    assert [w.untracked for w in unknown.waits] == [None, None] and unknown.reid_delay_tracked_mean_s is None
+    assert unknown.reid_delay_mean_s == 3.0
+    assert "from a track on the target, mean s" in format_table({"session": result})
+    assert "from a track on the target, mean s" not in format_table({"file": unknown})
+    # a wait with no track on the target in any of its frames is the tracker's alone
+    none_on = evaluate(decisions, target, fps=1.0, num_frames=8, tracks={4: [T], 5: [T]})
+    assert none_on.waits[0].untracked == 3 and none_on.reid_delay_tracked_mean_s == 0.0
 
 
 def test_load_mot_others_excludes_the_target(tmp_path):
