@@ -730,3 +730,76 @@ def test_the_leader_may_adopt_a_track_known_to_be_someone_else() -> None:
     state, outcome = reid.step(state, *_leader_frame())
     assert (outcome.target_id, outcome.event, state.probation) == (5, "reid", 10)
     assert ReidState.from_dict(state.to_dict()) == state
+
+
+def test_head_switch_lets_the_kept_id_go_when_it_is_in_doubt_and_both_models_call_another_the_target() -> None:
+    state = warm_state(1)
+    # the kept ID 1 at 0.48 (below head_accept 0.5, above head_drop 0.45: in doubt, no drop strike); 2 at 0.95:
+    # the head is sure of it (>= head_strong 0.6, 0.47 >= head_margin 0.3 over 1), and it is below lambda_d
+    ids, boxes, vectors = frame((1, 0.48, 0.0), (2, 0.95, 100.0))
+    reid = CarpeId(ReidConfig(compact_embeddings=False))
+    assert reid.distances(state, vectors)[1] < state.lambda_d
+    after, outcome = reid.step(state, ids, boxes, vectors)
+    # let go at once (the tracker handed the ID over as the target walked on), and 2 is the candidate that waits
+    assert (after.tracked_id, outcome.target_id, outcome.event) == (None, None, "pending")
+    assert (after.pending_id, after.pending_count) == (2, 1)
+    # without the switch test the ID is held in doubt (not reported) and nobody else is taken meanwhile
+    held, outcome = CarpeId(ReidConfig(compact_embeddings=False, head_switch=False)).step(state, ids, boxes, vectors)
+    assert (held.tracked_id, held.doubt, outcome.target_id, outcome.event) == (1, 1, None, "doubt")
+    # no sure rival (2 at 0.7: 0.22 over 1, < head_margin): held in doubt, switch test or not
+    held, outcome = reid.step(state, *frame((1, 0.48, 0.0), (2, 0.7, 100.0)))
+    assert (held.tracked_id, outcome.event) == (1, "doubt")
+
+
+def test_head_hold_keeps_a_waiting_candidate_s_count_through_a_frame_it_is_not_sure_enough() -> None:
+    # the target is missing; 5 has won one frame (pending 5, count 1). This frame it scores 0.55: still the head's
+    # first and >= head_accept, but not sure (< head_strong 0.6), and far from the statistical model (sigma^2 0.004:
+    # above clear_winner_gate * lambda_d, no clear winner either), as is 6 (its look along e3, away from mu = e2),
+    # so nobody is proposed
+    state = warm_state(None, var=np.full(4, 0.004), pending_id=5, pending_count=1)
+
+    def people(other_score: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        ids, boxes, vectors = frame((5, 0.55, 0.0), (6, other_score, 100.0))
+        vectors[1] = [other_score, 0.0, np.sqrt(1.0 - other_score**2), 0.0]
+        return ids, boxes, vectors
+
+    reid = CarpeId(ReidConfig(compact_embeddings=False))
+    assert all(reid.distances(state, people(0.2)[2]) > reid.config.clear_winner_gate * state.lambda_d)
+    kept, outcome = reid.step(state, *people(0.2))
+    assert (kept.pending_id, kept.pending_count, outcome.target_id) == (5, 1, None)  # a frame of doubt: held
+    reset, _ = CarpeId(ReidConfig(compact_embeddings=False, head_hold=False)).step(state, *people(0.2))
+    assert (reset.pending_id, reset.pending_count) == (None, 0)
+    # 5 no longer the head's first (6 at 0.6, itself not sure: 0.05 over 5): the count starts again, held or not
+    rival, _ = reid.step(state, *people(0.6))
+    assert (rival.pending_id, rival.pending_count) == (None, 0)
+
+
+@pytest.mark.parametrize(
+    ("source", "distance", "gate", "trusted"),
+    [
+        ("mot", 1.9, 1.0, True),  # within blacklist_gate * lambda_d (2.0)
+        ("mot", 2.1, 1.0, False),  # the kept ID farther than lambda_d: maybe a tracker swap, nobody blacklisted
+        ("mot", 2.1, 1.1, True),  # 2.1 <= 1.1 * 2.0
+        ("mot", 9.0, 0.0, True),  # 0: the paper, whenever the target keeps its MOT ID
+        ("reid", 0.1, 1.0, False),  # a frame adopted by re-identification never blacklists
+        ("face", 9.0, 1.0, True),  # the face is sure
+    ],
+)
+def test_blacklist_gate_blacklists_others_only_while_the_kept_id_is_near_the_model(
+    source, distance, gate, trusted
+) -> None:
+    assert CarpeId(ReidConfig(blacklist_gate=gate))._trusted(source, distance, 2.0) is trusted
+
+
+def test_blacklist_gate_in_a_step_a_far_kept_id_blacklists_nobody() -> None:
+    # sigma^2 0.05: the kept ID 1 (score 0.9, the head sure of it) lies at 2.38, above lambda_d 2.0 but within the
+    # drop gate (1.2 * 2.0): followed, and this frame is no evidence that the others are distractors
+    state = warm_state(1, var=np.full(4, 0.05))
+    ids, boxes, vectors = frame((1, 0.9, 0.0), (2, 0.1, 100.0))
+    reid = CarpeId(ReidConfig(compact_embeddings=False))
+    own = reid.distances(state, vectors)[0]
+    assert state.lambda_d < own < reid.config.drop_gate * state.lambda_d
+    after, outcome = reid.step(state, ids, boxes, vectors)
+    assert outcome.target_id == 1 and after.blacklisted_ids == frozenset()
+    paper, outcome = CarpeId(ReidConfig(compact_embeddings=False, blacklist_gate=0.0)).step(state, ids, boxes, vectors)
+    assert outcome.target_id == 1 and paper.blacklisted_ids == frozenset({2})
