@@ -424,6 +424,12 @@ def _track_boxes(path: str) -> dict[int, list[Box]]:
 
 
 @lru_cache(maxsize=64)
+def _detection_boxes(path: str) -> dict[int, list[Box]] | None:
+    """A session's detection boxes, read once per worker process (the detector's bound, `evaluate(detections=)`)."""
+    return _session(path).detection_boxes()
+
+
+@lru_cache(maxsize=64)
 def _ground_truth(path: str, ids: tuple[int, ...]) -> tuple[dict[int, Box], dict[int, list[Box]]]:
     with warnings.catch_warnings():  # id clashes were reported when the targets were made
         warnings.simplefilter("ignore")
@@ -463,7 +469,15 @@ def run_job(job: Job) -> Outcome:
     pick = parse_target(spec).frame
     gt = {frame: box for frame, box in gt.items() if frame >= pick}
     decisions = [record for record in summary.decisions if record["frame"] >= pick]
-    result = evaluate(decisions, gt, job.fps, job.num_frames, others=others, tracks=_track_boxes(job.session))
+    result = evaluate(
+        decisions,
+        gt,
+        job.fps,
+        job.num_frames,
+        others=others,
+        tracks=_track_boxes(job.session),
+        detections=_detection_boxes(job.session),
+    )
     return Outcome(
         job.target,
         job.variant,
@@ -575,7 +589,8 @@ def render(headers: list[str], rows: list[list[str]], markdown: bool = False, te
 
 
 def per_target_table(variant: str, targets: list[Target], outcomes: dict[tuple[str, str], Outcome]) -> str:
-    headers = ["target", "set", "pick", "visible-correct %", "on a track %", "wrong-person %", "wrong %"]
+    headers = ["target", "set", "pick", "visible-correct %", "on a track %", "on a detection %", "wrong-person %"]
+    headers += ["wrong %"]
     headers += ["delay mean s", "delay max s", "never recovered", "F1"]
     rows, errors = [], []
     for target in targets:
@@ -583,10 +598,11 @@ def per_target_table(variant: str, targets: list[Target], outcomes: dict[tuple[s
         row = [target.name, "tuned" if target.tuned else "other", pick_text(target, outcome)]
         r = outcome.result
         if r is None:
-            rows.append(row + ["error"] + ["-"] * 7)
+            rows.append(row + ["error"] + ["-"] * 8)
             errors.append(f"  {target.name}: {outcome.error}")
             continue
-        row += [cell(r.visible_correct_pct), cell(r.tracked_visible_pct), cell(wrong_person_pct(r))]
+        row += [cell(r.visible_correct_pct), cell(r.tracked_visible_pct), cell(r.detected_visible_pct)]
+        row += [cell(wrong_person_pct(r))]
         row += [cell(r.wrong_pct_of_reported or 0.0)]
         row += [cell(r.reid_delay_mean_s, ".2f"), cell(r.reid_delay_max_s, ".2f"), str(r.unrecovered_waits)]
         rows.append(row + [cell(r.f1, ".3f")])
@@ -626,6 +642,10 @@ class Summary:
     tracked_reentry: float | None = None
     tracked_tud: float | None = None
     tracked_overall: float | None = None
+    # the detector's: mean % of visible frames with a detection on the target
+    detected_reentry: float | None = None
+    detected_tud: float | None = None
+    detected_overall: float | None = None
     # the pooled re-ID delay counted from the first frame a track was on the target (`Wait.untracked`): the
     # re-identifier's share of delay_mean
     delay_tracked_mean: float | None = None
@@ -643,8 +663,8 @@ def summarise(scored: list[tuple[Target, EvalResult]], errors: list[str]) -> Sum
     def mean_of(keep: Callable[[Target], bool]) -> float | None:
         return mean([r.visible_correct_pct or 0.0 for t, r in scored if keep(t)])
 
-    def bound_of(keep: Callable[[Target], bool]) -> float | None:
-        values = [r.tracked_visible_pct for t, r in scored if keep(t)]
+    def bound_of(keep: Callable[[Target], bool], field: str = "tracked_visible_pct") -> float | None:
+        values = [getattr(r, field) for t, r in scored if keep(t)]
         return None if None in values else mean(values)  # None: not known for every target
 
     results = [r for _, r in scored]
@@ -667,6 +687,9 @@ def summarise(scored: list[tuple[Target, EvalResult]], errors: list[str]) -> Sum
         tracked_reentry=bound_of(lambda t: t.reentry),
         tracked_tud=bound_of(lambda t: t.clip.key == "tud"),
         tracked_overall=bound_of(lambda t: True),
+        detected_reentry=bound_of(lambda t: t.reentry, "detected_visible_pct"),
+        detected_tud=bound_of(lambda t: t.clip.key == "tud", "detected_visible_pct"),
+        detected_overall=bound_of(lambda t: True, "detected_visible_pct"),
         delay_tracked_mean=pooled_tracked_delay(results),
     )
 
@@ -692,13 +715,19 @@ def summary_table(summaries: dict[str, Summary], markdown: bool, label: str = "v
 
 
 def bound_table(summaries: dict[str, Summary]) -> str:
-    """Per cell: the perception's bound (`Summary.tracked_*`) and what was followed, PETS pairs, TUD and all."""
-    headers = ["cell", "PETS pairs on a track", "followed", "TUD on a track", "followed", "all on a track", "followed"]
-    headers += ["delay mean s", "from a track on it s"]
+    """Per cell: the detector's and the perception's bounds (`Summary.detected_*`, `tracked_*`) and what was
+    followed, PETS pairs, TUD and all, each as "on a detection / on a track / followed"."""
+    headers = ["cell", "PETS pairs", "TUD", "all", "delay mean s", "from a track on it s"]
+
+    def bounds(detected: float | None, tracked: float | None, followed: float | None) -> str:
+        return " / ".join(cell(v) for v in (detected, tracked, followed))
+
     rows = [
         [
             name,
-            *(cell(v) for v in (s.tracked_reentry, s.reentry, s.tracked_tud, s.tud, s.tracked_overall, s.overall)),
+            bounds(s.detected_reentry, s.tracked_reentry, s.reentry),
+            bounds(s.detected_tud, s.tracked_tud, s.tud),
+            bounds(s.detected_overall, s.tracked_overall, s.overall),
             cell(s.delay_mean, ".2f"),
             cell(s.delay_tracked_mean, ".2f"),
         ]
@@ -1229,11 +1258,10 @@ def report_matrix(args: argparse.Namespace, runs: list[CellRun], outcomes: list[
         print(f"  {name}, {', '.join(failed)}: {error}")
     print("\nsummary per cell: mean visible-correct %, wrong-person % of the frames reported")
     print(summary_table(summaries, markdown=True, label="cell"))
-    print(
-        "\nthe perception's bound per cell: mean % of visible frames with a track on the target (no decision can follow"
-    )
-    print("the target in a frame without one), beside the mean visible-correct % followed; and the pooled re-ID delay,")
-    print("from each wait's start and from its first frame with a track on the target (the re-identifier's share)")
+    print("\nthe perception's bounds per cell: mean % of visible frames with a detection on the target / with a")
+    print("track on it (no decision can follow the target in a frame without one) / the mean visible-correct %")
+    print("followed; and the pooled re-ID delay, from each wait's start and from its first frame with a track on")
+    print("the target (the re-identifier's share)")
     print(bound_table(summaries))
     worst = worst_cells(names, {run.cell.name: scored[run.cell.name] for run in runs if not run.cell.adapt})
     if worst:

@@ -36,6 +36,7 @@ from recorder.format import (
     SCHEMA_PACKAGE,
     SCHEMA_VERSION,
     TOPIC_DECISION,
+    TOPIC_DETECTIONS,
     TOPIC_SWAP,
     TOPIC_SWITCH,
     TOPIC_TRACKS,
@@ -425,6 +426,17 @@ class Session:
         for _, _, message in self.messages([TOPIC_TRACKS]):
             tracks = codec.tracks_from_pb(message)
             boxes[tracks.frame_index] = [tuple(float(v) for v in box) for box in tracks.boxes]
+        return boxes
+
+    def detection_boxes(self) -> dict[int, list[tuple[float, ...]]] | None:
+        """{frame: x1y1x2y2 of every detection the tracker was given}, as recorded; None when the session holds no
+        detections (nothing can be said of them)."""
+        if self.count(TOPIC_DETECTIONS) == 0:
+            return None
+        boxes: dict[int, list[tuple[float, ...]]] = {}
+        for _, _, message in self.messages([TOPIC_DETECTIONS]):
+            detections = codec.detections_from_pb(message)
+            boxes[detections.frame_index] = [tuple(float(v) for v in box) for box in detections.boxes]
         return boxes
 
 

@@ -392,7 +392,10 @@ def eval_(decisions, gt_path, target_ids, gt_boxes, fps, force, as_json):
         if not force:
             check_belongs(gt, records, source, path)
         tracks = None if session is None else session.track_boxes()  # a session knows the tracks it decided among
-        results[name] = evaluate(records, gt.boxes, rate, len(records), others=gt.others, tracks=tracks)
+        detections = None if session is None else session.detection_boxes()  # and the tracker's input
+        results[name] = evaluate(
+            records, gt.boxes, rate, len(records), others=gt.others, tracks=tracks, detections=detections
+        )
     if as_json:
         click.echo(json.dumps({name: result.to_dict() for name, result in results.items()}, indent=2))
     else:

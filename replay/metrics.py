@@ -85,6 +85,9 @@ class EvalResult:
     # 100 * visible frames in which some track is on the target (see `evaluate`) / visible: about the most a
     # decision layer can follow from these tracks (only with `tracks`; None: not known)
     tracked_visible_pct: float | None = None
+    # the same with the detections the tracker was given (only with `detections`): a visible frame with no
+    # detection on the target is the detector's to lose, one with a detection but no track the tracker's
+    detected_visible_pct: float | None = None
     # the frames counted in wrong_on_other_person, each with the decision's source ("reid": adopted by
     # re-identification that frame, "mot": a kept ID), in frame order
     on_other_frames: tuple[tuple[int, str], ...] = ()
@@ -150,11 +153,11 @@ def _open_and_close(visible: list[bool], tp: list[bool]) -> list[Wait]:
     return waits
 
 
-def _tracked(
+def _on_target(
     target: Sequence[float], tracks: Sequence[Sequence[float]], others: Sequence[Sequence[float]], threshold: float
 ) -> bool:
-    """Some track is on the target: IoU >= threshold with its box, and no other annotated person's box overlaps
-    that track more (in a crossing, one box over two people is the front one's)."""
+    """Some box of `tracks` (tracks or detections) is on the target: IoU >= threshold with its box, and no other
+    annotated person's box overlaps that box more (in a crossing, one box over two people is the front one's)."""
     for track in tracks:
         overlap = iou(track, target)
         if overlap >= threshold and all(iou(track, other) <= overlap for other in others):
@@ -170,6 +173,7 @@ def evaluate(
     iou_threshold: float = 0.5,
     others: Mapping[int, Sequence[Sequence[float]]] | None = None,
     tracks: Mapping[int, Sequence[Sequence[float]]] | None = None,
+    detections: Mapping[int, Sequence[Sequence[float]]] | None = None,
 ) -> EvalResult:
     """Score `decisions` (records of `read_decisions`, or Decisions) against `gt` {0-based frame: x1y1x2y2}.
 
@@ -195,6 +199,9 @@ def evaluate(
       whatever the re-identifier decides. With it, each wait's `untracked` frames (see Wait) and
       reid_delay_tracked_mean_s, the re-ID delay counted from the first frame a track is on the target: a
       wait in which the tracker had nobody on the target is the perception's, not the re-identifier's.
+    * detected_visible_pct (only with `detections`, {frame: boxes of every detection}): the same with the
+      detections: of the visible frames without a track on the target, those without a detection on it either
+      are the detector's (no tracker could have followed them), the rest the tracker's.
     """
     if not fps > 0:
         raise UsageError(f"evaluate: fps must be positive, got {fps}")
@@ -214,7 +221,7 @@ def evaluate(
     visible: list[bool] = []
     tp: list[bool] = []
     ids: list[int | None] = []
-    counts = dict(tp=0, tn=0, wrong_visible=0, wrong_absent=0, missed=0, tracked=0)
+    counts = dict(tp=0, tn=0, wrong_visible=0, wrong_absent=0, missed=0, tracked=0, detected=0)
     on_other: list[tuple[int, str]] = []
     on_track: list[bool] = []  # per frame: some track is on the target (known only with `tracks`)
     for t in range(num_frames):
@@ -233,8 +240,14 @@ def evaluate(
             on_other.append((t, str(record["source"])))
         if (
             target is not None
+            and detections is not None
+            and _on_target(target, detections.get(t, ()), everybody_else, iou_threshold)
+        ):
+            counts["detected"] += 1
+        if (
+            target is not None
             and tracks is not None
-            and _tracked(target, tracks.get(t, ()), everybody_else, iou_threshold)
+            and _on_target(target, tracks.get(t, ()), everybody_else, iou_threshold)
         ):
             counts["tracked"] += 1
             on_track.append(True)
@@ -303,6 +316,7 @@ def evaluate(
         tracking_length_max_s=max(lengths) if lengths else None,
         reid_delay_tracked_mean_s=sum(tracked_delays) / len(tracked_delays) if tracked_delays else None,
         tracked_visible_pct=None if tracks is None else _ratio(counts["tracked"], visible_n, 100.0),
+        detected_visible_pct=None if detections is None else _ratio(counts["detected"], visible_n, 100.0),
         on_other_frames=tuple(on_other),
     )
 
@@ -319,6 +333,7 @@ TABLE_ROWS: tuple[tuple[str, str, str], ...] = (
     ("missed", "missed", "d"),
     ("visible frames correct %", "visible_correct_pct", ".1f"),
     ("  a track on the target %", "tracked_visible_pct", ".1f"),
+    ("  a detection on the target %", "detected_visible_pct", ".1f"),
     ("precision", "precision", ".3f"),
     ("recall", "recall", ".3f"),
     ("F1", "f1", ".3f"),
@@ -338,8 +353,9 @@ TABLE_ROWS: tuple[tuple[str, str, str], ...] = (
 )
 
 
-# rows shown only when a result knows them: the bound needs the tracks, which a decisions file or a run does not keep
-KNOWN_ONLY = frozenset({"tracked_visible_pct", "reid_delay_tracked_mean_s"})
+# rows shown only when a result knows them: the bounds need the tracks and detections, which a decisions file or a run
+# does not keep
+KNOWN_ONLY = frozenset({"tracked_visible_pct", "detected_visible_pct", "reid_delay_tracked_mean_s"})
 
 
 def format_cell(value: Any, fmt: str) -> str:

@@ -434,6 +434,19 @@ def test_tracked_visible_frames_by_hand():
     assert "a track on the target %" not in format_table({"file": unknown})
 
 
+def test_detected_visible_frames_by_hand():
+    """The detector's bound, as the tracks' (test_tracked_visible_frames_by_hand): of the 4 visible frames a
+    detection is on the target in 3 (frame 1's only box overlaps it by IoU 0.3), 75 %; without detections, None."""
+    target = {f: (0, 0, 10, 10) for f in range(4)}
+    detections = {0: [(0, 0, 10, 10)], 1: [(0, 0, 10, 3)], 2: [(50, 0, 60, 10), (1, 0, 11, 10)], 3: [(0, 0, 10, 9)]}
+    decisions = [{"frame": f, "box": None, "target_id": None, "source": "none"} for f in range(4)]
+    result = evaluate(decisions, target, fps=1.0, num_frames=4, detections=detections)
+    assert result.detected_visible_pct == 75.0 and result.tracked_visible_pct is None
+    assert evaluate(decisions, target, fps=1.0, num_frames=4).detected_visible_pct is None
+    assert "a detection on the target %" in format_table({"session": result})
+    assert "a detection on the target %" not in format_table({"file": evaluate(decisions, target, fps=1.0)})
+
+
 def test_wait_split_at_the_first_frame_a_track_is_on_the_target_by_hand():
     """The re-ID delay's two shares: the target, visible in all 8 frames, is followed in 0 and 4-5. The wait of
     frames 1-3 (3 frames, recovered at 4) has no track on the target in 1 and 2: 2 frames are the tracker's, 1 the

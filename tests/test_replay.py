@@ -271,6 +271,12 @@ def test_cli_replay_verify_diff_and_eval(pets_session, tmp_path):
 
     figures = json.loads(scored.output)
     assert set(figures) == {"pets.mcap", "k3.mcap"} and figures["pets.mcap"]["frames"] == 200
+    # a session knows its tracks and detections: the bounds, read back from the recording. The tracker's boxes are
+    # its matched detections, so a frame with a track on the target has a detection on it too
+    pets = figures["pets.mcap"]
+    assert 0 < pets["tracked_visible_pct"] <= pets["detected_visible_pct"] <= 100
+    detections = Session(pets_session).detection_boxes()
+    assert detections is not None and sorted(detections) == list(range(200))
 
 
 def test_replay_testing_bounds(pets_session):
