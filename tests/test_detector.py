@@ -170,3 +170,14 @@ def test_deterministic(detector: YoloxDetector, pets: tuple[dict[int, np.ndarray
 def test_black_frame_has_no_detections(detector: YoloxDetector) -> None:
     found = detector.detect(Frame(0, 0, np.zeros((576, 768, 3), np.uint8)))
     assert len(found) == 0 and found.boxes.shape == (0, 4)
+
+
+def test_a_detector_model_of_another_architecture_is_refused_in_one_line() -> None:
+    """The store's NanoDet-m (six outputs, one per stride and head) is no YOLOX grid: refused when the detector is
+    built, naming what it outputs, not with a shape error on the first frame."""
+    try:
+        models.resolve("nanodet_m_320")
+    except models.ModelError as error:
+        pytest.skip(f"NanoDet-m model not available: {error}")
+    with pytest.raises(models.ModelError, match=r"outputs \[\[1, 1600, 80\].*YOLOX's raw grid.*1 x 2100 x"):
+        YoloxDetector(DetectorConfig(model="nanodet_m_320", input_size=320))

@@ -117,6 +117,14 @@ class YoloxDetector:
         expected = [1, 3, config.input_size, config.input_size]
         if list(model_input.shape) != expected:
             raise ModelError(f"{self.model_path}: input shape {model_input.shape}, config expects {expected}")
+        # the decoder reads YOLOX's one raw grid: refused here, in one line, rather than on the first frame
+        outputs = [list(o.shape) for o in self.session.get_outputs()]
+        points = len(make_grid(config.input_size)[0])
+        if len(outputs) != 1 or len(outputs[0]) != 3 or outputs[0][1] != points or not outputs[0][2] >= 6:
+            raise ModelError(
+                f"{self.model_path}: outputs {outputs}, but the detector decodes YOLOX's raw grid, one output of 1 x "
+                f"{points} x (5 + classes) at a {config.input_size}px input: detector.model must be a YOLOX export"
+            )
 
     def detect(self, frame: Frame) -> Detections:
         blob, scale = letterbox(frame.image, self.config.input_size)
