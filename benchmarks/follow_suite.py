@@ -115,7 +115,6 @@ VARIANTS: dict[str, list[str]] = {
     "  without the head's first frames on probation (one poor frame rejects all through it)": [
         "reid.probation_head_frames=0"
     ],
-    "  without the head's lead (a candidate merely ahead of a look-alike on the head is taken)": ["reid.head_lead=0"],
     "  without early re-identification (nobody before the warm-up but by a sure head)": ["reid.early_reid_updates=0"],
     "  without the unreported first frame after a long absence (followed from the adoption)": [
         "reid.long_away_frames=0"
@@ -350,7 +349,7 @@ def perception_matches(path: Path, perception: Sequence[str] = ()) -> str | None
     """None when the session at `path` can be reused, else why not."""
     try:
         recorded = Session(path).config
-    except SessionError as error:
+    except (SessionError, ConfigError) as error:  # damaged, or recorded by a carpe whose settings this one refuses
         return str(error)
     wanted = apply_overrides(PipelineConfig(), list(perception)).to_dict()
     changed = [section for section in PERCEPTION if recorded.to_dict()[section] != wanted[section]]

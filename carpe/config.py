@@ -381,7 +381,7 @@ class ReidConfig(_Checked):
     probation_rival_ratio: float = setting(0.9, "decision", UNIT)
     probation_rival_band: float = setting(0.1, "decision", NON_NEGATIVE)
     # The head's rival on probation must score at least this much above the ID to reject it: adopting asked the ID
-    # to lead everyone by head_lead (0.05), rejecting asks the rival to lead it by more (hysteresis), so that two
+    # to lead everyone in view on the head, rejecting asks the rival to lead it by more (hysteresis), so that two
     # people the head scores alike do not throw the ID out in turn (0 = any higher score: sessions recorded before
     # it). market1501 pets 5+9: the target, re-identified, was rejected for a look-alike the head scored 0.04 higher.
     probation_head_band: float = setting(0.2, "decision", NON_NEGATIVE)
@@ -422,10 +422,6 @@ class ReidConfig(_Checked):
     # adopted on a lucky frame scores low at once); later, as a kept ID is let go, after head_drop_frames frames in
     # a row (0 = one frame for the whole probation: sessions recorded before it).
     probation_head_frames: int = setting(3, "decision", COUNT)
-    # With compare_everyone, the statistics' candidate must lead the head's score of everyone in view by more than
-    # this: two people the head scores within it of each other are not told apart, and the answer is "no target"
-    # (0 = merely lead: sessions recorded before it).
-    head_lead: float = setting(0.05, "decision", NON_NEGATIVE)
     # Before the warm-up (warmup_updates), from this many model updates on, the statistics' candidate (below
     # lambda_d, as after it) is taken when the head also leads it by head_agree_margin above head_accept: two cues
     # agree where neither may speak alone yet. It waits confirm_frames, never confirmed at once, then probation
@@ -747,7 +743,6 @@ LATER_ADDITIONS: dict[str, dict[str, Any]] = {
         "update_gate_warm": False,
         "hold_blocked": False,
         "probation_head_frames": 0,
-        "head_lead": 0.0,
         "early_reid_updates": 0,
         "long_away_frames": 0,
         "leader_frames": 0,
@@ -761,10 +756,19 @@ LATER_ADDITIONS: dict[str, dict[str, Any]] = {
 }
 
 
+@dataclass(frozen=True)
+class Fixed:
+    """What a removed setting is now: this value, built into the rule (not another setting's)."""
+
+    value: Any
+
+
 # Settings removed because their leave-one-out row changed nothing in any cell of the follow suite's robustness
-# matrix, each with the setting whose value it now takes: a session recorded with them replays exactly when the
-# two agreed (the default), and is refused in one line otherwise.
-REMOVED: dict[str, dict[str, str]] = {"reid": {"head_trust": "head_accept"}}
+# matrix, each with the setting whose value it now takes, or the value it now has (`Fixed`): a session recorded
+# with them replays exactly when the two agree, and is refused in one line otherwise. head_trust agreed with
+# head_accept in every session (its default); head_lead (0.05: a candidate must lead everyone on the head by more
+# than that) is now 0, a lead of any size, as in every session recorded before it was added.
+REMOVED: dict[str, dict[str, str | Fixed]] = {"reid": {"head_trust": "head_accept", "head_lead": Fixed(0.0)}}
 
 
 def recorded_config_from_dict(values: dict[str, Any]) -> PipelineConfig:
@@ -776,7 +780,13 @@ def recorded_config_from_dict(values: dict[str, Any]) -> PipelineConfig:
             if not isinstance(recorded, dict) or key not in recorded:
                 continue
             value = recorded.pop(key)
-            if value != recorded.get(now, getattr(getattr(PipelineConfig(), section), now)):
+            if isinstance(now, Fixed):
+                if value != now.value:
+                    raise ConfigError(
+                        f"recorded with {section}.{key}={value!r}, which this carpe removed (it now decides as "
+                        f"{section}.{key}={now.value!r} did): replay it with the carpe release that recorded it"
+                    )
+            elif value != recorded.get(now, getattr(getattr(PipelineConfig(), section), now)):
                 raise ConfigError(
                     f"recorded with {section}.{key}={value!r}, which this carpe removed ({section}.{now} takes its "
                     f"place, recorded {recorded.get(now)!r}): replay it with the carpe release that recorded it"

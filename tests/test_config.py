@@ -108,12 +108,21 @@ def test_every_setting_declares_the_stage_it_changes():
 
 
 def test_a_removed_setting_replays_when_it_agreed_with_its_successor_and_is_refused_otherwise() -> None:
-    from carpe.config import REMOVED, recorded_config_from_dict
+    from carpe.config import REMOVED, Fixed, apply_overrides, recorded_config_from_dict
 
-    assert REMOVED["reid"] == {"head_trust": "head_accept"}
+    assert REMOVED["reid"] == {"head_trust": "head_accept", "head_lead": Fixed(0.0)}
     recorded = PipelineConfig().to_dict()
     recorded["reid"]["head_trust"] = recorded["reid"]["head_accept"]  # what every session recorded it as
     assert recorded_config_from_dict(recorded) == PipelineConfig()
     recorded["reid"]["head_trust"] = 0.3
     with pytest.raises(ConfigError, match=r"recorded with reid.head_trust=0.3, which this carpe removed"):
         recorded_config_from_dict(recorded)
+    # a setting removed with the value it now has: a session recorded with that value replays, others are refused
+    recorded = PipelineConfig().to_dict()
+    recorded["reid"]["head_lead"] = 0.0
+    assert recorded_config_from_dict(recorded) == PipelineConfig()
+    recorded["reid"]["head_lead"] = 0.05  # the default of the releases that had it
+    with pytest.raises(ConfigError, match=r"reid.head_lead=0.05, which this carpe removed \(it now decides as "):
+        recorded_config_from_dict(recorded)
+    with pytest.raises(ConfigError, match="head_lead"):
+        apply_overrides(PipelineConfig(), ["reid.head_lead=0.05"])  # no longer a setting

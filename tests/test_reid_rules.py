@@ -155,20 +155,21 @@ def test_while_the_target_is_missing_the_blacklisted_are_embedded_every_frame() 
     assert reid.needs(kept, ids, 1).tolist() == [False, True]  # kept in view: the others 1 frame in 5
 
 
-@pytest.mark.parametrize(("lead", "pending"), [(0.05, None), (0.0, 5)])
-def test_a_candidate_the_head_scores_within_head_lead_of_someone_else_is_not_taken(lead, pending) -> None:
-    # 5 is the statistics' nearest (d 0.5311 < lambda_d 2) and the head's first (0.90); 8 scores 0.87 on the head but
-    # lies off the model (unit (0.87, 0, 0.493, 0): d = sqrt((0.7569 + 1 + 0.2431) / 4) = 0.7071). 5 leads by 0.03:
-    # within head_lead (0.05) the head does not tell them apart, and nobody is taken; with 0 (sessions recorded
-    # before it) merely leading will do, and 5 starts to wait (not sure: 0.03 is no head_margin).
-    reid = CarpeId(ReidConfig(probation_frames=0, head_lead=lead))
+def test_a_candidate_the_head_scores_first_by_any_lead_waits_and_one_it_does_not_is_not_taken() -> None:
+    # 5 is the statistics' nearest (d 0.5311 < lambda_d 2); 8 lies off the model (unit (s, 0, sqrt(1 - s^2), 0):
+    # d = sqrt((s^2 + 1 + 1 - s^2) / 4) = 0.7071 whatever its score s). With 5 at 0.90 on the head and 8 at 0.87, 5
+    # leads by 0.03 and starts to wait (not sure: 0.03 is no head_margin). head_lead, which asked a lead of more than
+    # 0.05 here, changed nothing in any cell of the matrix and was removed: a lead of any size will do. With 8 at
+    # 0.90 too, 5 no longer leads: the head does not tell them apart, and nobody is taken.
+    reid = CarpeId(ReidConfig(probation_frames=0))
     ids = np.array([5, 8], dtype=np.int64)
     boxes = np.array([[0.0, 0.0, 10.0, 30.0], [100.0, 0.0, 110.0, 30.0]])
-    vectors = np.array([scored(0.9), [0.87, 0.0, np.sqrt(1.0 - 0.87**2), 0.0]])
     state = warm_state(None)
-    np.testing.assert_allclose(reid.distances(state, vectors), [0.5311, 0.7071], atol=1e-4)
-    after, outcome = reid.step(state, ids, boxes, vectors)
-    assert outcome.target_id is None and after.pending_id == pending
+    for other, pending in ((0.87, 5), (0.9, None)):
+        vectors = np.array([scored(0.9), [other, 0.0, np.sqrt(1.0 - other**2), 0.0]])
+        np.testing.assert_allclose(reid.distances(state, vectors), [0.5311, 0.7071], atol=1e-4)
+        after, outcome = reid.step(state, ids, boxes, vectors)
+        assert outcome.target_id is None and after.pending_id == pending
 
 
 def test_a_candidate_that_someone_else_in_view_outscores_on_the_head_is_not_adopted() -> None:
@@ -241,7 +242,7 @@ def test_on_probation_an_id_someone_else_outscores_is_rejected_and_blacklisted()
     state = _adopted(reid, 0.7)
     # 8 walks in at 0.95: the head ranks it 0.25 >= probation_head_band (0.2) above the adopted 5 (0.7), so the
     # evidence for 5 did not hold (with the default confirm_frames 3, 8 is not adopted in the same frame: it only
-    # starts to wait, leading the rejected 5 by more than head_lead)
+    # starts to wait, leading the rejected 5 on the head)
     ids, boxes, vectors = frame((5, 0.7, 0.0), (8, 0.95, 100.0))
     after, outcome = CarpeId(ReidConfig(probation_frames=10)).step(state, ids, boxes, vectors)
     assert outcome.target_id is None and outcome.event == "reject"

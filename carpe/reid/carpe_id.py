@@ -865,11 +865,7 @@ class CarpeId:
             accepted = best_id is not None and not self._failed_probation(state, view, best_id)
         if best_id is None or not accepted or view.head.below(best_id, cfg.head_accept):
             return None, False
-        if (
-            cfg.compare_everyone
-            and view.head.has_say
-            and not view.head.leads(best_id, cfg.head_accept, view.ids, cfg.head_lead)
-        ):
+        if cfg.compare_everyone and view.head.has_say and not view.head.leads(best_id, cfg.head_accept, view.ids):
             return None, False  # someone else in view, blacklisted or not, looks as much like the target to the head
         return best_id, self._head_sure(view, best_id)
 
