@@ -417,15 +417,10 @@ def _session(path: str) -> Session:
 
 
 @lru_cache(maxsize=64)
-def _track_boxes(path: str) -> dict[int, list[Box]]:
-    """A session's track boxes, read once per worker process (the perception's bound, `evaluate(tracks=)`)."""
-    return _session(path).track_boxes()
-
-
-@lru_cache(maxsize=64)
-def _detection_boxes(path: str) -> dict[int, list[Box]] | None:
-    """A session's detection boxes, read once per worker process (the detector's bound, `evaluate(detections=)`)."""
-    return _session(path).detection_boxes()
+def _bound_boxes(path: str) -> tuple[dict[int, list[Box]], dict[int, list[Box]] | None]:
+    """A session's track and detection boxes, read once per worker process (the bounds, `evaluate(tracks=,
+    detections=)`)."""
+    return _session(path).bound_boxes()
 
 
 @lru_cache(maxsize=64)
@@ -468,15 +463,8 @@ def run_job(job: Job) -> Outcome:
     pick = parse_target(spec).frame
     gt = {frame: box for frame, box in gt.items() if frame >= pick}
     decisions = [record for record in summary.decisions if record["frame"] >= pick]
-    result = evaluate(
-        decisions,
-        gt,
-        job.fps,
-        job.num_frames,
-        others=others,
-        tracks=_track_boxes(job.session),
-        detections=_detection_boxes(job.session),
-    )
+    tracks, detections = _bound_boxes(job.session)
+    result = evaluate(decisions, gt, job.fps, job.num_frames, others=others, tracks=tracks, detections=detections)
     return Outcome(
         job.target,
         job.variant,
@@ -550,11 +538,9 @@ def recovered_delays(result: EvalResult) -> list[float]:
 
 
 def tracked_delays(result: EvalResult) -> list[float] | None:
-    """The recovered waits' re-identifier's shares (`Wait.untracked`), None when the tracks were not known."""
-    recovered = [wait for wait in result.waits if wait.end is not None]
-    if any(wait.untracked is None for wait in recovered):
-        return None
-    return [(wait.frames - (wait.untracked or 0)) / result.fps for wait in recovered]
+    """The recovered waits' re-identifier's shares (`Wait.tracked_frames`), None when the tracks were not known."""
+    shares = [wait.tracked_frames for wait in result.waits if wait.end is not None]
+    return None if None in shares else [(share or 0) / result.fps for share in shares]
 
 
 def pooled_tracked_delay(results: Iterable[EvalResult]) -> float | None:
@@ -589,8 +575,7 @@ def render(headers: list[str], rows: list[list[str]], markdown: bool = False, te
 
 def per_target_table(variant: str, targets: list[Target], outcomes: dict[tuple[str, str], Outcome]) -> str:
     headers = ["target", "set", "pick", "visible-correct %", "on a track %", "on a detection %", "wrong-person %"]
-    headers += ["wrong %"]
-    headers += ["delay mean s", "delay max s", "never recovered", "F1"]
+    headers += ["wrong %", "delay mean s", "delay max s", "never recovered", "F1"]
     rows, errors = [], []
     for target in targets:
         outcome = outcomes[(target.name, variant)]

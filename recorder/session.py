@@ -420,24 +420,16 @@ class Session:
         """The decisions as the decisions file has them (`Decision.to_json_dict`)."""
         return [decision.to_json_dict() for decision, _ in self.decisions(topic)]
 
-    def track_boxes(self) -> dict[int, list[tuple[float, ...]]]:
-        """{frame: x1y1x2y2 of every track}, as recorded: the tracks the re-identifier chose among."""
-        boxes: dict[int, list[tuple[float, ...]]] = {}
-        for _, _, message in self.messages([TOPIC_TRACKS]):
-            tracks = codec.tracks_from_pb(message)
-            boxes[tracks.frame_index] = [tuple(float(v) for v in box) for box in tracks.boxes]
-        return boxes
-
-    def detection_boxes(self) -> dict[int, list[tuple[float, ...]]] | None:
-        """{frame: x1y1x2y2 of every detection the tracker was given}, as recorded; None when the session holds no
-        detections (nothing can be said of them)."""
-        if self.count(TOPIC_DETECTIONS) == 0:
-            return None
-        boxes: dict[int, list[tuple[float, ...]]] = {}
-        for _, _, message in self.messages([TOPIC_DETECTIONS]):
-            detections = codec.detections_from_pb(message)
-            boxes[detections.frame_index] = [tuple(float(v) for v in box) for box in detections.boxes]
-        return boxes
+    def bound_boxes(self) -> tuple[dict[int, list[tuple[float, ...]]], dict[int, list[tuple[float, ...]]] | None]:
+        """({frame: x1y1x2y2 of every track}, {frame: x1y1x2y2 of every detection}), as recorded, in one pass over
+        the file: the tracks the re-identifier chose among and the detections the tracker was given, what the two
+        bounds of `replay.metrics.evaluate` read. The detections are None when the session holds none."""
+        decoders = {TOPIC_TRACKS: codec.tracks_from_pb, TOPIC_DETECTIONS: codec.detections_from_pb}
+        found: dict[str, dict[int, list[tuple[float, ...]]]] = {topic: {} for topic in decoders}
+        for topic, _, message in self.messages(list(decoders)):
+            stage = decoders[topic](message)
+            found[topic][stage.frame_index] = [tuple(float(v) for v in box) for box in stage.boxes]
+        return found[TOPIC_TRACKS], found[TOPIC_DETECTIONS] if self.count(TOPIC_DETECTIONS) else None
 
 
 # -- split sessions: the parts read as one -------------------------------------------------------------

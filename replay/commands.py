@@ -391,8 +391,8 @@ def eval_(decisions, gt_path, target_ids, gt_boxes, fps, force, as_json):
             raise InputError(f"{path}: no decision in it: nothing to score")
         if not force:
             check_belongs(gt, records, source, path)
-        tracks = None if session is None else session.track_boxes()  # a session knows the tracks it decided among
-        detections = None if session is None else session.detection_boxes()  # and the tracker's input
+        # a session knows the tracks it decided among and the detections the tracker was given
+        tracks, detections = (None, None) if session is None else session.bound_boxes()
         results[name] = evaluate(
             records, gt.boxes, rate, len(records), others=gt.others, tracks=tracks, detections=detections
         )

@@ -43,6 +43,11 @@ class Wait:
     reason: Literal["recovered", "left_view", "end"]
     untracked: int | None = None
 
+    @property
+    def tracked_frames(self) -> int | None:
+        """`frames - untracked`: the re-identifier's share of the wait (None: the tracks are not known)."""
+        return None if self.untracked is None else self.frames - self.untracked
+
 
 @dataclass(frozen=True)
 class EvalResult:
@@ -238,21 +243,15 @@ def evaluate(
         everybody_else = () if others is None else others.get(t, ())
         if box is not None and not hit and any(iou(box, other) >= iou_threshold for other in everybody_else):
             on_other.append((t, str(record["source"])))
-        if (
-            target is not None
-            and detections is not None
-            and _on_target(target, detections.get(t, ()), everybody_else, iou_threshold)
-        ):
-            counts["detected"] += 1
-        if (
+        if target is not None and detections is not None:
+            counts["detected"] += _on_target(target, detections.get(t, ()), everybody_else, iou_threshold)
+        tracked = (
             target is not None
             and tracks is not None
             and _on_target(target, tracks.get(t, ()), everybody_else, iou_threshold)
-        ):
-            counts["tracked"] += 1
-            on_track.append(True)
-        else:
-            on_track.append(False)
+        )
+        counts["tracked"] += tracked
+        on_track.append(tracked)
         visible.append(target is not None)
         tp.append(hit)
         ids.append(None if record is None else record["target_id"])
@@ -263,7 +262,7 @@ def evaluate(
 
     waits = _waits(visible, tp, on_track if tracks is not None else None)
     delays = [w.frames / fps for w in waits if w.end is not None]
-    tracked_delays = [(w.frames - w.untracked) / fps for w in waits if w.end is not None and w.untracked is not None]
+    tracked_delays = [w.tracked_frames / fps for w in waits if w.end is not None and w.tracked_frames is not None]
     unrecovered = tuple(w.frames / fps for w in waits if w.end is None)
 
     runs: list[int] = []

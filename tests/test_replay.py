@@ -275,7 +275,7 @@ def test_cli_replay_verify_diff_and_eval(pets_session, tmp_path):
     # its matched detections, so a frame with a track on the target has a detection on it too
     pets = figures["pets.mcap"]
     assert 0 < pets["tracked_visible_pct"] <= pets["detected_visible_pct"] <= 100
-    detections = Session(pets_session).detection_boxes()
+    _, detections = Session(pets_session).bound_boxes()
     assert detections is not None and sorted(detections) == list(range(200))
 
 
